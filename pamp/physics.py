@@ -1,0 +1,99 @@
+"""Physics configurations: 240 Hz simulation, 60 Hz control, a fast one for training and a
+high-fidelity one for evaluation (our sim-to-sim target until a second engine exists).
+
+The configurations differ only in solver settings and contact modelling, never in the robot,
+so a policy trained in one runs unchanged in the other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+#: Simulation and control rates of the paper ("The policy runs at 60 Hz ... the simulation runs at 240 Hz").
+SIM_TIMESTEP = 1.0 / 240.0
+CONTROL_SUBSTEPS = 4
+CONTROL_TIMESTEP = SIM_TIMESTEP * CONTROL_SUBSTEPS
+
+# Collision bit groups. MuJoCo collides two geoms when (contype_a & conaffinity_b) or
+# (contype_b & conaffinity_a) is non-zero.
+GROUND_BIT = 1
+ROBOT_BIT = 2
+CART_BIT = 4
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """MuJoCo solver and contact settings applied to a composer model before compilation."""
+
+    name: str
+    cone: str  # "pyramidal" | "elliptic"
+    impratio: float
+    solver: str  # "Newton" | "CG" | "PGS"
+    iterations: int
+    ls_iterations: int
+    foot_condim: int
+    robot_self_collision: bool
+    description: str
+
+    def with_overrides(self, **changes) -> "PhysicsConfig":
+        """A copy with some fields changed (for fidelity studies)."""
+        return replace(self, **changes)
+
+
+#: Menagerie's Go2 settings (elliptic cones, impratio 100, condim 6 feet) with MuJoCo's default
+#: solver budget; self collisions on. Slow, closest to the robot's published model.
+EVALUATION = PhysicsConfig(
+    name="evaluation",
+    cone="elliptic",
+    impratio=100.0,
+    solver="Newton",
+    iterations=100,
+    ls_iterations=50,
+    foot_condim=6,
+    robot_self_collision=True,
+    description="Menagerie defaults: elliptic cone, impratio 100, condim-6 feet, 100 Newton iterations",
+)
+
+#: Training settings chosen for speed: impratio 1, condim-3 feet (no torsional/rolling friction: a
+#: point foot needs none, and it drops 3 constraint rows per contact), a 10-iteration Newton budget
+#: (Newton converges in < 10 iterations on standing and walking contact), robot self collisions off
+#: (the legs cannot reach each other in the commanded range). The cone stays elliptic: with pyramidal
+#: cones and 10 iterations the loaded robot slid sideways and fell while holding its default pose,
+#: and elliptic cones measured no slower here (fewer rows, 4 vs 6 per condim-3 contact). See
+#: benchmarks/ for the cost and the fidelity check of each shortcut.
+TRAINING = PhysicsConfig(
+    name="training",
+    cone="elliptic",
+    impratio=1.0,
+    solver="Newton",
+    iterations=10,
+    ls_iterations=10,
+    foot_condim=3,
+    robot_self_collision=False,
+    description="fast: impratio 1, condim-3 feet, 10 Newton iterations, no robot self-collision",
+)
+
+PHYSICS_CONFIGS: dict[str, PhysicsConfig] = {c.name: c for c in (TRAINING, EVALUATION)}
+
+
+def get_physics_config(config: str | PhysicsConfig) -> PhysicsConfig:
+    """Looks a configuration up by name (or passes one through)."""
+    if isinstance(config, PhysicsConfig):
+        return config
+    try:
+        return PHYSICS_CONFIGS[config]
+    except KeyError:
+        raise ValueError(
+            f"unknown physics configuration {config!r}; valid names: {sorted(PHYSICS_CONFIGS)}"
+        ) from None
+
+
+def apply_to_mjcf(mjcf_root, config: PhysicsConfig) -> None:
+    """Writes the solver options of ``config`` and the simulation timestep into an MJCF root."""
+    option = mjcf_root.option
+    option.timestep = SIM_TIMESTEP
+    option.cone = config.cone
+    option.impratio = config.impratio
+    option.solver = config.solver
+    option.iterations = config.iterations
+    option.ls_iterations = config.ls_iterations

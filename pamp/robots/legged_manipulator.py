@@ -1,0 +1,323 @@
+"""The Go2 + WidowX AI legged manipulator as a dm_control composer ``Entity``.
+
+Both models come from Menagerie through ``mujoco_menagerie``; the arm is attached to the Go2
+trunk with ``mjcf`` attach. The arm keeps its own mass and has no gravity compensation, so its
+weight loads the trunk, as on the real robot.
+
+Mount pose (base frame of the Go2 trunk): the arm's ``base_link`` origin sits on the top face of
+the trunk collision box (z = +0.057 m, Menagerie's box half-height) at x = +0.05 m, centred in y,
+with no rotation: the arm's x axis points forward. This matches the usual back-mounted arm
+placement slightly ahead of the trunk's centre so the arm's weight sits over the support polygon.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
+
+from pamp import physics as pamp_physics
+from pamp.assets import GO2, WXAI, menagerie_xml
+from pamp.robots import layout
+
+#: Arm mount pose on the trunk (base frame), see the module docstring.
+ARM_MOUNT_POS = (0.05, 0.0, 0.057)
+ARM_MOUNT_QUAT = (1.0, 0.0, 0.0, 0.0)
+
+#: Go2 trunk and head collision geoms: touching the ground with these ends an episode.
+_TRUNK_GEOM_COUNT = 3  # Menagerie's base body: trunk box, head cylinder, head sphere
+
+# Touch-sensor sphere around each foot (Menagerie foot: radius 0.022 at (-0.002, 0, -0.213) in the calf).
+_FOOT_SITE_POS = (-0.002, 0.0, -0.213)
+_FOOT_SITE_RADIUS = 0.03
+
+
+def _strip_for_attachment(model: mjcf.RootElement) -> None:
+    """Removes what composer or the attachment supplies: actuators, keyframes, the root freejoint."""
+    for actuator in list(model.actuator.all_children()):
+        actuator.remove()
+    for key in list(model.keyframe.all_children()):
+        key.remove()
+    # Solver options belong to the scene (pamp.physics), not to a model; attaching two models with
+    # different options (Go2 impratio 100, arm impratio 10) would otherwise be refused.
+    for attribute in ("cone", "impratio"):
+        setattr(model.option, attribute, None)
+
+
+class LeggedManipulator(composer.Entity):
+    """Unitree Go2 with a Trossen WidowX AI arm, joint-space PD position control (19 actions)."""
+
+    def _build(self, physics_config: str | pamp_physics.PhysicsConfig = "training", name: str = "robot") -> None:
+        config = pamp_physics.get_physics_config(physics_config)
+        self._physics_config = config
+        go2 = mjcf.from_path(str(menagerie_xml(*GO2)))
+        go2.model = name
+        _strip_for_attachment(go2)
+        base = go2.find("body", "base")
+        base.freejoint.remove()  # composer's add_free_entity adds the free joint
+        self._base = base
+
+        arm = mjcf.from_path(str(menagerie_xml(*WXAI)))
+        _strip_for_attachment(arm)
+        mount = base.add("site", name="arm_mount", pos=ARM_MOUNT_POS, quat=ARM_MOUNT_QUAT, size=(0.01,), group=5)
+        mount.attach(arm)
+        # The arm's base plate rests on the trunk: exclude those contacts (they would fight the weld).
+        arm_base = arm.find("body", "base_link")
+        go2.contact.add("exclude", body1=base, body2=arm_base)
+        go2.contact.add("exclude", body1=base, body2=arm.find("body", "link_1"))
+        go2.contact.add("exclude", body1=base, body2=arm.find("body", "link_2"))
+        self._arm = arm
+        self._mjcf_root = go2
+
+        self._joints = tuple(self._find_joint(n) for n in layout.JOINT_NAMES)
+        self._actuated_joints = tuple(self._find_joint(n) for n in layout.ACTUATED_JOINT_NAMES)
+        self._actuators = tuple(
+            go2.actuator.add(
+                "position",
+                name=f"{joint.name}_pd",
+                joint=joint,
+                kp=gains.kp,
+                kv=gains.kd,
+                forcelimited=True,
+                forcerange=(-gains.torque_limit, gains.torque_limit),
+                ctrllimited=True,
+                ctrlrange=self._joint_range(joint),
+            )
+            for joint, gains in zip(self._actuated_joints, layout.PD_GAINS)
+        )
+
+        self._configure_collisions(config)
+        self._foot_geoms = tuple(go2.find("geom", n) for n in layout.FOOT_NAMES)
+        for geom in self._foot_geoms:
+            geom.condim = config.foot_condim
+        self._foot_sites = tuple(
+            geom.parent.add(
+                "site", name=f"{geom.name}_touch", pos=_FOOT_SITE_POS, size=(_FOOT_SITE_RADIUS,), group=5
+            )
+            for geom in self._foot_geoms
+        )
+        trunk_geoms = [g for g in base.geom if g.dclass is not None and g.dclass.dclass == "collision"]
+        self._trunk_geoms = tuple(trunk_geoms[:_TRUNK_GEOM_COUNT])
+        self._imu_site = go2.find("site", "imu")
+        self._ee_site = arm.find("site", layout.EE_SITE_NAME)
+
+        sensors = go2.sensor
+        self._gyro = sensors.add("gyro", name="base_gyro", site=self._imu_site)
+        self._velocimeter = sensors.add("velocimeter", name="base_velocimeter", site=self._imu_site)
+        self._foot_touch = tuple(
+            sensors.add("touch", name=f"{site.name}_force", site=site) for site in self._foot_sites
+        )
+        self._ee_pos_sensor = sensors.add(
+            "framepos", name="ee_pos_base", objtype="site", objname=self._ee_site, reftype="xbody", refname=base
+        )
+        self._ee_quat_sensor = sensors.add(
+            "framequat", name="ee_quat_base", objtype="site", objname=self._ee_site, reftype="xbody", refname=base
+        )
+
+    # -- building helpers -----------------------------------------------------------------------
+    def _find_joint(self, joint_name: str) -> mjcf.Element:
+        for model in (self._mjcf_root, self._arm):
+            joint = model.find("joint", joint_name)
+            if joint is not None:
+                return joint
+        raise KeyError(f"joint {joint_name!r} not found in the Go2 or the WidowX AI model")
+
+    @staticmethod
+    def _joint_range(joint: mjcf.Element) -> tuple[float, float]:
+        joint_range = joint.range
+        if joint_range is None and joint.dclass is not None:
+            cls = joint.dclass
+            while cls is not None and (cls.joint is None or cls.joint.range is None):
+                cls = cls.parent if cls.parent is not None and cls.parent.tag == "default" else None
+            joint_range = cls.joint.range if cls is not None else None
+        if joint_range is None:
+            raise ValueError(f"joint {joint.name!r} has no range")
+        return float(joint_range[0]), float(joint_range[1])
+
+    def _configure_collisions(self, config: pamp_physics.PhysicsConfig) -> None:
+        affinity = pamp_physics.GROUND_BIT | pamp_physics.CART_BIT
+        if config.robot_self_collision:
+            affinity |= pamp_physics.ROBOT_BIT
+        for geom in self._mjcf_root.find_all("geom"):
+            if _is_visual(geom):
+                continue
+            geom.contype = pamp_physics.ROBOT_BIT
+            geom.conaffinity = affinity
+
+    # -- composer API ---------------------------------------------------------------------------
+    def _build_observables(self) -> "LeggedManipulatorObservables":
+        return LeggedManipulatorObservables(self)
+
+    @property
+    def mjcf_model(self) -> mjcf.RootElement:
+        """The robot's MJCF root."""
+        return self._mjcf_root
+
+    @property
+    def actuators(self) -> tuple[mjcf.Element, ...]:
+        """The 19 position actuators, in ``layout.ACTUATED_JOINT_NAMES`` order."""
+        return self._actuators
+
+    @property
+    def joints(self) -> tuple[mjcf.Element, ...]:
+        """The 20 observed joints, in ``layout.JOINT_NAMES`` order."""
+        return self._joints
+
+    @property
+    def actuated_joints(self) -> tuple[mjcf.Element, ...]:
+        """The 19 actuated joints, in ``layout.ACTUATED_JOINT_NAMES`` order."""
+        return self._actuated_joints
+
+    @property
+    def base_body(self) -> mjcf.Element:
+        """The Go2 trunk body."""
+        return self._base
+
+    @property
+    def trunk_geoms(self) -> tuple[mjcf.Element, ...]:
+        """Trunk and head collision geoms (ground contact with these terminates)."""
+        return self._trunk_geoms
+
+    @property
+    def foot_geoms(self) -> tuple[mjcf.Element, ...]:
+        """Foot collision spheres FL, FR, RL, RR."""
+        return self._foot_geoms
+
+    @property
+    def ee_site(self) -> mjcf.Element:
+        """The gripper tip site ``ee_gripper_link``."""
+        return self._ee_site
+
+    @property
+    def finger_geoms(self) -> tuple[mjcf.Element, ...]:
+        """Collision geoms of both gripper carriages."""
+        return tuple(
+            g
+            for body in ("carriage_left", "carriage_right")
+            for g in self._arm.find("body", body).geom
+            if not _is_visual(g)
+        )
+
+    @property
+    def physics_config(self) -> pamp_physics.PhysicsConfig:
+        """The physics configuration the model was built for."""
+        return self._physics_config
+
+    # -- state access ---------------------------------------------------------------------------
+    def apply_action(self, physics: mjcf.Physics, action: np.ndarray, random_state=None) -> None:
+        """Sets PD targets from a normalized action of shape (19,), with validation."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (layout.NUM_ACTIONS,):
+            raise ValueError(f"action has shape {action.shape}, expected ({layout.NUM_ACTIONS},)")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action has non-finite entries at indices {np.flatnonzero(~np.isfinite(action)).tolist()}")
+        physics.bind(self._actuators).ctrl = layout.action_to_joint_targets(np.clip(action, -1.0, 1.0))
+
+    def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
+        """Writes the 20 observed joint positions (and velocities) directly."""
+        physics.bind(self._joints).qpos = qpos
+        physics.bind(self._joints).qvel = 0.0 if qvel is None else qvel
+
+    def joint_positions(self, physics: mjcf.Physics) -> np.ndarray:
+        """Absolute joint positions (20,)."""
+        return np.array(physics.bind(self._joints).qpos)
+
+    def joint_velocities(self, physics: mjcf.Physics) -> np.ndarray:
+        """Joint velocities (20,)."""
+        return np.array(physics.bind(self._joints).qvel)
+
+    def base_rotation(self, physics: mjcf.Physics) -> np.ndarray:
+        """Trunk rotation matrix (3, 3), body to world."""
+        return np.array(physics.bind(self._base).xmat).reshape(3, 3)
+
+    def projected_gravity(self, physics: mjcf.Physics) -> np.ndarray:
+        """Unit gravity direction expressed in the trunk frame (0, 0, -1 when level)."""
+        return -self.base_rotation(physics)[2, :]
+
+    def base_angular_velocity(self, physics: mjcf.Physics) -> np.ndarray:
+        """Gyro reading (trunk frame, rad/s)."""
+        return np.array(physics.bind(self._gyro).sensordata)
+
+    def base_linear_velocity(self, physics: mjcf.Physics) -> np.ndarray:
+        """Velocimeter reading at the IMU (trunk frame, m/s)."""
+        return np.array(physics.bind(self._velocimeter).sensordata)
+
+    def base_position(self, physics: mjcf.Physics) -> np.ndarray:
+        """Trunk position in the world (m)."""
+        return np.array(physics.bind(self._base).xpos)
+
+    def foot_contact_forces(self, physics: mjcf.Physics) -> np.ndarray:
+        """Normal contact force on each foot FL, FR, RL, RR (N), from touch sensors."""
+        return np.array([physics.bind(s).sensordata[0] for s in self._foot_touch])
+
+    def ee_pose_in_base(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
+        """Gripper-tip position (3,) and quaternion (w, x, y, z) in the trunk frame."""
+        return np.array(physics.bind(self._ee_pos_sensor).sensordata), np.array(
+            physics.bind(self._ee_quat_sensor).sensordata
+        )
+
+
+def _is_visual(geom: mjcf.Element) -> bool:
+    """Whether a geom is visual only (both Menagerie models use a ``visual`` class with contype 0)."""
+    cls = geom.dclass
+    while cls is not None:
+        if cls.dclass == "visual":
+            return True
+        cls = cls.parent if cls.parent is not None and getattr(cls.parent, "tag", None) == "default" else None
+    return geom.contype == 0 and geom.conaffinity == 0
+
+
+class LeggedManipulatorObservables(composer.Observables):
+    """Proprioceptive observables of the legged manipulator (float64, as composer emits them)."""
+
+    _entity: LeggedManipulator
+
+    @composer.observable
+    def joint_pos(self):
+        """Joint positions relative to the default pose (20)."""
+        return observable.Generic(lambda physics: self._entity.joint_positions(physics) - layout.DEFAULT_JOINT_POS)
+
+    @composer.observable
+    def joint_vel(self):
+        """Joint velocities (20)."""
+        return observable.MJCFFeature("qvel", self._entity.joints)
+
+    @composer.observable
+    def base_ang_vel(self):
+        """Gyro, trunk frame (3)."""
+        return observable.MJCFFeature("sensordata", self._entity._gyro)
+
+    @composer.observable
+    def projected_gravity(self):
+        """Gravity direction in the trunk frame (3)."""
+        return observable.Generic(self._entity.projected_gravity)
+
+    @composer.observable
+    def base_lin_vel(self):
+        """Trunk linear velocity, trunk frame (3); for rewards, not for the policy."""
+        return observable.MJCFFeature("sensordata", self._entity._velocimeter)
+
+    @composer.observable
+    def base_height(self):
+        """Trunk height above the world origin plane (1)."""
+        return observable.Generic(lambda physics: self._entity.base_position(physics)[2:3])
+
+    @composer.observable
+    def foot_contact_force(self):
+        """Per-foot normal contact force (4)."""
+        return observable.Generic(self._entity.foot_contact_forces)
+
+    @composer.observable
+    def ee_pos(self):
+        """Gripper tip position in the trunk frame (3)."""
+        return observable.MJCFFeature("sensordata", self._entity._ee_pos_sensor)
+
+    @composer.observable
+    def ee_quat(self):
+        """Gripper tip orientation (w, x, y, z) in the trunk frame (4)."""
+        return observable.MJCFFeature("sensordata", self._entity._ee_quat_sensor)
+
+    @property
+    def proprioception(self) -> list:
+        """The observables a policy may see."""
+        return [self.joint_pos, self.joint_vel, self.base_ang_vel, self.projected_gravity]

@@ -1,0 +1,124 @@
+"""Shared composer task plumbing: the robot in an arena at 240 Hz physics / 60 Hz control."""
+
+from __future__ import annotations
+
+import numpy as np
+from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
+from dm_control.locomotion.arenas import floors
+
+from pamp import physics as pamp_physics
+from pamp.robots import LeggedManipulator, layout
+
+#: Height at which a robot in its default pose is spawned above the ground (m): the feet then drop
+#: a few millimetres onto the ground instead of starting interpenetrated.
+SPAWN_HEIGHT = 0.345
+
+
+def make_floor(size: tuple[float, float] = (20.0, 20.0)) -> composer.Arena:
+    """A flat checkered floor arena, its ground geom in pamp's ground collision group."""
+    arena = floors.Floor(size=size)
+    set_ground_collision(arena.ground_geoms)
+    return arena
+
+
+def set_ground_collision(ground_geoms) -> None:
+    """Puts ground geoms into the ground collision group (they collide with the robot and the cart)."""
+    for geom in ground_geoms:
+        geom.contype = pamp_physics.GROUND_BIT
+        geom.conaffinity = pamp_physics.ROBOT_BIT | pamp_physics.CART_BIT
+
+
+class RobotTask(composer.Task):
+    """Base task: the legged manipulator in an arena, actions are normalized PD targets (19)."""
+
+    def __init__(
+        self,
+        arena: composer.Arena | None = None,
+        physics_config: str | pamp_physics.PhysicsConfig = "training",
+    ) -> None:
+        self._physics_config = pamp_physics.get_physics_config(physics_config)
+        self._arena = arena if arena is not None else make_floor()
+        self._robot = LeggedManipulator(physics_config=self._physics_config)
+        self._arena.add_free_entity(self._robot)
+        pamp_physics.apply_to_mjcf(self._arena.mjcf_model, self._physics_config)
+        self.set_timesteps(
+            control_timestep=pamp_physics.CONTROL_TIMESTEP, physics_timestep=pamp_physics.SIM_TIMESTEP
+        )
+        self._previous_action = layout.default_action()
+        for obs in self._robot.observables.proprioception:
+            obs.enabled = True
+
+    # -- composer API ---------------------------------------------------------------------------
+    @property
+    def root_entity(self) -> composer.Entity:
+        """The arena (composer's root entity)."""
+        return self._arena
+
+    @property
+    def robot(self) -> LeggedManipulator:
+        """The legged manipulator."""
+        return self._robot
+
+    @property
+    def physics_config(self) -> pamp_physics.PhysicsConfig:
+        """The physics configuration this task was compiled with."""
+        return self._physics_config
+
+    def action_spec(self, physics: mjcf.Physics):
+        """19 normalized PD targets in [-1, 1] (see ``pamp.robots.layout``)."""
+        from dm_env import specs
+
+        names = "\t".join(layout.ACTUATED_JOINT_NAMES)
+        return specs.BoundedArray(
+            shape=(layout.NUM_ACTIONS,), dtype=np.float64, minimum=-1.0, maximum=1.0, name=names
+        )
+
+    def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        """Places the robot standing in its default pose at the arena origin."""
+        self.reset_robot(physics, position=np.array([0.0, 0.0, SPAWN_HEIGHT]), yaw=0.0)
+
+    def reset_robot(
+        self,
+        physics: mjcf.Physics,
+        position: np.ndarray,
+        yaw: float,
+        joint_offsets: np.ndarray | None = None,
+        joint_velocities: np.ndarray | None = None,
+        base_velocity: np.ndarray | None = None,
+    ) -> None:
+        """Puts the robot in its default pose (plus offsets) at a position and yaw."""
+        quat = np.array([np.cos(yaw / 2.0), 0.0, 0.0, np.sin(yaw / 2.0)])
+        self._robot.set_pose(physics, position=position, quaternion=quat)
+        qpos = layout.DEFAULT_JOINT_POS + (0.0 if joint_offsets is None else joint_offsets)
+        self._robot.set_joint_positions(physics, qpos, joint_velocities)
+        self._robot.set_velocity(
+            physics,
+            velocity=np.zeros(3) if base_velocity is None else base_velocity,
+            angular_velocity=np.zeros(3),
+        )
+        self._previous_action = layout.default_action()
+        physics.bind(self._robot.actuators).ctrl = layout.action_to_joint_targets(self._previous_action)
+
+    def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
+        """Validates the action and sets the PD targets."""
+        self._robot.apply_action(physics, action)
+        self._last_action = np.asarray(action, dtype=np.float64)
+
+    def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        """Remembers the action for the next observation's previous-action entry."""
+        self._previous_action = self._last_action
+
+    def get_reward(self, physics: mjcf.Physics) -> float:
+        """No reward in the base task."""
+        return 0.0
+
+    @property
+    def previous_action(self) -> np.ndarray:
+        """The last applied action (the default action right after a reset)."""
+        return self._previous_action
+
+
+def previous_action_observable(task: RobotTask) -> observable.Generic:
+    """Observable exposing the task's previous action."""
+    return observable.Generic(lambda physics: task.previous_action.copy())

@@ -1,0 +1,117 @@
+"""The paper's 77-dimensional policy observation o_t, its index ranges and noise ranges.
+
+One place defines the layout; tasks build the vector with :meth:`ObservationLayout.assemble`,
+the AMP projection presets and the sim-to-sim envs read the ranges from here.
+
+Stage-1 layout (the paper's eq. for o_t, Table "Observation Specifications"):
+
+=====================  =======  ======  ===========================================
+component              indices  size    noise (uniform, +-)
+=====================  =======  ======  ===========================================
+joint_pos (rel.)       0:20     20      0.02 rad   (12 legs, 6 arm, 2 fingers)
+joint_vel              20:40    20      1.5 rad/s
+projected_gravity      40:43    3       0.05
+base_ang_vel           43:46    3       0.2 rad/s
+lin_vel_cmd            46:48    2       0.1 m/s    (v_x, v_y)
+yaw_rate_cmd           48:49    1       0.1 rad/s
+heading_cmd            49:51    2       0.1 rad    (sin, cos of heading target - yaw)
+ee_pos_cmd             51:54    3       0.05 m     (base frame)
+ee_quat_cmd            54:58    4       0.05       (w, x, y, z; base frame)
+prev_action            58:77    19      none
+=====================  =======  ======  ===========================================
+
+How it adds up to 77: the paper lists q, q_dot, g, omega, v_bar, omega_bar, beta_bar, p_ee_bar,
+q_ee_bar and the previous action. The WidowX AI has two gripper carriages, both observed
+(20 joints, 19 actions since the left carriage is coupled to the right one):
+20 + 20 + 3 + 3 + 2 + 1 + 2 + 3 + 4 + 19 = 77. The heading command is observed as the sine and
+cosine of the heading error (target heading minus current yaw) because the absolute yaw is not
+observable from proprioception and an angle wraps at +-pi; this is the one place where the paper
+leaves the encoding open, and the 2-d encoding is what makes the total 77.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from pamp.robots.layout import NUM_ACTIONS, NUM_JOINTS
+
+
+@dataclass(frozen=True)
+class ObservationComponent:
+    """One named slice of the observation vector."""
+
+    name: str
+    size: int
+    noise: float  # half-width of the uniform noise added at training time (0 = none)
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """An ordered list of components with their index ranges."""
+
+    components: tuple[ObservationComponent, ...]
+
+    @property
+    def size(self) -> int:
+        """Total length of the vector."""
+        return sum(c.size for c in self.components)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Component names in order."""
+        return tuple(c.name for c in self.components)
+
+    def slice(self, name: str) -> slice:
+        """Index range of a component."""
+        start = 0
+        for c in self.components:
+            if c.name == name:
+                return slice(start, start + c.size)
+            start += c.size
+        raise KeyError(f"unknown observation component {name!r}; valid: {self.names}")
+
+    def ranges(self) -> dict[str, tuple[int, int]]:
+        """``{name: (start, stop)}`` for every component."""
+        return {c.name: (self.slice(c.name).start, self.slice(c.name).stop) for c in self.components}
+
+    def noise_vector(self) -> np.ndarray:
+        """Per-entry noise half-widths, shape (size,)."""
+        return np.concatenate([np.full(c.size, c.noise) for c in self.components])
+
+    def assemble(self, parts: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Concatenates ``parts`` (leading batch dims allowed) in layout order, checking sizes."""
+        missing = [n for n in self.names if n not in parts]
+        if missing:
+            raise KeyError(f"observation parts missing: {missing}")
+        arrays = []
+        for c in self.components:
+            a = np.asarray(parts[c.name], dtype=np.float64)
+            if a.shape[-1] != c.size:
+                raise ValueError(f"observation part {c.name!r} has size {a.shape[-1]}, expected {c.size}")
+            arrays.append(a)
+        return np.concatenate(arrays, axis=-1)
+
+    def extend(self, *extra: ObservationComponent) -> "ObservationLayout":
+        """A new layout with ``extra`` components appended (stage 2 adds the cart state)."""
+        return ObservationLayout(self.components + tuple(extra))
+
+
+#: The stage-1 (locomotion) policy observation, 77 entries.
+LOCOMOTION_OBSERVATION = ObservationLayout(
+    (
+        ObservationComponent("joint_pos", NUM_JOINTS, 0.02),
+        ObservationComponent("joint_vel", NUM_JOINTS, 1.5),
+        ObservationComponent("projected_gravity", 3, 0.05),
+        ObservationComponent("base_ang_vel", 3, 0.2),
+        ObservationComponent("lin_vel_cmd", 2, 0.1),
+        ObservationComponent("yaw_rate_cmd", 1, 0.1),
+        ObservationComponent("heading_cmd", 2, 0.1),
+        ObservationComponent("ee_pos_cmd", 3, 0.05),
+        ObservationComponent("ee_quat_cmd", 4, 0.05),
+        ObservationComponent("prev_action", NUM_ACTIONS, 0.0),
+    )
+)
+assert LOCOMOTION_OBSERVATION.size == 77, LOCOMOTION_OBSERVATION.size
