@@ -1,0 +1,45 @@
+"""Arenas of the pamp tasks: the stage-1 randomized terrain and its curriculum."""
+
+from pamp.arenas.terrain import HFIELD_BASE_DEPTH, TerrainArena, TerrainCurriculum
+from pamp.arenas.terrain_generators import (
+    GRID_BOXES,
+    PAPER_PARAMETER_RANGES,
+    PAPER_TERRAIN_PROPORTIONS,
+    PARAMETER_NAMES,
+    PYRAMIDS,
+    ROUGH,
+    SINE_WAVES,
+    TERRAIN_TYPES,
+    TerrainConfig,
+    TerrainHeightMap,
+    TileSample,
+    generate_tile,
+    grid_boxes_tile,
+    interpolate_parameter,
+    pyramid_tile,
+    rough_tile,
+    sine_waves_tile,
+)
+
+__all__ = [
+    "GRID_BOXES",
+    "HFIELD_BASE_DEPTH",
+    "PAPER_PARAMETER_RANGES",
+    "PAPER_TERRAIN_PROPORTIONS",
+    "PARAMETER_NAMES",
+    "PYRAMIDS",
+    "ROUGH",
+    "SINE_WAVES",
+    "TERRAIN_TYPES",
+    "TerrainArena",
+    "TerrainConfig",
+    "TerrainCurriculum",
+    "TerrainHeightMap",
+    "TileSample",
+    "generate_tile",
+    "grid_boxes_tile",
+    "interpolate_parameter",
+    "pyramid_tile",
+    "rough_tile",
+    "sine_waves_tile",
+]

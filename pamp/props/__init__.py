@@ -1,0 +1,5 @@
+"""Props the robot interacts with."""
+
+from pamp.props.cart import ShoppingCart, ShoppingCartObservables
+
+__all__ = ["ShoppingCart", "ShoppingCartObservables"]
