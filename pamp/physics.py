@@ -55,22 +55,23 @@ EVALUATION = PhysicsConfig(
 )
 
 #: Training settings chosen for speed: impratio 1, condim-3 feet (no torsional/rolling friction: a
-#: point foot needs none, and it drops 3 constraint rows per contact), a 10-iteration Newton budget
-#: (Newton converges in < 10 iterations on standing and walking contact), robot self collisions off
-#: (the legs cannot reach each other in the commanded range). The cone stays elliptic: with pyramidal
-#: cones and 10 iterations the loaded robot slid sideways and fell while holding its default pose,
-#: and elliptic cones measured no slower here (fewer rows, 4 vs 6 per condim-3 contact). See
-#: benchmarks/ for the cost and the fidelity check of each shortcut.
+#: point foot needs none, and it drops 3 constraint rows per contact), robot self collisions off (the
+#: legs cannot reach each other in the commanded range; fewer broad-phase pairs). The Newton budget
+#: stays at MuJoCo's default: capping it at 10 or 50 iterations made random-action rollouts blow up
+#: (joint accelerations > 1e8 rad/s^2 once the robot collapses with many contacts) while saving little,
+#: since the solver stops early on converged steps anyway. The cone stays elliptic: pyramidal cones
+#: let the loaded robot slide sideways and fall while holding its default pose. See benchmarks/ for
+#: the cost and the fidelity check of each shortcut.
 TRAINING = PhysicsConfig(
     name="training",
     cone="elliptic",
     impratio=1.0,
     solver="Newton",
-    iterations=10,
-    ls_iterations=10,
+    iterations=100,
+    ls_iterations=50,
     foot_condim=3,
     robot_self_collision=False,
-    description="fast: impratio 1, condim-3 feet, 10 Newton iterations, no robot self-collision",
+    description="fast: impratio 1, condim-3 feet, no robot self-collision",
 )
 
 PHYSICS_CONFIGS: dict[str, PhysicsConfig] = {c.name: c for c in (TRAINING, EVALUATION)}
@@ -92,6 +93,10 @@ def apply_to_mjcf(mjcf_root, config: PhysicsConfig) -> None:
     """Writes the solver options of ``config`` and the simulation timestep into an MJCF root."""
     option = mjcf_root.option
     option.timestep = SIM_TIMESTEP
+    # implicitfast integrates the PD actuators' damping implicitly: at 240 Hz the arm's stiff
+    # Menagerie gains (kp up to 265, joint damping up to 20 on light links) are unstable under
+    # explicit Euler with random targets (NaN accelerations within a second).
+    option.integrator = "implicitfast"
     option.cone = config.cone
     option.impratio = config.impratio
     option.solver = config.solver

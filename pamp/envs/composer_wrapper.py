@@ -62,9 +62,9 @@ class ComposerWrapper(DMControlWrapper):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return
-        # composer hands this RandomState to every hook (task, entities, variations).
+        # composer hands this RandomState to every hook (task, entities, variations); the next
+        # reset() draws from it, exactly as a composer env built with ``random_state=seed`` would.
         self._env._random_state = np.random.RandomState(seed)
-        self.reset()
 
     def _output_transform(self, timestep_tuple):
         observation, reward, terminated, truncated, done, info = super()._output_transform(timestep_tuple)

@@ -23,6 +23,8 @@ from pamp.robots import layout
 #: Arm mount pose on the trunk (base frame), see the module docstring.
 ARM_MOUNT_POS = (0.05, 0.0, 0.057)
 ARM_MOUNT_QUAT = (1.0, 0.0, 0.0, 0.0)
+#: Rotor armature added to the arm joints (kg m^2), Menagerie's Go2 joint value.
+ARM_JOINT_ARMATURE = 0.01
 
 #: Go2 trunk and head collision geoms: touching the ground with these ends an episode.
 _TRUNK_GEOM_COUNT = 3  # Menagerie's base body: trunk box, head cylinder, head sphere
@@ -66,6 +68,12 @@ class LeggedManipulator(composer.Entity):
         go2.contact.add("exclude", body1=base, body2=arm_base)
         go2.contact.add("exclude", body1=base, body2=arm.find("body", "link_1"))
         go2.contact.add("exclude", body1=base, body2=arm.find("body", "link_2"))
+        # Menagerie's arm has no joint armature: its wrist links (~1e-4 kg m^2) under kp = 37 N m/rad ring
+        # at ~370 rad/s, which the 240 Hz step cannot integrate (NaNs within a second of random targets).
+        # Give each arm joint the same rotor armature Menagerie gives the Go2's joints (0.01 kg m^2).
+        for joint in arm.find_all("joint"):
+            if joint.name in layout.ARM_JOINT_NAMES:
+                joint.armature = ARM_JOINT_ARMATURE
         self._arm = arm
         self._mjcf_root = go2
 
@@ -197,6 +205,11 @@ class LeggedManipulator(composer.Entity):
             for g in self._arm.find("body", body).geom
             if not _is_visual(g)
         )
+
+    @property
+    def arm_bodies(self) -> tuple[mjcf.Element, ...]:
+        """Every body of the WidowX AI arm (its mount frame included)."""
+        return tuple(self._arm.find_all("body"))
 
     @property
     def physics_config(self) -> pamp_physics.PhysicsConfig:

@@ -1,0 +1,46 @@
+"""The stage-1 locomotion env as a batched TorchRL env."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torchrl.envs import EnvBase
+
+from pamp import physics as pamp_physics
+from pamp.envs.factory import make_batched_env
+from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask
+
+
+def make_locomotion_env(
+    num_envs: int = 1,
+    *,
+    terrain: str = "rough",
+    physics: str | pamp_physics.PhysicsConfig = "training",
+    config: LocomotionConfig | None = None,
+    seed: int | None = 0,
+    parallel: bool = False,
+    device: str | torch.device = "cpu",
+) -> EnvBase:
+    """Batched stage-1 env.
+
+    Output keys: ``"observation"`` (77-d policy input), ``("robot", ...)`` ground-truth state for the
+    AMP projection (``base_ang_vel``, ``joint_pos``, ``joint_vel``, ``projected_gravity``, ``ee_pos``,
+    ``ee_quat``), ``("commands", ...)``, ``("reward_terms", NAME)``, ``("metrics", NAME)`` per-step
+    tracking errors and ``"terrain_level"``. ``terrain`` is ``"rough"`` (the paper's tile mix with
+    curriculum) or ``"flat"``.
+    """
+    config = config if config is not None else LocomotionConfig()
+    if terrain not in ("rough", "flat"):
+        raise ValueError(f"terrain={terrain!r}; valid: 'rough', 'flat'")
+    if terrain == "flat" and not config.terrain.flat:
+        config = dataclasses.replace(config, terrain=dataclasses.replace(config.terrain, flat=True))
+    physics_config = pamp_physics.get_physics_config(physics)
+    return make_batched_env(
+        lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=num_envs),
+        time_limit=config.episode_length,
+        num_envs=num_envs,
+        seed=seed,
+        parallel=parallel,
+        device=device,
+    )

@@ -1,0 +1,131 @@
+"""Reward terms of the paper, each defined once, batched over leading dimensions (numpy).
+
+Every tracking term is exp(-k * error) (the typeset equations lost the minus signs; see
+shared/paper README). Penalties return the positive quantity; the sign lives in the weight,
+as in the paper's commented-out full reward. The total reward of a task is
+``dt * sum(weight_i * term_i)`` (IsaacLab's manager-based convention, which the paper's weights
+come from: each term is scaled by the control step so weights do not depend on the rate).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from pamp.tasks.geometry import quat_distance
+
+# --------------------------------------------------------------------------------------------- tracking
+
+
+def track_lin_vel(command_xy: np.ndarray, velocity_xy: np.ndarray, k: float = 16.0) -> np.ndarray:
+    """exp(-k ||v_cmd - v_xy||^2); k = 16 from the paper's full reward."""
+    return np.exp(-k * np.sum(np.square(np.asarray(command_xy) - velocity_xy), axis=-1))
+
+
+def track_yaw_rate(command: np.ndarray, yaw_rate: np.ndarray, k: float = 4.0) -> np.ndarray:
+    """exp(-k (w_cmd - w_z)^2); k = 4 from the paper's full reward."""
+    return np.exp(-k * np.square(np.asarray(command) - yaw_rate))
+
+
+def track_heading(heading_error: np.ndarray, k: float = 16.0) -> np.ndarray:
+    """exp(-k (beta_cmd - beta)^2) with the wrapped heading error; k = 16 from the paper."""
+    return np.exp(-k * np.square(heading_error))
+
+
+def track_ee_pos(command: np.ndarray, position: np.ndarray, k: float = 3.0) -> np.ndarray:
+    """exp(-k ||p_cmd - p||_1); k = 3 from the paper's full reward."""
+    return np.exp(-k * np.sum(np.abs(np.asarray(command) - position), axis=-1))
+
+
+def track_ee_ori(command_quat: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """exp(-d_rot(q_cmd, q)) with d_rot the rotation angle between the two."""
+    return np.exp(-quat_distance(command_quat, quat))
+
+
+# ---------------------------------------------------------------------------------------- regularization
+
+
+def squared_norm(x: np.ndarray) -> np.ndarray:
+    """||x||^2 over the last axis (action rate, torque, joint acceleration, joint velocity)."""
+    return np.sum(np.square(x), axis=-1)
+
+
+def action_rate(action: np.ndarray, previous_action: np.ndarray) -> np.ndarray:
+    """||a_t - a_{t-1}||^2."""
+    return squared_norm(np.asarray(action) - previous_action)
+
+
+def mechanical_power(torque: np.ndarray, joint_velocity: np.ndarray) -> np.ndarray:
+    """W = sum |tau * q_dot| (W)."""
+    return np.sum(np.abs(np.asarray(torque) * joint_velocity), axis=-1)
+
+
+def joint_limit(position: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """sum min(q - q_low, 0)^2 + max(q - q_high, 0)^2."""
+    position = np.asarray(position)
+    return np.sum(np.square(np.minimum(position - lower, 0.0)) + np.square(np.maximum(position - upper, 0.0)), axis=-1)
+
+
+# ------------------------------------------------------------------------------------------ gait shaping
+
+
+def flat_orientation(projected_gravity: np.ndarray, k: float = 25.0) -> np.ndarray:
+    """exp(-k ||g_xy||^2): the trunk stays level; k = 25 from the paper's full reward."""
+    return np.exp(-k * np.sum(np.square(np.asarray(projected_gravity)[..., :2]), axis=-1))
+
+
+def base_height(height: np.ndarray, target: float = 0.31, k: float = 100.0) -> np.ndarray:
+    """exp(-k (h - 0.31)^2). The paper gives no k; k = 100 halves the term at 8 cm off target."""
+    return np.exp(-k * np.square(np.asarray(height) - target))
+
+
+def posture_deadband(position: np.ndarray, centre: float, half_width: float) -> np.ndarray:
+    """sum max(|q - centre| - half_width, 0)^2.
+
+    The paper writes (|q_t - 0.5| - 0.4)^2 for thighs and (|q_c + 1.86| - 0.3)^2 for calves; read
+    literally it would push joints *away* from the centre. We read it as the deadband it is meant to
+    be: no penalty within +-half_width of the centre, quadratic outside.
+    """
+    return np.sum(np.square(np.maximum(np.abs(np.asarray(position) - centre) - half_width, 0.0)), axis=-1)
+
+
+def foot_contact_force(forces: np.ndarray, threshold: float = 100.0) -> np.ndarray:
+    """sum max(f - threshold, 0) (N): penalises impacts, not weight support.
+
+    The paper writes -||f_f||; a plain norm would be dominated by the robot's constant ~190 N weight.
+    Like legged_gym's ``feet_contact_forces`` we penalise the excess over 100 N per foot.
+    """
+    return np.sum(np.maximum(np.asarray(forces) - threshold, 0.0), axis=-1)
+
+
+def stand_still(leg_offsets: np.ndarray, command_speed: np.ndarray, threshold: float = 0.1) -> np.ndarray:
+    """sum_legs |q - q_default| when the commanded speed is below 0.1 m/s, else 0."""
+    active = np.asarray(command_speed) < threshold
+    return np.sum(np.abs(leg_offsets), axis=-1) * active
+
+
+# -------------------------------------------------------------------------------------- stage-2 specific
+
+
+def vertical_velocity(base_velocity_z: np.ndarray) -> np.ndarray:
+    """(v_z)^2."""
+    return np.square(base_velocity_z)
+
+
+def gripper_closure(gripper_position: np.ndarray, k: float = 40.0) -> np.ndarray:
+    """exp(-40 q_grip): the carriage closed on the handle (q_grip = 0 is fully closed)."""
+    return np.exp(-k * np.asarray(gripper_position))
+
+
+def feet_slide(foot_speeds: np.ndarray, in_contact: np.ndarray) -> np.ndarray:
+    """sum over feet in contact of ||v_foot||_2 (horizontal foot speed)."""
+    return np.sum(np.asarray(foot_speeds) * in_contact, axis=-1)
+
+
+def weighted_sum(terms: Mapping[str, np.ndarray], weights: Mapping[str, float], dt: float) -> np.ndarray:
+    """dt * sum_i w_i * term_i, checking that every weighted term exists."""
+    missing = sorted(set(weights) - set(terms))
+    if missing:
+        raise KeyError(f"reward weights name terms that were not computed: {missing}")
+    return dt * sum(weights[name] * np.asarray(terms[name]) for name in weights)

@@ -1,0 +1,143 @@
+"""The Go2 + WidowX AI entity: model, ordering, PD standing, arm load, errors (real MuJoCo physics)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from dm_control import mjcf
+
+from pamp import physics as pamp_physics
+from pamp.assets import ModelNotFoundError, menagerie_xml
+from pamp.robots import LeggedManipulator, layout
+from pamp.tasks.base import SPAWN_HEIGHT, make_floor
+
+GRAVITY = 9.81
+
+
+def _build(config: str = "training") -> tuple[LeggedManipulator, mjcf.Physics]:
+    robot = LeggedManipulator(physics_config=config)
+    arena = make_floor()
+    robot.test_arena = arena
+    arena.add_free_entity(robot)
+    pamp_physics.apply_to_mjcf(arena.mjcf_model, pamp_physics.get_physics_config(config))
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
+    robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
+    return robot, physics
+
+
+@pytest.fixture(scope="module")
+def training_robot():
+    return _build("training")
+
+
+def test_model_counts_and_ordering(training_robot):
+    robot, physics = training_robot
+    assert physics.model.nu == layout.NUM_ACTIONS == 19
+    assert len(robot.joints) == layout.NUM_JOINTS == 20
+    assert physics.model.nq == 7 + 20 and physics.model.nv == 6 + 20
+    assert [j.name for j in robot.joints] == list(layout.JOINT_NAMES)
+    assert [j.name for j in robot.actuated_joints] == list(layout.ACTUATED_JOINT_NAMES)
+    # Actuator i drives joint i of the actuated ordering.
+    trn = physics.bind(robot.actuators).trnid[:, 0]
+    assert list(trn) == list(physics.bind(robot.actuated_joints).element_id)
+    gains = physics.bind(robot.actuators)
+    np.testing.assert_allclose(gains.gainprm[:, 0], [g.kp for g in layout.PD_GAINS])
+    np.testing.assert_allclose(-gains.biasprm[:, 2], [g.kd for g in layout.PD_GAINS])
+    np.testing.assert_allclose(gains.forcerange[:, 1], [g.torque_limit for g in layout.PD_GAINS])
+
+
+def test_observable_sizes(training_robot):
+    robot, physics = training_robot
+    physics.forward()
+    obs = robot.observables
+    sizes = {
+        "joint_pos": 20, "joint_vel": 20, "base_ang_vel": 3, "projected_gravity": 3, "base_lin_vel": 3,
+        "base_height": 1, "foot_contact_force": 4, "ee_pos": 3, "ee_quat": 4,
+    }
+    for name, size in sizes.items():
+        value = getattr(obs, name)(physics)
+        assert np.asarray(value).shape == (size,), name
+    # Default pose: joint positions relative to default are zero, gravity points down the trunk z.
+    np.testing.assert_allclose(obs.joint_pos(physics), 0.0, atol=1e-12)
+    np.testing.assert_allclose(obs.projected_gravity(physics), [0.0, 0.0, -1.0], atol=1e-9)
+    ee_pos, ee_quat = robot.ee_pose_in_base(physics)
+    np.testing.assert_allclose(ee_pos, [0.45, 0.0, 0.25], atol=2e-3)  # the solved default arm pose
+
+
+def test_action_mapping_roundtrip():
+    rng = np.random.default_rng(0)
+    action = rng.uniform(-1, 1, size=(5, layout.NUM_ACTIONS))
+    np.testing.assert_allclose(layout.joint_targets_to_action(layout.action_to_joint_targets(action)), action)
+    targets = layout.action_to_joint_targets(layout.default_action())
+    np.testing.assert_allclose(targets, layout.DEFAULT_JOINT_POS[list(layout.ACTUATED_INDICES)], atol=1e-12)
+
+
+@pytest.mark.parametrize("config", ["training", "evaluation"])
+def test_pd_standing_ten_seconds(config):
+    robot, physics = _build(config)
+    foot_ids = set(physics.bind(robot.foot_geoms).element_id)
+    ground_ids = set(physics.bind(robot.test_arena.ground_geoms).element_id)
+    action = layout.default_action()
+    heights, bad_contacts = [], 0
+    steps = int(10.0 / pamp_physics.CONTROL_TIMESTEP)
+    for _ in range(steps):
+        robot.apply_action(physics, action)
+        for _ in range(pamp_physics.CONTROL_SUBSTEPS):
+            physics.step()
+        heights.append(robot.base_position(physics)[2])
+        for c in physics.data.contact:
+            ids = {int(c.geom1), int(c.geom2)}
+            if ids & ground_ids and not ids & foot_ids:  # anything but a foot on the ground
+                bad_contacts += 1
+    heights = np.array(heights)
+    settled = heights[int(1.0 / pamp_physics.CONTROL_TIMESTEP):]
+    assert np.all(np.abs(settled - layout.NOMINAL_BASE_HEIGHT) < 0.03), (settled.min(), settled.max())
+    assert bad_contacts == 0
+    np.testing.assert_allclose(robot.projected_gravity(physics), [0, 0, -1], atol=0.06)
+
+
+def test_arm_weight_loads_trunk(training_robot):
+    robot, physics = training_robot
+    physics.reset()
+    robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
+    robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
+    for _ in range(480):
+        robot.apply_action(physics, layout.default_action())
+        physics.step()
+    bodies = robot.mjcf_model.find_all("body")
+    total_mass = float(np.sum(physics.bind(bodies).mass))
+    arm_bodies = robot.arm_bodies
+    arm_mass = float(np.sum(physics.bind(arm_bodies).mass))
+    assert arm_mass > 3.5  # WidowX AI ~4.1 kg
+    # No gravity compensation: the feet carry the whole robot, arm included.
+    np.testing.assert_allclose(robot.foot_contact_forces(physics).sum(), total_mass * GRAVITY, rtol=0.05)
+    # The arm moves the trunk's loaded centre of mass up and forward of the bare Go2's.
+    base_id = physics.bind(robot.base_body).element_id
+    com_with_arm = np.array(physics.data.subtree_com[base_id])
+    physics.bind(arm_bodies).mass = 1e-9
+    physics.forward()
+    com_without_arm = np.array(physics.data.subtree_com[base_id])
+    assert com_with_arm[2] - com_without_arm[2] > 0.02
+    assert com_with_arm[0] - com_without_arm[0] > 0.01
+
+
+def test_bad_actions_raise(training_robot):
+    robot, physics = training_robot
+    with pytest.raises(ValueError, match=r"expected \(19,\)"):
+        robot.apply_action(physics, np.zeros(18))
+    bad = np.zeros(19)
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        robot.apply_action(physics, bad)
+
+
+def test_unknown_physics_config_lists_valid_names():
+    with pytest.raises(ValueError, match="evaluation.*training|training.*evaluation"):
+        pamp_physics.get_physics_config("fastest")
+
+
+def test_missing_menagerie_model_says_how_to_fix(monkeypatch, tmp_path):
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    with pytest.raises(ModelNotFoundError, match="MENAGERIE_ROOT"):
+        menagerie_xml("unitree_go2", "go2")
