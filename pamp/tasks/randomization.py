@@ -71,9 +71,10 @@ class RandomizationConfig:
 
 def restitution_to_dampratio(restitution: np.ndarray | float) -> np.ndarray:
     """MuJoCo solref damping ratio that rebounds with the given coefficient of restitution."""
-    e = np.clip(np.asarray(restitution, dtype=np.float64), 1e-9, 1.0 - 1e-9)
-    log_e = np.log(e)
-    return -log_e / np.sqrt(np.pi**2 + log_e**2)
+    e = np.asarray(restitution, dtype=np.float64)
+    log_e = np.log(np.clip(e, 1e-300, 1.0 - 1e-12))
+    # e = 0 (no rebound) is the critically damped limit zeta = 1.
+    return np.where(e > 0.0, -log_e / np.sqrt(np.pi**2 + log_e**2), 1.0)
 
 
 @dataclass

@@ -1,0 +1,259 @@
+"""Stage-1 MDP: reward terms, observation layout and noise, randomization, terminations, standing."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from dm_control import composer
+from tensordict.nn import TensorDictModule
+
+from pamp.envs import make_locomotion_env, wrap_composer_task
+from pamp.robots import layout
+from pamp.tasks import rewards
+from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate
+from pamp.tasks.geometry import quat_from_euler
+from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig, LocomotionTask
+from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
+from pamp.tasks.randomization import RandomizationConfig, restitution_to_dampratio
+
+
+def _config(**changes) -> LocomotionConfig:
+    base = LocomotionConfig()
+    return dataclasses.replace(base, terrain=dataclasses.replace(base.terrain, flat=True), **changes)
+
+
+def hold_default_pose() -> TensorDictModule:
+    """A policy that always sends the default-pose action."""
+    default = torch.as_tensor(layout.default_action())
+    return TensorDictModule(
+        lambda obs: default.to(obs.dtype).expand(*obs.shape[:-1], layout.NUM_ACTIONS),
+        in_keys=["observation"], out_keys=["action"],
+    )
+
+
+def _env(config: LocomotionConfig, seed: int = 0) -> composer.Environment:
+    return composer.Environment(
+        LocomotionTask(config), time_limit=config.episode_length, strip_singleton_obs_buffer_dim=True,
+        random_state=np.random.RandomState(seed),
+    )
+
+
+@pytest.fixture(scope="module")
+def env():
+    return _env(_config())
+
+
+# ------------------------------------------------------------------------------ reward functions
+
+
+def test_tracking_terms_hand_computed():
+    assert rewards.track_lin_vel([0.5, 0.0], [0.3, 0.1]) == pytest.approx(np.exp(-16 * (0.04 + 0.01)))
+    assert rewards.track_yaw_rate(0.4, 0.1) == pytest.approx(np.exp(-4 * 0.09))
+    assert rewards.track_heading(0.2) == pytest.approx(np.exp(-16 * 0.04))
+    assert rewards.track_ee_pos([0.4, 0.0, 0.2], [0.3, 0.1, 0.25]) == pytest.approx(np.exp(-3 * 0.25))
+    q = quat_from_euler(0.0, 0.0, 0.0)
+    q_rot = quat_from_euler(0.3, 0.0, 0.0)
+    assert rewards.track_ee_ori(q, q_rot) == pytest.approx(np.exp(-0.3))
+    assert rewards.track_ee_ori(q, -q) == pytest.approx(1.0)  # q and -q are the same rotation
+
+
+def test_penalty_terms_hand_computed():
+    assert rewards.action_rate([1.0, 0.0], [0.5, 0.5]) == pytest.approx(0.5)
+    assert rewards.mechanical_power([2.0, -3.0], [1.0, 2.0]) == pytest.approx(8.0)
+    assert rewards.joint_limit([-1.2, 0.0, 1.5], [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]) == pytest.approx(0.04 + 0.25)
+    assert rewards.flat_orientation([0.1, 0.2, -0.97]) == pytest.approx(np.exp(-25 * 0.05))
+    assert rewards.base_height(0.26) == pytest.approx(np.exp(-100 * 0.0025))
+    assert rewards.posture_deadband([0.5, 1.0, -0.1], 0.5, 0.4) == pytest.approx(0.0 + 0.01 + 0.04)
+    assert rewards.foot_contact_force([50.0, 130.0, 90.0, 200.0]) == pytest.approx(30.0 + 100.0)
+    assert rewards.stand_still([0.1, -0.2], 0.05) == pytest.approx(0.3)
+    assert rewards.stand_still([0.1, -0.2], 0.5) == 0.0
+    assert rewards.gripper_closure(0.0) == 1.0
+    assert rewards.weighted_sum({"a": 2.0, "b": 1.0}, {"a": 3.0, "b": -1.0}, dt=0.5) == pytest.approx(2.5)
+    with pytest.raises(KeyError, match="missing_term"):
+        rewards.weighted_sum({"a": 1.0}, {"missing_term": 1.0}, dt=1.0)
+
+
+def test_task_reward_terms_on_constructed_state(env):
+    env.reset()
+    task: LocomotionTask = env.task
+    command = LocomotionCommand(
+        lin_vel=np.array([0.5, 0.0]), heading=0.3, ee_pos=np.array([0.4, 0.0, 0.2]),
+        ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0),
+    )
+    task.set_command(command)
+    qpos = layout.DEFAULT_JOINT_POS.copy()
+    qpos[list(layout.HIP_INDICES)] = [0.1, -0.1, 0.2, 0.0]
+    state = {
+        "yaw": 0.1, "heading_error": 0.2, "yaw_rate_cmd": heading_yaw_rate(task.config.commands, 0.3, 0.1),
+        "base_lin_vel": np.array([0.3, 0.1, 0.0]), "base_ang_vel": np.array([0.0, 0.0, 0.05]),
+        "projected_gravity": np.array([0.0, 0.0, -1.0]), "base_height": 0.31, "qpos": qpos,
+        "qvel": np.ones(20), "qacc": np.full(20, 2.0), "torque": np.full(19, 3.0), "actuated_qvel": np.ones(19),
+        "foot_forces": np.array([50.0, 60.0, 150.0, 70.0]),
+        "ee_pos": np.array([0.3, 0.1, 0.25]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
+    }
+    terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.full(19, 0.5), dt=1 / 60)
+    assert set(terms) == set(LOCOMOTION_REWARD_WEIGHTS)
+    assert terms["track_lin_vel"] == pytest.approx(np.exp(-16 * 0.05))
+    assert terms["track_yaw_rate"] == pytest.approx(np.exp(-4 * (0.1 - 0.05) ** 2))  # 0.5 * 0.2 heading error
+    assert terms["track_heading"] == pytest.approx(np.exp(-16 * 0.04))
+    assert terms["track_ee_pos"] == pytest.approx(np.exp(-3 * 0.25))
+    assert terms["track_ee_ori"] == pytest.approx(1.0)
+    assert terms["action_rate"] == pytest.approx(19 * 0.25)
+    assert terms["torque"] == pytest.approx(19 * 9.0)
+    assert terms["joint_acc"] == pytest.approx(20 * 4.0)
+    assert terms["joint_vel"] == pytest.approx(20.0)
+    assert terms["mechanical_power"] == pytest.approx(19 * 3.0)
+    assert terms["hip_deviation"] == pytest.approx(0.01 + 0.01 + 0.04)
+    assert terms["flat_orientation"] == pytest.approx(1.0)
+    assert terms["base_height"] == pytest.approx(1.0)
+    assert terms["foot_contact_force"] == pytest.approx(50.0)
+    assert terms["stand_still"] == 0.0  # 0.5 m/s command: walking
+    # thigh 0.8 lies inside 0.5 +- 0.4; calf -1.5 lies 0.06 outside -1.86 +- 0.3
+    assert terms["thigh_posture"] == pytest.approx(0.0)
+    assert terms["calf_posture"] == pytest.approx(4 * 0.06**2)
+    assert terms["termination"] == 0.0
+
+
+# ---------------------------------------------------------------------------- observation layout
+
+
+def test_layout_adds_up_to_77():
+    ranges = LOCOMOTION_OBSERVATION.ranges()
+    assert LOCOMOTION_OBSERVATION.size == 77
+    assert ranges["joint_pos"] == (0, 20) and ranges["prev_action"] == (58, 77)
+    assert ranges["heading_cmd"] == (49, 51)
+
+
+def test_known_state_gives_known_observation():
+    env = _env(_config(observation_noise=False), seed=1)
+    env.reset()
+    task: LocomotionTask = env.task
+    physics = env.physics
+    offsets = np.linspace(-0.05, 0.05, layout.NUM_JOINTS)
+    task.robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS + offsets)
+    task.robot.set_pose(physics, position=[0.0, 0.0, 0.4], quaternion=quat_from_euler(0.0, 0.0, 0.7))
+    physics.forward()
+    command = LocomotionCommand(np.array([0.6, 0.0]), heading=1.0, ee_pos=np.array([0.3, -0.1, 0.2]),
+                                ee_quat=quat_from_euler(np.pi / 2, 0.05, 0.0))
+    task.set_command(command)
+    obs = task._policy_observation(physics)
+    sl = LOCOMOTION_OBSERVATION.slice
+    np.testing.assert_allclose(obs[sl("joint_pos")], offsets, atol=1e-9)
+    np.testing.assert_allclose(obs[sl("projected_gravity")], [0, 0, -1], atol=1e-9)
+    np.testing.assert_allclose(obs[sl("lin_vel_cmd")], [0.6, 0.0])
+    np.testing.assert_allclose(obs[sl("heading_cmd")], [np.sin(0.3), np.cos(0.3)], atol=1e-9)
+    np.testing.assert_allclose(obs[sl("yaw_rate_cmd")], [0.5 * 0.3], atol=1e-9)
+    np.testing.assert_allclose(obs[sl("ee_pos_cmd")], [0.3, -0.1, 0.2])
+    np.testing.assert_allclose(obs[sl("ee_quat_cmd")], command.ee_quat)
+    np.testing.assert_allclose(obs[sl("prev_action")], task.previous_action)
+
+
+def test_observation_noise_within_paper_ranges():
+    noisy_env = _env(_config(observation_noise=True), seed=2)
+    noisy_env.reset()
+    task: LocomotionTask = noisy_env.task
+    physics = noisy_env.physics
+    clean = LOCOMOTION_OBSERVATION.assemble(task.policy_observation_parts(physics))
+    bound = LOCOMOTION_OBSERVATION.noise_vector()
+    deltas = np.stack([task._policy_observation(physics) - clean for _ in range(200)])
+    heading = LOCOMOTION_OBSERVATION.slice("heading_cmd")
+    others = np.ones(77, bool)
+    others[heading] = False
+    assert np.all(np.abs(deltas[:, others]) <= bound[others] + 1e-12)
+    # the noise really spans its range (not a silent zero), and the previous action is exact
+    assert np.all(np.abs(deltas[:, others]).max(axis=0)[bound[others] > 0] > 0.5 * bound[others][bound[others] > 0])
+    np.testing.assert_array_equal(deltas[:, LOCOMOTION_OBSERVATION.slice("prev_action")], 0.0)
+    # the heading angle moves by at most its 0.1 rad noise
+    angles = np.arctan2(deltas[:, heading][:, 0] + clean[heading][0], deltas[:, heading][:, 1] + clean[heading][1])
+    clean_angle = np.arctan2(*clean[heading])
+    assert np.all(np.abs(angles - clean_angle) <= 0.1 + 1e-9)
+
+
+# -------------------------------------------------------------------------------- randomization
+
+
+def test_randomization_changes_model_within_ranges_every_reset():
+    env = _env(_config(), seed=3)
+    task: LocomotionTask = env.task
+    cfg = task.config.randomization
+    draws = []
+    for _ in range(3):
+        env.reset()
+        physics = env.physics
+        feet = physics.bind(task.robot.foot_geoms)
+        friction = np.array(feet.friction[:, 0])
+        actuators = physics.bind(task.robot.actuators)
+        kp = np.array(actuators.gainprm[:, 0])
+        nominal_kp = np.array([g.kp for g in layout.PD_GAINS])
+        assert np.all((friction >= cfg.dynamic_friction[0]) & (friction <= cfg.dynamic_friction[1]))
+        assert np.all((kp / nominal_kp >= 0.9 - 1e-9) & (kp / nominal_kp <= 1.1 + 1e-9))
+        np.testing.assert_allclose(-actuators.biasprm[:, 1], kp)  # kp is consistent in gain and bias
+        trunk_mass = float(physics.bind(task.robot.base_body).mass)
+        assert 6.921 * 0.9 - 1e-9 <= trunk_mass <= 6.921 * 1.1 + 1e-9  # Menagerie trunk mass
+        force = np.array(physics.bind(task.robot.base_body).xfrc_applied)
+        assert np.all(np.abs(force[:3]) <= 10.0) and np.all(np.abs(force[3:]) <= 2.0)
+        dampratio = np.array(feet.solref[:, 1])
+        assert np.all(dampratio <= 1.0 + 1e-9) and np.all(dampratio >= restitution_to_dampratio(0.2) - 1e-9)
+        draws.append((friction[0], kp[0], trunk_mass, force[0]))
+    assert len({d[0] for d in draws}) == 3 and len({d[1] for d in draws}) == 3 and len({d[2] for d in draws}) == 3
+
+
+def test_restitution_mapping():
+    assert restitution_to_dampratio(0.0) == pytest.approx(1.0, abs=1e-3)
+    zeta = float(restitution_to_dampratio(0.2))
+    assert np.exp(-zeta * np.pi / np.sqrt(1 - zeta**2)) == pytest.approx(0.2)
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="static_friction"):
+        RandomizationConfig(static_friction=(1.2, 0.4))
+    with pytest.raises(ValueError, match="link_mass_scale"):
+        RandomizationConfig(link_mass_scale=(-0.1, 1.0))
+    with pytest.raises(ValueError, match="lin_vel_x"):
+        CommandConfig(lin_vel_x=(-0.5, 1.0))
+    with pytest.raises(ValueError, match="ee_pos_z"):
+        CommandConfig(ee_pos_z=(0.4, 0.15))
+    with pytest.raises(ValueError, match="reward_weights"):
+        LocomotionConfig(reward_weights={"not_a_term": 1.0})
+    with pytest.raises(ValueError, match="terrain="):
+        make_locomotion_env(1, terrain="lava")
+
+
+# ---------------------------------------------------------------------------------- terminations
+
+
+def test_fall_terminates_and_timeout_truncates():
+    env = wrap_composer_task(LocomotionTask(_config(episode_length=1.0)), time_limit=1.0)
+    env.set_seed(0)
+    td = env.reset()
+    task: LocomotionTask = env.task
+    # Upside down, trunk on the ground: terminated on the first step.
+    task.robot.set_pose(env.physics, position=[0.0, 0.0, 0.08], quaternion=[0.0, 1.0, 0.0, 0.0])
+    env.physics.forward()
+    out = env.step(td.set("action", torch.as_tensor(layout.default_action())))["next"]
+    assert bool(out["terminated"]) and not bool(out["truncated"])
+    assert out["reward_terms", "termination"].item() == 1.0
+    # Standing still for the whole (1 s) episode: truncated, not terminated.
+    env.reset()
+    td = env.rollout(200, policy=hold_default_pose())
+    assert td.shape[0] == 60
+    assert bool(td["next", "truncated"][-1]) and not td["next", "terminated"].any()
+
+
+def test_standing_still_survives_full_episode_with_positive_reward():
+    config = _config(
+        randomization=RandomizationConfig(enabled=False),
+        commands=CommandConfig(zero_velocity_probability=1.0, heading_offset=(0.0, 0.0), resampling_time=(30.0, 30.0)),
+    )
+    env = wrap_composer_task(LocomotionTask(config), time_limit=config.episode_length)
+    env.set_seed(0)
+    td = env.rollout(2000, policy=hold_default_pose())
+    assert td.shape[0] == 1200  # 20 s at 60 Hz
+    assert not td["next", "terminated"].any()
+    assert td["next", "reward"].sum() > 0
+    terms = td["next", "reward_terms"]
+    assert terms["stand_still"].mean() < 1.0  # only the static PD sag under load (~0.05 rad per leg joint)
+    assert terms["flat_orientation"].mean() > 0.9
