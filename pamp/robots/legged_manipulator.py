@@ -23,6 +23,8 @@ from pamp.robots import layout
 #: Arm mount pose on the trunk (base frame), see the module docstring.
 ARM_MOUNT_POS = (0.05, 0.0, 0.057)
 ARM_MOUNT_QUAT = (1.0, 0.0, 0.0, 0.0)
+#: Offset of the follow camera from the trunk (m): front-left, above, looking at the trunk.
+FOLLOW_CAMERA_POS = (1.1, -1.3, 0.55)
 #: Rotor armature added to the arm joints (kg m^2), Menagerie's Go2 joint value.
 ARM_JOINT_ARMATURE = 0.01
 
@@ -108,6 +110,9 @@ class LeggedManipulator(composer.Entity):
         self._trunk_geoms = tuple(trunk_geoms[:_TRUNK_GEOM_COUNT])
         self._imu_site = go2.find("site", "imu")
         self._ee_site = arm.find("site", layout.EE_SITE_NAME)
+
+        # A camera that follows the trunk (position only, mode "track") for videos of rollouts.
+        base.add("camera", name="follow", mode="track", pos=FOLLOW_CAMERA_POS, xyaxes=_look_at_xyaxes(FOLLOW_CAMERA_POS))
 
         sensors = go2.sensor
         self._gyro = sensors.add("gyro", name="base_gyro", site=self._imu_site)
@@ -207,6 +212,11 @@ class LeggedManipulator(composer.Entity):
         )
 
     @property
+    def follow_camera(self) -> mjcf.Element:
+        """Camera tracking the trunk, for rollout videos."""
+        return self._mjcf_root.find("camera", "follow")
+
+    @property
     def arm_bodies(self) -> tuple[mjcf.Element, ...]:
         """Every body of the WidowX AI arm (its mount frame included)."""
         return tuple(self._arm.find_all("body"))
@@ -268,6 +278,15 @@ class LeggedManipulator(composer.Entity):
         return np.array(physics.bind(self._ee_pos_sensor).sensordata), np.array(
             physics.bind(self._ee_quat_sensor).sensordata
         )
+
+
+def _look_at_xyaxes(position: tuple[float, float, float]) -> tuple[float, ...]:
+    """Camera x and y axes of a camera at ``position`` looking at the origin with world z up."""
+    forward = -np.asarray(position, dtype=float) / np.linalg.norm(position)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return tuple(np.concatenate([right, up]).round(6))
 
 
 def _is_visual(geom: mjcf.Element) -> bool:

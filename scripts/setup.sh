@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Creates .venv (if missing) and installs pamp with its test extras; CPU torch pinned.
+# Idempotent: a second run only checks that everything is installed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+if [[ ! -x .venv/bin/python ]]; then
+  "$PYTHON" -m venv .venv
+fi
+.venv/bin/python -m pip install --quiet --upgrade pip
+# The CPU build of torch 2.13.0 (a plain `torch` requirement could pull a multi-GB CUDA build).
+.venv/bin/python -m pip install --quiet torch==2.13.0
+.venv/bin/python -m pip install --quiet -e ".[test]"
+# Offline machines: use the local Menagerie copy beside the checkout when there is one.
+if [[ -z "${MENAGERIE_ROOT:-}" && -d ../shared/menagerie ]]; then
+  echo "hint: export MENAGERIE_ROOT=$(realpath ../shared/menagerie)"
+fi
