@@ -257,3 +257,16 @@ def test_standing_still_survives_full_episode_with_positive_reward():
     terms = td["next", "reward_terms"]
     assert terms["stand_still"].mean() < 1.0  # only the static PD sag under load (~0.05 rad per leg joint)
     assert terms["flat_orientation"].mean() > 0.9
+
+
+def test_resets_without_steps_leave_terrain_level_alone():
+    env = _env(_config(), seed=5)
+    for _ in range(4):
+        env.reset()
+    assert env.task.curriculum.levels[0] == 0
+    # An episode that ends by falling on the spot demotes (saturating at 0), never promotes.
+    env.reset()
+    env.task.robot.set_pose(env.physics, position=[0.0, 0.0, 0.08], quaternion=[0.0, 1.0, 0.0, 0.0])
+    env.step(layout.default_action())
+    env.reset()
+    assert env.task.curriculum.levels[0] == 0

@@ -88,6 +88,11 @@ class LocomotionConfig:
     thigh_posture: tuple[float, float] = (0.5, 0.4)  # centre, half-width (paper's gait-shaping term)
     calf_posture: tuple[float, float] = (-1.86, 0.3)
     max_initial_terrain_level: int = 0
+    #: Clip the total reward at zero (legged_gym's ``only_positive_rewards``). Early in training the
+    #: penalties of a jerky policy outweigh the tracking reward; with the paper's small termination
+    #: weight (-1) a negative per-step reward would teach the policy to fall as early as possible.
+    #: The terms are still reported unclipped under ``reward_terms``.
+    only_positive_rewards: bool = True
 
     def __post_init__(self) -> None:
         if self.episode_length <= 0:
@@ -134,6 +139,7 @@ class LocomotionTask(RobotTask):
             lin_vel=np.zeros(2), heading=0.0, ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0.0, 0.0, 0.0])
         )
         self._episode_started = False
+        self._steps_in_episode = 0
         self._time = 0.0
         self._next_resample = np.inf
         self._previous_qvel = np.zeros(layout.NUM_JOINTS)
@@ -145,7 +151,8 @@ class LocomotionTask(RobotTask):
     # -- observables ------------------------------------------------------------------------------
     def _build_observables(self) -> None:
         robot_obs = self._robot.observables
-        for obs in (robot_obs.ee_pos, robot_obs.ee_quat, robot_obs.base_lin_vel, robot_obs.base_height):
+        for obs in (robot_obs.ee_pos, robot_obs.ee_quat, robot_obs.base_lin_vel, robot_obs.base_height,
+                    robot_obs.foot_contact_force):
             obs.enabled = True
         self._task_observables = {"observation": observable.Generic(self._policy_observation)}
         for name in LOCOMOTION_REWARD_WEIGHTS:
@@ -208,8 +215,10 @@ class LocomotionTask(RobotTask):
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         """Curriculum update, randomization, spawn on the curriculum's tile, first command."""
         self._random = random_state
-        if self._episode_started:  # an episode ended: move the env between terrain levels
-            walked = float(np.linalg.norm(self._robot.base_position(physics)[:2] - self._spawn_xy))
+        # An episode with at least one step ended: move the env between terrain levels. composer has
+        # already reset the physics here, so the distance uses the position recorded in after_step.
+        if self._episode_started and self._steps_in_episode > 0:
+            walked = float(np.linalg.norm(self._last_base_xy - self._spawn_xy))
             self._curriculum.update([self._env_index], [walked], [self._commanded_distance], [self._terminated])
         draw = self._randomizer.apply(physics, random_state)
         level, column = self._curriculum.tile(self._env_index)
@@ -234,6 +243,8 @@ class LocomotionTask(RobotTask):
         self._metrics = {name: 0.0 for name in TRACKING_METRICS}
         self._terminated = False
         self._episode_started = True
+        self._steps_in_episode = 0
+        self._last_base_xy = self._spawn_xy.copy()
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
         """Resamples commands when due, then sets the PD targets."""
@@ -253,11 +264,14 @@ class LocomotionTask(RobotTask):
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action, dt=dt)
         self._metrics = self._tracking_metrics(state)
         self._previous_qvel = state["qvel"]
+        self._steps_in_episode += 1
+        self._last_base_xy = self._robot.base_position(physics)[:2].copy()
         super().after_step(physics, random_state)
 
     def get_reward(self, physics: mjcf.Physics) -> float:
-        """dt * weighted sum of the reward terms."""
-        return float(rewards.weighted_sum(self._terms, self._config.reward_weights, self.control_timestep))
+        """dt * weighted sum of the reward terms (clipped at 0 with ``only_positive_rewards``)."""
+        total = float(rewards.weighted_sum(self._terms, self._config.reward_weights, self.control_timestep))
+        return max(total, 0.0) if self._config.only_positive_rewards else total
 
     def should_terminate_episode(self, physics: mjcf.Physics) -> bool:
         """Fall, trunk/head contact, too low or too tilted (time-outs are composer's time limit)."""

@@ -1,0 +1,570 @@
+"""Shared pieces of pamp's training recipes: config files, PPO models, checkpoints, loggers, env access.
+
+The recipes follow TorchRL's ``sota-implementations/ppo`` layout (a script plus a config file);
+hydra is not a dependency, so configs are TOML files read into frozen dataclasses by
+:func:`load_config`, which rejects unknown and missing keys. A config may name a ``base`` file
+whose values it overrides (the smoke config extends the reference config).
+
+Checkpoints are ``torch.save`` dicts loadable with ``torch.load(..., weights_only=True)``; their
+``meta`` section says what produced them (config, git commit, env steps, observation/action sizes).
+:func:`load_policy` is the one loader evaluation, reference collection and demos use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import tomllib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple, TypeVar
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    AddStateIndependentNormalScale,
+    InteractionType,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs import EnvBase, ExplorationType, ParallelEnv, SerialEnv, TransformedEnv, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
+
+from pamp.robots import layout as robot_layout
+from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
+from transforms import AMPStateLayout
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "DeterministicPolicy",
+    "LOGGER_BACKENDS",
+    "GracefulShutdown",
+    "ModelConfig",
+    "NORMALIZED_OBSERVATION_KEY",
+    "OBSERVATION_KEY",
+    "PPOModels",
+    "RunningMeanStd",
+    "amp_state_layout",
+    "bounded_action_spec",
+    "config_from_dict",
+    "config_to_dict",
+    "curriculum_states",
+    "flatten_config",
+    "get_tasks",
+    "git_commit",
+    "load_checkpoint",
+    "load_config",
+    "load_curriculum_states",
+    "load_policy",
+    "make_logger",
+    "make_ppo_models",
+    "mean_ci95",
+    "restore_rng_states",
+    "rng_states",
+    "save_checkpoint",
+]
+
+OBSERVATION_KEY = "observation"
+NORMALIZED_OBSERVATION_KEY = "observation_normalized"
+#: Version tag of the checkpoint dict layout written by :func:`save_checkpoint`.
+CHECKPOINT_FORMAT = "pamp.ppo_checkpoint/1"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+ConfigT = TypeVar("ConfigT")
+
+
+# ----------------------------------------------------------------------------------- config files
+
+
+def load_config(path: str | Path, schema: type[ConfigT]) -> ConfigT:
+    """Reads a TOML config into the dataclass ``schema``; ``base = "other.toml"`` inherits another file.
+
+    Every field of ``schema`` must be given (by the file or its bases); unknown keys, missing keys
+    and values of the wrong type raise errors naming the file and the dotted key.
+    """
+    return config_from_dict(_read_toml_with_bases(Path(path), seen=()), schema, source=str(path))
+
+
+def _read_toml_with_bases(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    resolved = path.resolve()
+    if resolved in seen:
+        raise ValueError(f"config file {path}: 'base' files form a cycle: {[str(p) for p in (*seen, resolved)]}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"config file {path} is not valid TOML: {err}") from None
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise TypeError(f"config file {path}: 'base' must be a file name, got {base!r}")
+    return _deep_merge(_read_toml_with_bases(path.parent / base, (*seen, resolved)), data)
+
+
+def _deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = _deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def config_from_dict(data: Mapping[str, Any], schema: type[ConfigT], *, source: str, prefix: str = "") -> ConfigT:
+    """Builds the (nested) dataclass ``schema`` from ``data``, strictly: see :func:`load_config`."""
+    if not isinstance(data, Mapping):
+        raise TypeError(f"{source}: [{prefix.rstrip('.') or 'top level'}] must be a table, got {data!r}")
+    hints = typing.get_type_hints(schema)
+    names = [f.name for f in dataclasses.fields(schema)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise KeyError(
+            f"{source}: unknown config key(s) {[prefix + k for k in unknown]}; "
+            f"valid keys{' in [' + prefix.rstrip('.') + ']' if prefix else ''}: {names}"
+        )
+    missing = [prefix + n for n in names if n not in data]
+    if missing:
+        raise KeyError(f"{source}: missing config key(s) {missing}")
+    values = {name: _coerce(data[name], hints[name], source=source, key=prefix + name) for name in names}
+    try:
+        return schema(**values)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"{source}: {err}") from None
+
+
+def _coerce(value: Any, annotation: Any, *, source: str, key: str) -> Any:
+    """``value`` checked against (and converted to) a field annotation; only the types configs use."""
+    if dataclasses.is_dataclass(annotation):
+        return config_from_dict(value, annotation, source=source, prefix=key + ".")
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _coerce(value, inner, source=source, key=key)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{source}: config key {key!r} must be a list, got {value!r}")
+        return tuple(_coerce(v, args[0], source=source, key=f"{key}[{i}]") for i, v in enumerate(value))
+    if annotation is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if annotation in (int, float, str, bool) and (type(value) is not annotation):
+        raise TypeError(f"{source}: config key {key!r} must be {annotation.__name__}, got {value!r}")
+    return value
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A config dataclass as plain JSON/TOML-friendly values (tuples become lists)."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(config)
+
+
+def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, Mapping):
+            flat.update(flatten_config(value, f"{prefix}{key}."))
+        else:
+            flat[prefix + key] = value
+    return flat
+
+
+# ----------------------------------------------------------------------------------------- models
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Actor and critic MLPs (the paper: hidden sizes [512, 256, 128] for both) and the input normalizer."""
+
+    actor_hidden_sizes: tuple[int, ...]
+    critic_hidden_sizes: tuple[int, ...]
+    activation: str  # a name of ACTIVATIONS
+    init_action_std: float  # initial pre-tanh std of the TanhNormal policy
+    observation_clip: float  # normalized observations are clipped to +-this
+
+    def __post_init__(self) -> None:
+        for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
+            sizes = getattr(self, name)
+            if not sizes or any(s <= 0 for s in sizes):
+                raise ValueError(f"model.{name}={list(sizes)} must be a non-empty list of positive ints")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"model.activation={self.activation!r}; valid: {sorted(ACTIVATIONS)}")
+        if not self.init_action_std > 0:
+            raise ValueError(f"model.init_action_std={self.init_action_std} must be positive")
+        if not self.observation_clip > 0:
+            raise ValueError(f"model.observation_clip={self.observation_clip} must be positive")
+
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+class RunningMeanStd(nn.Module):
+    """Observation normalizer ``clip((x - mean) / sqrt(var + eps))`` with running statistics.
+
+    The statistics change only through :meth:`update` (called by the training loop on each
+    collected batch), never in :meth:`forward`, so collection and the PPO update of one iteration
+    see the same normalization. They are float64 buffers: saved and restored bit-exactly with the
+    module's ``state_dict``. :meth:`freeze` makes :meth:`update` an error (evaluation).
+    """
+
+    #: Variance floor: a component that never varies (std 0) maps to 0 instead of dividing by ~0.
+    EPS = 1e-4
+
+    def __init__(self, size: int, *, clip: float) -> None:
+        super().__init__()
+        self.size = int(size)
+        self.clip = float(clip)
+        self.frozen = False
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros(self.size, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(self.size, dtype=torch.float64))
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """The normalized, clipped observation, in the observation's dtype."""
+        scale = torch.rsqrt(self.var + self.EPS)
+        normalized = (observation.to(torch.float64) - self.mean) * scale
+        return normalized.clamp(-self.clip, self.clip).to(observation.dtype)
+
+    @torch.no_grad()
+    def update(self, observations: torch.Tensor) -> None:
+        """Merges a batch ``(..., size)`` into the statistics (Chan et al.'s parallel mean/variance)."""
+        if self.frozen:
+            raise RuntimeError("RunningMeanStd is frozen (evaluation); its statistics cannot be updated")
+        if observations.shape[-1] != self.size:
+            raise ValueError(f"observations have size {observations.shape[-1]}, the normalizer {self.size}")
+        batch = observations.reshape(-1, self.size).to(torch.float64)
+        n = batch.shape[0]
+        if n == 0:
+            return
+        batch_mean = batch.mean(0)
+        batch_var = batch.var(0, unbiased=False)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        m2 = self.var * self.count + batch_var * n + delta.square() * self.count * n / total
+        # In place: ClipPPOLoss and GAE hold references to these buffers.
+        self.mean.add_(delta * n / total)
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def freeze(self) -> "RunningMeanStd":
+        """Forbids further updates; returns ``self``."""
+        self.frozen = True
+        return self
+
+    def extra_repr(self) -> str:
+        return f"size={self.size}, clip={self.clip}, count={int(self.count)}, frozen={self.frozen}"
+
+
+class PPOModels(NamedTuple):
+    """The actor, the critic and the observation normalizer both of them start with."""
+
+    actor: ProbabilisticActor
+    critic: TensorDictSequential
+    normalizer: RunningMeanStd
+
+
+def make_ppo_models(
+    config: ModelConfig,
+    observation_size: int,
+    action_spec: Bounded,
+    *,
+    return_log_prob: bool = True,
+) -> PPOModels:
+    """A ``TanhNormal`` actor over ``action_spec``'s box and a value critic, sharing one normalizer.
+
+    Actor: normalizer -> MLP -> (loc, state-independent scale) -> ``TanhNormal(low, high)``; its
+    deterministic action is ``tanh(loc)`` mapped into the box. Critic: normalizer -> MLP -> state value.
+    """
+    if not isinstance(action_spec, Bounded):
+        raise TypeError(f"the policy needs a Bounded action spec, got {type(action_spec).__name__}")
+    action_size = action_spec.shape[-1]
+    activation = ACTIVATIONS[config.activation]
+    normalizer = RunningMeanStd(observation_size, clip=config.observation_clip)
+    normalize = TensorDictModule(normalizer, in_keys=[OBSERVATION_KEY], out_keys=[NORMALIZED_OBSERVATION_KEY])
+    actor_net = nn.Sequential(
+        MLP(in_features=observation_size, out_features=action_size, num_cells=list(config.actor_hidden_sizes),
+            activation_class=activation),
+        AddStateIndependentNormalScale(action_size, scale_mapping="exp", init_value=math.log(config.init_action_std)),
+    )
+    actor = ProbabilisticActor(
+        TensorDictSequential(
+            normalize, TensorDictModule(actor_net, in_keys=[NORMALIZED_OBSERVATION_KEY], out_keys=["loc", "scale"])
+        ),
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=return_log_prob,
+        default_interaction_type=InteractionType.DETERMINISTIC,
+    )
+    critic = TensorDictSequential(
+        normalize,
+        ValueOperator(
+            MLP(in_features=observation_size, out_features=1, num_cells=list(config.critic_hidden_sizes),
+                activation_class=activation),
+            in_keys=[NORMALIZED_OBSERVATION_KEY],
+        ),
+    )
+    return PPOModels(actor, critic, normalizer)
+
+
+def bounded_action_spec(low: Sequence[float], high: Sequence[float]) -> Bounded:
+    """The unbatched action box ``[low, high]`` (float32)."""
+    low_t = torch.as_tensor(low, dtype=torch.float32)
+    high_t = torch.as_tensor(high, dtype=torch.float32)
+    return Bounded(low=low_t, high=high_t, shape=low_t.shape, dtype=torch.float32)
+
+
+class DeterministicPolicy(TensorDictModuleBase):
+    """Runs a probabilistic actor with its deterministic action, whatever exploration type is set outside.
+
+    Collectors call their policy under ``set_exploration_type(RANDOM)``; this wrapper makes
+    evaluation and reference collection use the mean action (``tanh(loc)`` for ``TanhNormal``).
+    """
+
+    def __init__(self, actor: ProbabilisticActor) -> None:
+        super().__init__()
+        self.actor = actor
+        self.in_keys = list(actor.in_keys)
+        self.out_keys = list(actor.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the deterministic action (and the actor's intermediate outputs) into ``tensordict``."""
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.actor(tensordict)
+
+
+def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> DeterministicPolicy:
+    """The checkpoint's actor with its frozen observation normalizer, acting deterministically.
+
+    Reads ``"observation"`` (the 77-d policy input) and writes ``"action"`` (19, in [-1, 1]).
+    """
+    checkpoint = load_checkpoint(checkpoint_path)
+    meta = checkpoint["meta"]
+    model_config = config_from_dict(meta["model"], ModelConfig, source=f"{checkpoint_path} (meta.model)")
+    action_spec = bounded_action_spec(meta["action_low"], meta["action_high"])
+    models = make_ppo_models(model_config, meta["observation_size"], action_spec, return_log_prob=False)
+    try:
+        models.actor.load_state_dict(checkpoint["actor"])
+    except RuntimeError as err:
+        raise ValueError(f"checkpoint {checkpoint_path}: actor weights do not fit meta.model: {err}") from None
+    models.normalizer.freeze()
+    return DeterministicPolicy(models.actor).to(device).eval()
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+
+
+def save_checkpoint(path: str | Path, checkpoint: Mapping[str, Any]) -> Path:
+    """Writes ``checkpoint`` (which needs a ``meta`` dict) atomically: a crash never leaves half a file."""
+    if "meta" not in checkpoint:
+        raise KeyError("a checkpoint needs a 'meta' entry")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(dict(checkpoint), tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(
+    path: str | Path,
+    *,
+    observation_size: int = LOCOMOTION_OBSERVATION.size,
+    action_size: int = robot_layout.NUM_ACTIONS,
+) -> dict[str, Any]:
+    """Loads a :func:`save_checkpoint` file (``weights_only``) and checks its format and sizes against the env's."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises pickle/zip errors of many types for a file that is no checkpoint
+        raise ValueError(f"checkpoint {path} cannot be read as a torch checkpoint: {err}") from None
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("meta"), dict):
+        raise ValueError(f"checkpoint {path} has no 'meta' section: not a pamp checkpoint")
+    meta = checkpoint["meta"]
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path}: format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+    for key, expected in (("observation_size", observation_size), ("action_size", action_size)):
+        if meta.get(key) != expected:
+            raise ValueError(f"checkpoint {path}: meta.{key}={meta.get(key)!r}, but the env has {expected}")
+    for key in ("model", "action_low", "action_high"):
+        if key not in meta:
+            raise KeyError(f"checkpoint {path}: meta has no {key!r} entry")
+    if "actor" not in checkpoint:
+        raise KeyError(f"checkpoint {path} has no 'actor' weights")
+    return checkpoint
+
+
+def rng_states() -> dict[str, Any]:
+    """torch, numpy and Python global RNG states as ``weights_only``-loadable values."""
+    name, keys, position, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"name": name, "keys": keys.tolist(), "pos": int(position), "has_gauss": int(has_gauss),
+                  "cached_gaussian": float(cached)},
+        "python": random.getstate(),
+    }
+
+
+def restore_rng_states(states: Mapping[str, Any]) -> None:
+    """Inverse of :func:`rng_states`."""
+    torch.set_rng_state(states["torch"])
+    numpy_state = states["numpy"]
+    np.random.set_state((numpy_state["name"], np.asarray(numpy_state["keys"], dtype=np.uint32), numpy_state["pos"],
+                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
+    python_state = states["python"]
+    random.setstate((python_state[0], tuple(python_state[1]), python_state[2]))
+
+
+def git_commit(repo: Path = REPO_ROOT) -> str | None:
+    """``git describe --always --dirty`` of the repository (None outside a git checkout)."""
+    try:
+        result = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=40"], cwd=repo,
+                                capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return result.stdout.strip() or None
+
+
+# ------------------------------------------------------------------------------ env and curriculum
+
+
+def get_tasks(env: EnvBase) -> list:
+    """The composer task of every sub-env of a (transformed) pamp env, in batch order.
+
+    Handles an env exposing ``.tasks`` (a batched env), a ``SerialEnv`` of pamp wrappers, and a
+    single wrapper (``.task``). Tasks of a ``ParallelEnv`` live in worker processes: TypeError.
+    """
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    if hasattr(base, "tasks"):
+        return list(base.tasks)
+    if isinstance(base, ParallelEnv):
+        raise TypeError("the tasks of a ParallelEnv live in its worker processes; build the env with parallel=False")
+    if isinstance(base, SerialEnv):
+        if base.is_closed:
+            base.start()
+        # SerialEnv keeps its sub-envs in the private ``_envs``; TorchRL has no public accessor.
+        return [sub_env.task for sub_env in base._envs]
+    if hasattr(base, "task"):
+        return [base.task]
+    raise TypeError(f"cannot find composer tasks in a {type(base).__name__}")
+
+
+def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:
+    """``task.curriculum.state_dict()`` of every sub-env."""
+    return [task.curriculum.state_dict() for task in get_tasks(env)]
+
+
+def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *, source: str) -> None:
+    """Restores :func:`curriculum_states`; ``source`` (e.g. the checkpoint file) is named in errors."""
+    tasks = get_tasks(env)
+    if len(states) != len(tasks):
+        raise ValueError(f"{source}: holds the curriculum of {len(states)} envs, this env has {len(tasks)}")
+    for index, (task, state) in enumerate(zip(tasks, states)):
+        try:
+            task.curriculum.load_state_dict(state)
+        except (KeyError, ValueError) as err:
+            raise type(err)(f"{source}: curriculum of env {index}: {err}") from None
+
+
+def amp_state_layout() -> AMPStateLayout:
+    """Where pamp's envs keep the quantities of the AMP state projections (``("robot", ...)`` entries)."""
+    return AMPStateLayout(
+        base_ang_vel_key=("robot", "base_ang_vel"),
+        projected_gravity_key=("robot", "projected_gravity"),
+        joint_pos_key=("robot", "joint_pos"),
+        joint_vel_key=("robot", "joint_vel"),
+        ee_pos_key=("robot", "ee_pos"),
+        ee_quat_key=("robot", "ee_quat"),
+        joint_names=robot_layout.JOINT_NAMES,
+        leg_joint_names=robot_layout.LEG_JOINT_NAMES,
+    )
+
+
+# -------------------------------------------------------------------------------- logging, signals
+
+LOGGER_BACKENDS = ("csv", "tensorboard")
+
+
+def make_logger(backend: str, log_dir: str | Path, exp_name: str) -> Logger:
+    """A TorchRL ``CSVLogger`` (appends on resume) or ``TensorboardLogger`` writing under ``log_dir/exp_name``."""
+    if backend == "csv":
+        return CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
+    if backend == "tensorboard":
+        return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
+    raise ValueError(f"logger backend {backend!r}; valid: {list(LOGGER_BACKENDS)}")
+
+
+class GracefulShutdown:
+    """Context manager: the first SIGINT/SIGTERM sets :attr:`requested`; a second one interrupts at once.
+
+    A training loop checks :attr:`requested` between iterations, writes a checkpoint and returns.
+    Outside the main thread (where handlers cannot be installed) it only holds the flag.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested: signal.Signals | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested is not None:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping without a checkpoint")
+        self.requested = signal.Signals(signum)
+        print(f"\n{self.requested.name} received: finishing this iteration, writing a checkpoint "
+              "(send it again to stop at once)", file=sys.stderr, flush=True)
+
+    def __enter__(self) -> "GracefulShutdown":
+        try:
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        except ValueError:  # not the main thread
+            self._previous.clear()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+
+def mean_ci95(values: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:
+    """Mean, 95 % confidence half-width (normal approximation: 1.96 standard errors) and count.
+
+    Non-finite values (e.g. an undefined correlation) are left out and not counted; ``mean`` is
+    None without values and ``ci95`` None with fewer than two.
+    """
+    array = np.asarray(values, dtype=np.float64)
+    array = array[np.isfinite(array)]
+    if array.size == 0:
+        return {"mean": None, "ci95": None, "n": 0}
+    half_width = 1.96 * float(array.std(ddof=1)) / math.sqrt(array.size) if array.size > 1 else None
+    return {"mean": float(array.mean()), "ci95": half_width, "n": int(array.size)}

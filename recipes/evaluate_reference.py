@@ -1,0 +1,240 @@
+"""Evaluates a stage-1 reference policy: survival, tracking errors and gait, on flat ground and the rough mix.
+
+Usage::
+
+    python recipes/evaluate_reference.py runs/reference/checkpoints/latest.pt --episodes 100 --output eval.json
+
+Each episode lasts ``--episode-length`` s (the paper's 20 s) with domain randomization and
+observation noise on (the training MDP), in pamp's ``evaluation`` physics unless ``--physics``
+says otherwise; the policy acts with its mean action. Per terrain the JSON reports, as
+mean / 95 % confidence half-width / count over episodes:
+
+* ``survival_rate``: share of episodes that reach the time limit without a termination;
+* the paper's tracking errors (``pamp.tasks.locomotion.TRACKING_METRICS``): linear-velocity,
+  yaw-rate (``ang_vel_error``), heading, end-effector position and orientation errors, each the
+  per-episode mean over its steps;
+* gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
+  of steps with a normal force above ``--contact-threshold``) and the diagonal-pair phase relation:
+  Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
+  pairs' contact counts (a trot gives +1, +1 and -1).
+
+On the rough mix the envs start on every curriculum level (restored before each round of
+episodes) and the JSON lists how many episodes ran on each level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+from pamp import physics as pamp_physics
+from pamp.envs import make_locomotion_env
+from pamp.robots import layout as robot_layout
+from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
+from recipes._common import curriculum_states, load_checkpoint, load_curriculum_states, load_policy, mean_ci95
+
+FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
+TERRAINS = ("flat", "rough")
+#: Diagonal leg pairs of a trot, as indices into ``pamp.robots.layout.FOOT_NAMES`` (FL, FR, RL, RR).
+DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RR")),
+                  (robot_layout.FOOT_NAMES.index("FR"), robot_layout.FOOT_NAMES.index("RL")))
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation; NaN when either signal is constant (e.g. all feet down while standing)."""
+    if a.std() == 0 or b.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def gait_statistics(contact: np.ndarray) -> dict[str, float]:
+    """Duty factor of each foot and diagonal-pair correlations of one episode's ``(T, 4)`` boolean contacts."""
+    contact = np.asarray(contact)
+    if contact.ndim != 2 or contact.shape[1] != len(robot_layout.FOOT_NAMES) or contact.dtype != np.bool_:
+        raise ValueError(f"contact must be a (T, {len(robot_layout.FOOT_NAMES)}) bool array, got "
+                         f"{contact.dtype} {contact.shape}")
+    signal = contact.astype(np.float64)
+    stats = {f"duty_factor/{foot}": float(signal[:, i].mean()) for i, foot in enumerate(robot_layout.FOOT_NAMES)}
+    names = robot_layout.FOOT_NAMES
+    for i, j in DIAGONAL_PAIRS:
+        stats[f"correlation/{names[i]}_{names[j]}"] = _correlation(signal[:, i], signal[:, j])
+    (a, b), (c, d) = DIAGONAL_PAIRS
+    stats["correlation/diagonal_pairs"] = _correlation(signal[:, a] + signal[:, b], signal[:, c] + signal[:, d])
+    return stats
+
+
+def episode_records(rollout: TensorDictBase, contact_threshold: float | None) -> list[dict[str, Any]]:
+    """One record per env: its first episode of a ``[num_envs, T]`` rollout (survival, mean metrics, gait)."""
+    nxt = rollout["next"]
+    done = nxt["done"].squeeze(-1).cpu().numpy()
+    terminated = nxt["terminated"].squeeze(-1).cpu().numpy()
+    metrics = {name: nxt["metrics", name].squeeze(-1).cpu().numpy() for name in TRACKING_METRICS}
+    levels = rollout["terrain_level"].squeeze(-1).cpu().numpy()
+    forces = nxt[FOOT_CONTACT_KEY].cpu().numpy() if contact_threshold is not None else None
+    records = []
+    for env_index in range(done.shape[0]):
+        finished = np.flatnonzero(done[env_index])
+        length = int(finished[0]) + 1 if finished.size else done.shape[1]
+        record: dict[str, Any] = {
+            "survived": not bool(terminated[env_index, length - 1]),
+            "finished": bool(finished.size),
+            "length": length,
+            "terrain_level": int(levels[env_index, 0]),
+        }
+        record.update({name: float(values[env_index, :length].mean()) for name, values in metrics.items()})
+        if forces is not None:
+            record.update(gait_statistics(forces[env_index, :length] > contact_threshold))
+        records.append(record)
+    return records
+
+
+def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[str, Any]:
+    """Means with 95 % confidence intervals over episode records."""
+    summary: dict[str, Any] = {
+        "episodes": len(records),
+        "survival_rate": mean_ci95([float(r["survived"]) for r in records]),
+        "episode_length_steps": mean_ci95([r["length"] for r in records]),
+    }
+    for name in TRACKING_METRICS:
+        summary[name] = mean_ci95([r[name] for r in records])
+    if gait_available:
+        gait_keys = sorted(k for k in records[0] if k.startswith(("duty_factor/", "correlation/")))
+        summary["gait"] = {key: mean_ci95([r[key] for r in records]) for key in gait_keys}
+    levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
+    summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
+    return summary
+
+
+def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int) -> EnvBase:
+    """The stage-1 env for evaluation; on the rough mix the envs start spread over every level."""
+    config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length)
+    if terrain == "rough":
+        config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
+    return make_locomotion_env(num_envs, terrain=terrain, physics=physics, config=config, seed=seed)
+
+
+@torch.no_grad()
+def evaluate_terrain(
+    policy: Any,
+    terrain: str,
+    *,
+    num_episodes: int,
+    num_envs: int,
+    episode_length: float,
+    physics: str,
+    seed: int,
+    contact_threshold: float,
+) -> dict[str, Any]:
+    """Runs ``num_episodes`` episodes on one terrain and summarizes them."""
+    start = time.perf_counter()
+    env = make_eval_env(terrain, num_envs, episode_length, physics, seed)
+    gait_available = FOOT_CONTACT_KEY in env.observation_spec.keys(True, True)
+    # Two control steps of slack: the composer time limit may land one step after the nominal count.
+    steps = math.ceil(episode_length / pamp_physics.CONTROL_TIMESTEP) + 2
+    initial_curriculum = curriculum_states(env)
+    records: list[dict[str, Any]] = []
+    while len(records) < num_episodes:
+        load_curriculum_states(env, initial_curriculum, source=f"{terrain} evaluation start")
+        rollout = env.rollout(steps, policy, break_when_any_done=False)
+        records.extend(episode_records(rollout, contact_threshold if gait_available else None))
+    env.close()
+    records = records[:num_episodes]
+    unfinished = sum(not r["finished"] for r in records)
+    summary = summarize(records, gait_available)
+    summary["seconds"] = time.perf_counter() - start
+    if unfinished:
+        summary["unfinished_episodes"] = unfinished
+    if not gait_available:
+        summary["gait"] = None
+        summary["gait_unavailable"] = (f"the env does not output {FOOT_CONTACT_KEY}: the robot has the observable, "
+                                       "but pamp's LocomotionTask does not enable it")
+    return summary
+
+
+def evaluate(
+    checkpoint: str | Path,
+    *,
+    terrains: Sequence[str] = TERRAINS,
+    num_episodes: int = 100,
+    num_envs: int = 8,
+    episode_length: float = 20.0,
+    physics: str = "evaluation",
+    seed: int = 0,
+    contact_threshold: float = 1.0,
+) -> dict[str, Any]:
+    """Evaluates a checkpoint on each terrain; returns the JSON-ready report."""
+    unknown = [t for t in terrains if t not in TERRAINS]
+    if unknown:
+        raise ValueError(f"terrains {unknown} unknown; valid: {list(TERRAINS)}")
+    if num_episodes < 1 or num_envs < 1 or not episode_length > 0:
+        raise ValueError(f"num_episodes={num_episodes}, num_envs={num_envs} and episode_length={episode_length} "
+                         "must be positive")
+    meta = load_checkpoint(checkpoint)["meta"]
+    policy = load_policy(checkpoint)
+    report = {
+        "checkpoint": str(checkpoint),
+        "checkpoint_meta": {key: meta.get(key) for key in ("iterations", "env_steps", "git_commit", "reason")},
+        "settings": {"num_episodes": num_episodes, "num_envs": num_envs, "episode_length_s": episode_length,
+                     "physics": physics, "seed": seed, "contact_threshold_n": contact_threshold,
+                     "domain_randomization": True, "action": "deterministic (mean)"},
+        "results": {},
+    }
+    for terrain in terrains:
+        report["results"][terrain] = evaluate_terrain(
+            policy, terrain, num_episodes=num_episodes, num_envs=num_envs, episode_length=episode_length,
+            physics=physics, seed=seed, contact_threshold=contact_threshold,
+        )
+    return report
+
+
+def _format(stat: dict[str, Any], scale: float = 1.0) -> str:
+    if stat["mean"] is None:
+        return "n/a"
+    ci = stat["ci95"]
+    return f"{scale * stat['mean']:.3f} +- {scale * ci:.3f}" if ci is not None else f"{scale * stat['mean']:.3f}"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Entry point: evaluates, writes the JSON, prints a table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--num-envs", type=int, default=8)
+    parser.add_argument("--episode-length", type=float, default=20.0, help="s (the paper: 20)")
+    parser.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS)
+    parser.add_argument("--physics", default="evaluation", choices=sorted(pamp_physics.PHYSICS_CONFIGS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--contact-threshold", type=float, default=1.0, help="N of normal force that counts as contact")
+    parser.add_argument("--output", type=Path, default=None, help="JSON file (default: beside the checkpoint)")
+    args = parser.parse_args(argv)
+    report = evaluate(args.checkpoint, terrains=args.terrains, num_episodes=args.episodes, num_envs=args.num_envs,
+                      episode_length=args.episode_length, physics=args.physics, seed=args.seed,
+                      contact_threshold=args.contact_threshold)
+    output = args.output or args.checkpoint.with_suffix(".eval.json")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(report, indent=2))
+    for terrain, result in report["results"].items():
+        errors = ", ".join(f"{name} {_format(result[name])}" for name in TRACKING_METRICS)
+        print(f"{terrain}: {result['episodes']} episodes, survival {_format(result['survival_rate'], 100)} %, {errors}")
+        if result["gait"] is None:
+            print(f"  gait: unavailable ({result['gait_unavailable']})")
+    print(f"wrote {output}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,573 @@
+"""Stage 1: trains the locomotion reference policy pi_ref with PPO (TorchRL ``sota-implementations/ppo`` style).
+
+Usage::
+
+    python recipes/train_reference.py                                  # recipes/config_reference.toml
+    python recipes/train_reference.py --config recipes/config_reference_smoke.toml
+    python recipes/train_reference.py --resume runs/reference/checkpoints/latest.pt --total-frames 2e8
+
+Hyper-parameters (``config_reference.toml``): the paper's PPO learning rate 1e-4, discount 0.99,
+clipping 0.2 and [512, 256, 128] actor and critic MLPs; the paper does not give the rest, which
+follow rsl_rl's legged_gym PPO defaults (GAE lambda 0.95, 5 epochs, 4 minibatches, 24 steps per
+env per iteration, entropy 0.01, value loss 1.0 with value clipping, gradient norm 1.0).
+
+Each iteration: a ``[num_envs, steps_per_env]`` batch from a TorchRL ``Collector`` (the
+single-process synchronous collector, TorchRL's former ``SyncDataCollector``), GAE once, then
+``ppo_epochs`` x ``num_minibatches`` ``ClipPPOLoss`` steps with one Adam optimizer, then the
+observation normalizer absorbs the batch (so collection and update of one iteration see the same
+normalization).
+
+Checkpoints (``OUTPUT/checkpoints/iteration_NNNNNN.pt`` and ``latest.pt``) are written every
+``checkpoint.interval_iterations``, at the end, and on SIGINT/SIGTERM (after the current
+iteration). Exact resume: the env's episodes cannot be saved, so every interval checkpoint is
+also a *segment boundary* where the envs are re-seeded from ``(seed, iteration)`` and reset; a run
+resumed from an interval (or a final checkpoint whose iteration is a multiple of the interval)
+repeats the uninterrupted run's numbers. A run resumed from an interrupt checkpoint restores the
+learning state exactly but starts new episodes there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+import torch
+import tqdm
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from pamp.envs import make_locomotion_env
+from pamp.tasks.locomotion import LocomotionConfig
+from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
+from recipes._common import (
+    CHECKPOINT_FORMAT,
+    LOGGER_BACKENDS,
+    GracefulShutdown,
+    ModelConfig,
+    config_from_dict,
+    config_to_dict,
+    curriculum_states,
+    flatten_config,
+    git_commit,
+    load_checkpoint,
+    load_config,
+    load_curriculum_states,
+    make_logger,
+    make_ppo_models,
+    restore_rng_states,
+    rng_states,
+    save_checkpoint,
+)
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "config_reference.toml"
+TERRAINS = ("rough", "flat")
+PHYSICS = ("training", "evaluation")
+CRITIC_LOSSES = ("l2", "l1", "smooth_l1")
+
+
+# ------------------------------------------------------------------------------------------ config
+
+
+@dataclass(frozen=True)
+class EnvSection:
+    """Which stage-1 env to train on."""
+
+    num_envs: int
+    terrain: str  # "rough" (curriculum tile mix) or "flat"
+    physics: str  # pamp physics configuration name
+    episode_length: float  # s (the paper: 20 s)
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1:
+            raise ValueError(f"env.num_envs={self.num_envs} must be >= 1")
+        if self.terrain not in TERRAINS:
+            raise ValueError(f"env.terrain={self.terrain!r}; valid: {list(TERRAINS)}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"env.physics={self.physics!r}; valid: {list(PHYSICS)}")
+        if not self.episode_length > 0:
+            raise ValueError(f"env.episode_length={self.episode_length} must be positive")
+
+
+@dataclass(frozen=True)
+class CollectorSection:
+    """How much data per iteration and in total."""
+
+    steps_per_env: int  # env steps per env per iteration (frames_per_batch = num_envs * steps_per_env)
+    total_frames: int  # env steps over all envs; training stops after ceil(total / frames_per_batch) iterations
+
+    def __post_init__(self) -> None:
+        if self.steps_per_env < 1 or self.total_frames < 1:
+            raise ValueError(f"collector.steps_per_env={self.steps_per_env} and total_frames={self.total_frames} "
+                             "must be >= 1")
+
+
+@dataclass(frozen=True)
+class LossSection:
+    """GAE and ClipPPOLoss settings."""
+
+    gamma: float
+    gae_lambda: float
+    clip_epsilon: float
+    ppo_epochs: int
+    num_minibatches: int
+    entropy_coeff: float
+    critic_coeff: float
+    loss_critic_type: str
+    clip_value: bool  # clip the value loss with clip_epsilon (rsl_rl's use_clipped_value_loss)
+    normalize_advantage: bool  # per minibatch
+
+    def __post_init__(self) -> None:
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip_epsilon > 0):
+            raise ValueError(f"loss.gamma={self.gamma}, gae_lambda={self.gae_lambda}, clip_epsilon={self.clip_epsilon} "
+                             "out of range")
+        if self.ppo_epochs < 1 or self.num_minibatches < 1:
+            raise ValueError(f"loss.ppo_epochs={self.ppo_epochs} and num_minibatches={self.num_minibatches} must be >= 1")
+        if self.loss_critic_type not in CRITIC_LOSSES:
+            raise ValueError(f"loss.loss_critic_type={self.loss_critic_type!r}; valid: {list(CRITIC_LOSSES)}")
+
+
+@dataclass(frozen=True)
+class OptimSection:
+    """Adam over actor and critic."""
+
+    lr: float
+    adam_eps: float
+    max_grad_norm: float
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and self.adam_eps > 0 and self.max_grad_norm > 0):
+            raise ValueError(f"optim.lr={self.lr}, adam_eps={self.adam_eps}, max_grad_norm={self.max_grad_norm} "
+                             "must be positive")
+
+
+@dataclass(frozen=True)
+class LoggerSection:
+    """TorchRL logger and progress bar."""
+
+    backend: str  # "csv" or "tensorboard"
+    exp_name: str
+    progress_bar: bool
+
+    def __post_init__(self) -> None:
+        if self.backend not in LOGGER_BACKENDS:
+            raise ValueError(f"logger.backend={self.backend!r}; valid: {list(LOGGER_BACKENDS)}")
+
+
+@dataclass(frozen=True)
+class CheckpointSection:
+    """When checkpoints (and env segment boundaries) happen."""
+
+    interval_iterations: int
+
+    def __post_init__(self) -> None:
+        if self.interval_iterations < 1:
+            raise ValueError(f"checkpoint.interval_iterations={self.interval_iterations} must be >= 1")
+
+
+@dataclass(frozen=True)
+class ReferenceTrainConfig:
+    """Everything ``train_reference.py`` reads; ``config_reference.toml`` holds the defaults."""
+
+    seed: int
+    device: str
+    torch_num_threads: int  # intra-op threads of torch (0: torch's default)
+    output_dir: str
+    env: EnvSection
+    model: ModelConfig
+    collector: CollectorSection
+    loss: LossSection
+    optim: OptimSection
+    logger: LoggerSection
+    checkpoint: CheckpointSection
+
+    def __post_init__(self) -> None:
+        if self.torch_num_threads < 0:
+            raise ValueError(f"torch_num_threads={self.torch_num_threads} must be >= 0")
+        if self.frames_per_batch % self.loss.num_minibatches:
+            raise ValueError(f"frames per batch {self.frames_per_batch} (env.num_envs x collector.steps_per_env) "
+                             f"is not divisible by loss.num_minibatches={self.loss.num_minibatches}")
+
+    @property
+    def frames_per_batch(self) -> int:
+        """Env steps per PPO iteration."""
+        return self.env.num_envs * self.collector.steps_per_env
+
+    @property
+    def total_iterations(self) -> int:
+        """PPO iterations the run makes in total."""
+        return -(-self.collector.total_frames // self.frames_per_batch)
+
+
+#: Settings a resumed run may change; any other difference from the checkpoint's config is an error.
+RESUMABLE_CHANGES = ("device", "torch_num_threads", "output_dir", "collector.total_frames", "checkpoint.interval_iterations",
+                     "logger.backend", "logger.exp_name", "logger.progress_bar")
+
+
+def check_resume_config(saved: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, source: str) -> None:
+    """Raises ValueError naming the checkpoint, the config source and every differing setting."""
+    saved_flat, requested_flat = flatten_config(saved), flatten_config(requested)
+    differences = [
+        f"{key}: checkpoint {saved_flat.get(key, '<absent>')!r} vs {requested_flat.get(key, '<absent>')!r}"
+        for key in sorted(set(saved_flat) | set(requested_flat))
+        if key not in RESUMABLE_CHANGES and saved_flat.get(key, "<absent>") != requested_flat.get(key, "<absent>")
+    ]
+    if differences:
+        raise ValueError(f"cannot resume {checkpoint} with a different config ({source}): " + "; ".join(differences))
+
+
+def with_overrides(config: ReferenceTrainConfig, **overrides: Any) -> ReferenceTrainConfig:
+    """``config`` with dotted-key overrides (``{"env.num_envs": 4}``); None values are skipped."""
+    data = config_to_dict(config)
+    for dotted, value in overrides.items():
+        if value is None:
+            continue
+        *sections, name = dotted.split(".")
+        node = data
+        for section in sections:
+            node = node[section]
+        if name not in node:
+            raise KeyError(f"override {dotted!r}: no such config key")
+        node[name] = value
+    return config_from_dict(data, ReferenceTrainConfig, source="command-line overrides")
+
+
+# ------------------------------------------------------------------------------------------ training
+
+
+@dataclass
+class Counters:
+    """Progress counters saved with checkpoints."""
+
+    iterations: int = 0
+    env_steps: int = 0
+    network_updates: int = 0
+    wall_time: float = 0.0  # s spent training, summed over resumed runs
+
+
+@dataclass
+class TrainSummary:
+    """What :func:`train` did."""
+
+    counters: Counters
+    checkpoint: Path | None
+    interrupted: bool
+    seconds_per_iteration: float
+    env_steps_per_second: float
+    collection_fraction: float  # share of iteration time spent collecting
+
+
+def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
+    """The stage-1 env of ``config`` with episode return and length counters."""
+    env = make_locomotion_env(
+        config.env.num_envs,
+        terrain=config.env.terrain,
+        physics=config.env.physics,
+        config=dataclasses.replace(LocomotionConfig(), episode_length=config.env.episode_length),
+        seed=config.seed,
+        device=config.device,
+    )
+    env.append_transform(Compose(StepCounter(), RewardSum()))
+    return env
+
+
+def segment_seed(seed: int, iteration: int) -> int:
+    """The env seed of the segment starting at ``iteration`` (a well-mixed function of both)."""
+    return int(np.random.SeedSequence([seed, iteration]).generate_state(1)[0] >> 1)
+
+
+def start_segment(env: EnvBase, collector: Collector, seed: int, iteration: int, curriculum: list[dict]) -> None:
+    """Puts the envs into a state that depends only on ``(seed, iteration, curriculum)``.
+
+    The first reset ends whatever episodes were running (in a resumed run: the ones the env
+    started when it was built); the curriculum updates it triggers are overwritten with
+    ``curriculum``. The env is then re-seeded and reset again: that reset follows a zero-step
+    episode in an uninterrupted and in a resumed run alike, so both continue identically.
+    (Whether ``env.set_seed`` resets the envs itself, as ``SerialEnv`` does, does not matter.)
+    """
+    collector.reset()
+    load_curriculum_states(env, curriculum, source=f"segment at iteration {iteration}")
+    env.set_seed(segment_seed(seed, iteration))
+    collector.reset()
+
+
+def batch_statistics(data: TensorDictBase) -> dict[str, float]:
+    """Per-step means of every reward term, tracking metric and the terrain level; finished-episode stats."""
+    nxt = data["next"]
+    stats = {"train/reward": nxt["reward"].mean().item(), "train/terrain_level": nxt["terrain_level"].mean().item()}
+    for group in ("reward_terms", "metrics"):
+        for name, value in nxt[group].items():
+            stats[f"train/{group}/{name}"] = value.mean().item()
+    done = nxt["done"].squeeze(-1)
+    stats["train/episodes_finished"] = float(done.sum().item())
+    if done.any():
+        stats["train/episode_return"] = nxt["episode_reward"][done].mean().item()
+        stats["train/episode_length"] = nxt["step_count"][done].float().mean().item()
+        stats["train/termination_rate"] = nxt["terminated"].squeeze(-1)[done].float().mean().item()
+    return stats
+
+
+def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, config_source: str = "config") -> TrainSummary:
+    """Runs (or resumes) PPO training; see the module docstring."""
+    checkpoint = None
+    if resume is not None:
+        resume = Path(resume)
+        checkpoint = load_checkpoint(resume)
+        check_resume_config(checkpoint["meta"]["config"], config_to_dict(config), checkpoint=resume, source=config_source)
+    previous_threads = torch.get_num_threads()
+    if config.torch_num_threads:
+        torch.set_num_threads(config.torch_num_threads)
+    try:
+        return _train(config, checkpoint, resume, config_source)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str) -> TrainSummary:
+    output_dir = Path(config.output_dir)
+    checkpoint_dir = output_dir / "checkpoints"
+    device = torch.device(config.device)
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    env = make_train_env(config)
+    observation_size = env.observation_spec["observation"].shape[-1]
+    if observation_size != LOCOMOTION_OBSERVATION.size:
+        raise ValueError(f"env observation has size {observation_size}, the stage-1 layout {LOCOMOTION_OBSERVATION.size}")
+    action_spec = env.action_spec_unbatched.to(device)
+    actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec)
+    actor, critic = actor.to(device), critic.to(device)
+
+    loss_cfg = config.loss
+    advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
+    loss_module = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=loss_cfg.clip_epsilon,
+        entropy_coeff=loss_cfg.entropy_coeff,
+        critic_coeff=loss_cfg.critic_coeff,
+        loss_critic_type=loss_cfg.loss_critic_type,
+        normalize_advantage=loss_cfg.normalize_advantage,
+        clip_value=loss_cfg.clip_value,
+    )
+    parameters = list(loss_module.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=config.optim.lr, eps=config.optim.adam_eps)
+    frames_per_batch = config.frames_per_batch
+    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
+                          storing_device=device, max_frames_per_traj=-1,
+                          auto_register_policy_transforms=False)  # a feed-forward policy needs no InitTracker
+
+    counters = Counters()
+    if checkpoint is not None:
+        actor.load_state_dict(checkpoint["actor"])
+        critic.load_state_dict(checkpoint["critic"])
+        normalizer.load_state_dict(checkpoint["normalizer"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        counters = Counters(**checkpoint["counters"])
+        curriculum = checkpoint["curriculum"]
+        load_curriculum_states(env, curriculum, source=str(resume))
+        restore_rng_states(checkpoint["rng"])
+        collector.update_policy_weights_()
+    else:
+        curriculum = curriculum_states(env)
+    start_segment(env, collector, config.seed, counters.iterations, curriculum)
+
+    output_dir.mkdir(parents=True, exist_ok=True)
+    (output_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    logger = make_logger(config.logger.backend, output_dir / "logs", config.logger.exp_name)
+    commit = git_commit()
+    meta_static = {
+        "format": CHECKPOINT_FORMAT,
+        "recipe": "train_reference",
+        "config": config_to_dict(config),
+        "config_source": config_source,
+        "git_commit": commit,
+        "observation_size": observation_size,
+        "action_size": action_spec.shape[-1],
+        "action_low": action_spec.space.low.tolist(),
+        "action_high": action_spec.space.high.tolist(),
+        "model": config_to_dict(config.model),
+        "torch_version": str(torch.__version__),
+    }
+
+    interval = config.checkpoint.interval_iterations
+
+    def write_checkpoint(reason: str) -> Path:
+        meta = {**meta_static, "reason": reason, "iterations": counters.iterations, "env_steps": counters.env_steps,
+                "wall_time": counters.wall_time, "segment_boundary": counters.iterations % interval == 0,
+                "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        state = {
+            "meta": meta,
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "normalizer": normalizer.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "curriculum": curriculum_states(env),
+            "counters": dataclasses.asdict(counters),
+            "rng": rng_states(),
+        }
+        path = save_checkpoint(checkpoint_dir / f"iteration_{counters.iterations:06d}.pt", state)
+        save_checkpoint(checkpoint_dir / "latest.pt", state)
+        return path
+
+    total_iterations = config.total_iterations
+    last_checkpoint: Path | None = resume  # stays the resumed file if no iteration is left to run
+    timings: list[tuple[float, float]] = []
+    progress = tqdm.tqdm(total=total_iterations, initial=counters.iterations, unit="iter",
+                         disable=not config.logger.progress_bar, dynamic_ncols=True)
+    shutdown = GracefulShutdown()
+    try:
+        with shutdown:
+            iterator = iter(collector)
+            while counters.iterations < total_iterations and shutdown.requested is None:
+                collection_start = time.perf_counter()
+                data = next(iterator)
+                update_start = time.perf_counter()
+                log = batch_statistics(data)
+                log.update(ppo_update(data, advantage, loss_module, optimizer, parameters, config))
+                counters.network_updates += loss_cfg.ppo_epochs * loss_cfg.num_minibatches
+                normalizer.update(data["observation"])
+                collector.update_policy_weights_()
+                end = time.perf_counter()
+                collection_time, update_time = update_start - collection_start, end - update_start
+                timings.append((collection_time, update_time))
+                counters.iterations += 1
+                counters.env_steps += data.numel()
+                counters.wall_time += end - collection_start
+                log.update({
+                    "time/collection_s": collection_time,
+                    "time/update_s": update_time,
+                    "time/iteration_s": end - collection_start,
+                    "throughput/env_steps_per_s": data.numel() / (end - collection_start),
+                    "throughput/collection_steps_per_s": data.numel() / collection_time,
+                    "progress/iterations": counters.iterations,
+                })
+                for name, value in log.items():
+                    logger.log_scalar(name, value, step=counters.env_steps)
+                progress.update(1)
+                progress.set_postfix(ret=f"{log.get('train/episode_return', float('nan')):.2f}",
+                                     sps=f"{log['throughput/env_steps_per_s']:.0f}")
+                at_boundary = counters.iterations % interval == 0
+                if at_boundary or counters.iterations == total_iterations or shutdown.requested is not None:
+                    reason = "interrupt" if shutdown.requested is not None else (
+                        "final" if counters.iterations == total_iterations else "interval")
+                    last_checkpoint = write_checkpoint(reason)
+                if at_boundary and counters.iterations < total_iterations and shutdown.requested is None:
+                    start_segment(env, collector, config.seed, counters.iterations, curriculum_states(env))
+    finally:
+        progress.close()
+        collector.shutdown()
+    return TrainSummary(
+        counters=counters,
+        checkpoint=last_checkpoint,
+        interrupted=shutdown.requested is not None,
+        **_timing_summary(timings, frames_per_batch),
+    )
+
+
+def ppo_update(
+    data: TensorDictBase,
+    advantage: GAE,
+    loss_module: ClipPPOLoss,
+    optimizer: torch.optim.Optimizer,
+    parameters: Sequence[torch.nn.Parameter],
+    config: ReferenceTrainConfig,
+) -> dict[str, float]:
+    """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` ClipPPOLoss steps; mean losses.
+
+    Minibatches are a fresh permutation of the batch each epoch, drawn from the torch RNG. (A
+    replay buffer's ``SamplerWithoutReplacement`` draws its next permutation eagerly and keeps it
+    across iterations: state a checkpoint would have to carry for an exact resume.)
+    """
+    with torch.no_grad():
+        advantage(data)
+    flat = data.reshape(-1)
+    minibatch_size = flat.numel() // config.loss.num_minibatches
+    records: dict[str, list[float]] = {}
+    for _ in range(config.loss.ppo_epochs):
+        for indices in torch.randperm(flat.numel(), device=flat.device).split(minibatch_size):
+            losses = loss_module(flat[indices])
+            total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
+            optimizer.step()
+            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
+                        "explained_variance"):
+                if key in losses.keys():
+                    records.setdefault(f"loss/{key}", []).append(losses[key].detach().item())
+            records.setdefault("optim/grad_norm", []).append(grad_norm.item())
+    stats = {key: float(np.mean(values)) for key, values in records.items()}
+    stats["optim/lr"] = optimizer.param_groups[0]["lr"]
+    stats["train/advantage_std"] = data["advantage"].std().item()
+    return stats
+
+
+def _timing_summary(timings: list[tuple[float, float]], frames_per_batch: int) -> dict[str, float]:
+    if not timings:
+        return {"seconds_per_iteration": float("nan"), "env_steps_per_second": float("nan"),
+                "collection_fraction": float("nan")}
+    collection, update = np.asarray(timings).T
+    per_iteration = float((collection + update).mean())
+    return {
+        "seconds_per_iteration": per_iteration,
+        "env_steps_per_second": frames_per_batch / per_iteration,
+        "collection_fraction": float(collection.sum() / (collection + update).sum()),
+    }
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """Command-line options."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    parser.add_argument("--config", type=Path, default=None,
+                        help=f"TOML config (default: {DEFAULT_CONFIG.name}, or the checkpoint's config with --resume)")
+    parser.add_argument("--resume", type=Path, default=None, help="checkpoint to continue from")
+    parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
+    parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
+    parser.add_argument("--device", default=None, help="override device")
+    parser.add_argument("--output-dir", default=None, help="override output_dir")
+    return parser.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[ReferenceTrainConfig, str]:
+    """The config the options describe, and where it came from (for error messages and the checkpoint)."""
+    if args.config is not None:
+        config, source = load_config(args.config, ReferenceTrainConfig), str(args.config)
+    elif args.resume is not None:
+        saved = load_checkpoint(args.resume)["meta"]["config"]
+        config, source = config_from_dict(saved, ReferenceTrainConfig, source=f"{args.resume} (meta.config)"), str(args.resume)
+    else:
+        config, source = load_config(DEFAULT_CONFIG, ReferenceTrainConfig), str(DEFAULT_CONFIG)
+    overrides = {"collector.total_frames": args.total_frames, "env.num_envs": args.num_envs, "device": args.device,
+                 "output_dir": args.output_dir}
+    return with_overrides(config, **overrides), source
+
+
+def main(argv: Sequence[str] | None = None) -> TrainSummary:
+    """Entry point: parses options, trains, prints a summary."""
+    args = parse_args(argv)
+    config, source = config_from_args(args)
+    summary = train(config, resume=args.resume, config_source=source)
+    status = "interrupted" if summary.interrupted else "done"
+    print(f"{status}: {summary.counters.iterations} iterations, {summary.counters.env_steps} env steps, "
+          f"{summary.seconds_per_iteration:.2f} s/iteration, {summary.env_steps_per_second:.0f} env steps/s "
+          f"({100 * summary.collection_fraction:.0f} % collecting); checkpoint {summary.checkpoint}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

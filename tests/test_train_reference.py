@@ -1,0 +1,341 @@
+"""The stage-1 PPO recipe: smoke training, exact resume, the policy loader, evaluation, reference collection, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from losses import ReferenceProvenance, ReferenceTransitions
+from pamp.arenas import TerrainConfig, TerrainCurriculum
+from pamp.robots import layout
+from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS
+from recipes import _common, collect_reference, evaluate_reference, train_reference
+from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
+
+RECIPES = Path(train_reference.__file__).parent
+SMOKE_CONFIG = RECIPES / "config_reference_smoke.toml"
+WEIGHT_PARTS = ("actor", "critic", "normalizer")
+
+
+def smoke_config(output_dir: Path, **overrides) -> train_reference.ReferenceTrainConfig:
+    """The CI smoke config, writing into ``output_dir``."""
+    config = load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig)
+    return train_reference.with_overrides(config, output_dir=str(output_dir), **overrides)
+
+
+def read_scalar(run_dir: Path, name: str) -> list[tuple[int, float]]:
+    """Rows (env step, value) of one CSVLogger scalar."""
+    with open(run_dir / "logs" / "reference" / "scalars" / f"{name}.csv") as f:
+        return [(int(step), float(value)) for step, value in csv.reader(f)]
+
+
+def assert_same_training_state(a: dict, b: dict) -> None:
+    """Weights, optimizer, counters, curriculum and RNG of two checkpoints are bit-for-bit equal."""
+    for part in WEIGHT_PARTS:
+        assert a[part].keys() == b[part].keys()
+        for key in a[part]:
+            assert torch.equal(a[part][key], b[part][key]), f"{part}.{key} differs"
+    for state_a, state_b in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        for key in state_a:
+            assert torch.equal(state_a[key], state_b[key]), f"optimizer {key} differs"
+    counters_a, counters_b = dict(a["counters"]), dict(b["counters"])
+    counters_a.pop("wall_time"), counters_b.pop("wall_time")
+    assert counters_a == counters_b
+    assert a["curriculum"] == b["curriculum"]
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> tuple[Path, train_reference.TrainSummary]:
+    """The smoke config trained uninterrupted: 3 iterations, checkpoints at 2 (interval) and 3 (final)."""
+    run_dir = tmp_path_factory.mktemp("smoke")
+    summary = train_reference.train(smoke_config(run_dir), config_source=str(SMOKE_CONFIG))
+    return run_dir, summary
+
+
+def test_smoke_run_logs_every_term_and_finite_losses(smoke_run):
+    run_dir, summary = smoke_run
+    assert summary.counters.iterations == 3 and summary.counters.env_steps == 96 and not summary.interrupted
+    assert summary.counters.network_updates == 3 * 2 * 2  # iterations x epochs x minibatches
+    for name in ("loss/loss_objective", "loss/loss_critic", "loss/loss_entropy", "loss/kl_approx", "optim/grad_norm"):
+        values = [v for _, v in read_scalar(run_dir, name)]
+        assert len(values) == 3 and all(math.isfinite(v) for v in values), (name, values)
+    steps = [s for s, _ in read_scalar(run_dir, "train/reward")]
+    assert steps == [32, 64, 96]
+    for name in LOCOMOTION_REWARD_WEIGHTS:
+        assert len(read_scalar(run_dir, f"train/reward_terms/{name}")) == 3
+    for name in TRACKING_METRICS:
+        assert all(v >= 0 for _, v in read_scalar(run_dir, f"train/metrics/{name}"))
+    # 0.5 s episodes (30 steps) end during the second 16-step iteration of each env.
+    lengths = [v for _, v in read_scalar(run_dir, "train/episode_length")]
+    assert lengths and all(1 <= v <= 30 for v in lengths)
+    assert read_scalar(run_dir, "train/terrain_level")
+    assert all(v > 0 for _, v in read_scalar(run_dir, "throughput/env_steps_per_s"))
+    assert summary.seconds_per_iteration > 0 and 0 < summary.collection_fraction < 1
+
+    checkpoint = load_checkpoint(run_dir / "checkpoints" / "latest.pt")  # weights_only
+    meta = checkpoint["meta"]
+    assert meta["observation_size"] == 77 and meta["action_size"] == 19
+    assert meta["env_steps"] == 96 and meta["iterations"] == 3 and meta["reason"] == "final"
+    assert meta["config"] == _common.config_to_dict(smoke_config(run_dir))
+    assert "git_commit" in meta and meta["wall_time"] > 0
+    assert len(checkpoint["curriculum"]) == 2
+    interval = load_checkpoint(run_dir / "checkpoints" / "iteration_000002.pt")
+    assert interval["meta"]["reason"] == "interval" and interval["meta"]["segment_boundary"]
+
+
+def test_interrupted_run_resumes_exactly(smoke_run, tmp_path, monkeypatch):
+    """N iterations (stopped by SIGINT), then resume M: same numbers as N + M uninterrupted iterations."""
+    run_dir, _ = smoke_run
+    original_update = train_reference.ppo_update
+    calls = []
+
+    def update_then_interrupt(*args, **kwargs):
+        calls.append(None)
+        stats = original_update(*args, **kwargs)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGINT)  # arrives mid-iteration 2: the run stops after it
+        return stats
+
+    monkeypatch.setattr(train_reference, "ppo_update", update_then_interrupt)
+    first = train_reference.train(smoke_config(tmp_path / "first"), config_source=str(SMOKE_CONFIG))
+    monkeypatch.undo()
+    assert first.interrupted and first.counters.iterations == 2
+    interrupt_checkpoint = load_checkpoint(first.checkpoint)
+    assert interrupt_checkpoint["meta"]["reason"] == "interrupt"
+    assert_same_training_state(interrupt_checkpoint, load_checkpoint(run_dir / "checkpoints" / "iteration_000002.pt"))
+
+    resumed = train_reference.main(["--resume", str(first.checkpoint), "--output-dir", str(tmp_path / "resumed")])
+    assert resumed.counters.iterations == 3 and not resumed.interrupted
+    assert_same_training_state(load_checkpoint(resumed.checkpoint),
+                               load_checkpoint(run_dir / "checkpoints" / "iteration_000003.pt"))
+
+
+def test_load_policy_acts_deterministically_with_the_frozen_normalizer(smoke_run):
+    run_dir, _ = smoke_run
+    path = run_dir / "checkpoints" / "latest.pt"
+    checkpoint = load_checkpoint(path)
+    policy = load_policy(path)
+    observation = torch.randn(5, 77)
+    with set_exploration_type(ExplorationType.RANDOM):  # what a collector sets
+        first = policy(TensorDict({"observation": observation}, [5]))["action"]
+    second = policy(TensorDict({"observation": observation}, [5]))["action"]
+    assert torch.equal(first, second) and first.shape == (5, 19)
+    assert first.abs().max() < 1.0
+
+    # The mean action of the trained actor: tanh(loc) of its MLP on the normalized observation.
+    normalizer = RunningMeanStd(77, clip=checkpoint["meta"]["model"]["observation_clip"])
+    normalizer.load_state_dict(checkpoint["normalizer"])
+    assert normalizer.count.item() == 96  # every collected observation, once
+    loc = policy(TensorDict({"observation": observation}, [5]))["loc"]
+    assert torch.allclose(first, torch.tanh(loc))
+    normalized = policy(TensorDict({"observation": observation}, [5]))["observation_normalized"]
+    assert torch.allclose(normalized, normalizer(observation))
+    with pytest.raises(RuntimeError, match="frozen"):
+        (frozen,) = [m for m in policy.modules() if isinstance(m, RunningMeanStd)]
+        frozen.update(observation)
+
+
+def test_running_mean_std_merges_batches_exactly():
+    normalizer = RunningMeanStd(3, clip=10.0)
+    generator = torch.Generator().manual_seed(0)
+    batches = [torch.randn(n, 3, generator=generator) * 4 + 2 for n in (7, 1, 12)]
+    for batch in batches:
+        normalizer.update(batch)
+    data = torch.cat(batches).double().numpy()
+    np.testing.assert_allclose(normalizer.mean.numpy(), data.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(normalizer.var.numpy(), data.var(0), rtol=1e-12)
+    expected = np.clip((data - data.mean(0)) / np.sqrt(data.var(0) + RunningMeanStd.EPS), -10, 10)
+    np.testing.assert_allclose(normalizer(torch.as_tensor(data)).numpy(), expected, rtol=1e-10)
+    with pytest.raises(ValueError, match="size 4"):
+        normalizer.update(torch.zeros(2, 4))
+
+
+def test_graceful_shutdown_flags_the_first_signal_and_restores_handlers():
+    before = signal.getsignal(signal.SIGTERM)
+    with GracefulShutdown() as shutdown:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert shutdown.requested is signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+# ------------------------------------------------------------------------------------- evaluation
+
+
+def test_gait_statistics_of_a_trot_and_of_standing():
+    period = np.arange(200) % 20 < 10  # 10 steps down, 10 up
+    trot = np.stack([period, ~period, ~period, period], axis=1)  # FL, FR, RL, RR: FL+RR vs FR+RL
+    stats = evaluate_reference.gait_statistics(trot)
+    for foot in layout.FOOT_NAMES:
+        assert stats[f"duty_factor/{foot}"] == pytest.approx(0.5)
+    assert stats["correlation/FL_RR"] == pytest.approx(1.0)
+    assert stats["correlation/FR_RL"] == pytest.approx(1.0)
+    assert stats["correlation/diagonal_pairs"] == pytest.approx(-1.0)
+    standing = evaluate_reference.gait_statistics(np.ones((50, 4), dtype=bool))
+    assert standing["duty_factor/FL"] == 1.0 and math.isnan(standing["correlation/FL_RR"])
+    with pytest.raises(ValueError, match="bool array"):
+        evaluate_reference.gait_statistics(np.ones((50, 3), dtype=bool))
+
+
+def test_episode_records_take_each_envs_first_episode():
+    steps = 6
+    done = torch.zeros(2, steps, 1, dtype=torch.bool)
+    terminated = torch.zeros_like(done)
+    done[0, 2] = terminated[0, 2] = True  # env 0 falls at its third step, then a second episode starts
+    done[1, 5] = True  # env 1 reaches the time limit
+    metric = torch.arange(2 * steps, dtype=torch.float32).reshape(2, steps, 1)
+    forces = torch.zeros(2, steps, 4)
+    forces[..., 0] = 50.0
+    rollout = TensorDict({
+        "terrain_level": torch.full((2, steps, 1), 3.0),
+        "next": {"done": done, "terminated": terminated, "robot": {"foot_contact_force": forces},
+                 "metrics": {name: metric for name in TRACKING_METRICS}},
+    }, [2, steps])
+    first, second = evaluate_reference.episode_records(rollout, contact_threshold=1.0)
+    assert (first["survived"], first["length"], first["lin_vel_error"]) == (False, 3, pytest.approx(1.0))
+    assert (second["survived"], second["length"], second["lin_vel_error"]) == (True, 6, pytest.approx(8.5))
+    assert first["duty_factor/FL"] == 1.0 and first["duty_factor/FR"] == 0.0 and first["terrain_level"] == 3
+    summary = evaluate_reference.summarize([first, second], gait_available=True)
+    assert summary["survival_rate"]["mean"] == 0.5 and summary["survival_rate"]["n"] == 2
+    assert summary["terrain_levels"] == {"3": 2}
+
+
+def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    output = tmp_path / "eval.json"
+    evaluate_reference.main([str(run_dir / "checkpoints" / "latest.pt"), "--episodes", "3", "--num-envs", "2",
+                             "--episode-length", "0.25", "--terrains", "flat", "--output", str(output)])
+    flat = json.loads(output.read_text())["results"]["flat"]
+    assert flat["episodes"] == 3
+    assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
+    assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
+    for name in TRACKING_METRICS:
+        assert flat[name]["n"] == 3 and flat[name]["mean"] >= 0 and flat[name]["ci95"] >= 0
+    if flat["gait"] is None:  # pamp's env does not output the foot contact forces (yet)
+        assert "foot_contact_force" in flat["gait_unavailable"]
+    else:
+        assert 0.0 <= flat["gait"]["duty_factor/FL"]["mean"] <= 1.0
+
+
+# -------------------------------------------------------------------------------- reference data
+
+
+def test_collect_reference_writes_both_projections(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    summary = collect_reference.collect(run_dir / "checkpoints" / "latest.pt", tmp_path / "ref", num_envs=1,
+                                        steps_per_env=40, steps_per_batch=20, warmup_steps=5)
+    partial = ReferenceTransitions.load(tmp_path / "ref" / "partial",
+                                        expected_spec=collect_reference.make_projection("partial").spec)
+    full = ReferenceTransitions.load(tmp_path / "ref" / "full",
+                                     expected_spec=collect_reference.make_projection("full").spec)
+    assert len(partial) == len(full) == summary["partial"]["transitions"]
+    if summary["_run"]["terminations"] == 0:  # one episode (20 s), less its 5 warm-up steps
+        assert len(partial) == 40 - 5
+    else:  # a fall ends a transition that is left out, and the next episode has its own warm-up
+        assert len(partial) < 40 - 5
+    assert (partial.state_dim, full.state_dim) == (3 + 12 + 12, 3 + 3 + 20 + 20 + 3 + 4)
+    # The partial state is a sub-vector of the full one: base ang. vel. and the leg joints' pos./vel.
+    legs = list(range(12))
+    full_states = full.transitions()["amp_state"]
+    expected = torch.cat([full_states[:, 0:3], full_states[:, 6:26][:, legs], full_states[:, 26:46][:, legs]], dim=1)
+    assert torch.equal(partial.transitions()["amp_state"], expected)
+    assert summary["partial"]["bytes"] > 0
+
+
+def test_collect_reference_refuses_existing_or_mismatched_data(tmp_path):
+    partial = collect_reference.make_projection("partial")
+    stored = ReferenceTransitions(partial.spec, ReferenceProvenance("test", "test", 1), max_size=4)
+    states = torch.zeros(4, partial.out_size)
+    stored.extend(TensorDict({"amp_state": states, "next": {"amp_state": states}}, [4]))
+    stored.save(tmp_path / "data")
+    with pytest.raises(ValueError, match="projection spec mismatch.*data"):
+        collect_reference.check_output_directory(tmp_path / "data", collect_reference.make_projection("full"))
+    with pytest.raises(FileExistsError, match="already holds 4"):
+        collect_reference.check_output_directory(tmp_path / "data", partial)
+    with pytest.raises(ValueError, match="'half'"):
+        collect_reference.make_projection("half")
+
+
+# -------------------------------------------------------------------------------------- bad input
+
+
+def test_config_errors_name_the_file_and_the_key(tmp_path):
+    config_file = tmp_path / "bad.toml"
+    config_file.write_text(f'base = "{SMOKE_CONFIG}"\n[loss]\nclip_eps = 0.1\n')
+    with pytest.raises(KeyError, match=r"bad\.toml.*loss\.clip_eps"):
+        load_config(config_file, train_reference.ReferenceTrainConfig)
+    config_file.write_text(f'base = "{SMOKE_CONFIG}"\n[env]\nnum_envs = "two"\n')
+    with pytest.raises(TypeError, match=r"bad\.toml.*env\.num_envs.*int"):
+        load_config(config_file, train_reference.ReferenceTrainConfig)
+    config_file.write_text('seed = 0\n[env]\nnum_envs = 2\n')
+    with pytest.raises(KeyError, match=r"bad\.toml.*missing.*device"):
+        load_config(config_file, train_reference.ReferenceTrainConfig)
+    config_file.write_text(f'base = "{SMOKE_CONFIG}"\n[loss]\nnum_minibatches = 5\n')
+    with pytest.raises(ValueError, match=r"bad\.toml.*not divisible by loss\.num_minibatches=5"):
+        load_config(config_file, train_reference.ReferenceTrainConfig)
+
+
+def test_checkpoint_errors_name_the_file_and_the_mismatch(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    missing = tmp_path / "nothing.pt"
+    with pytest.raises(FileNotFoundError, match="nothing.pt"):
+        load_policy(missing)
+    with pytest.raises(FileNotFoundError, match="nothing.pt"):
+        train_reference.train(smoke_config(tmp_path / "out"), resume=missing)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="garbage.pt"):
+        load_policy(garbage)
+
+    checkpoint = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    checkpoint["meta"]["observation_size"] = 78
+    wrong_size = tmp_path / "wrong_size.pt"
+    torch.save(checkpoint, wrong_size)
+    with pytest.raises(ValueError, match=r"wrong_size\.pt.*observation_size=78.*77"):
+        load_policy(wrong_size)
+
+
+def test_resume_into_a_different_config_is_refused(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    path = run_dir / "checkpoints" / "latest.pt"
+    changed = smoke_config(tmp_path, **{"optim.lr": 3e-4, "env.num_envs": 4})
+    with pytest.raises(ValueError, match=r"latest\.pt.*env\.num_envs: checkpoint 2 vs 4.*optim\.lr"):
+        train_reference.train(changed, resume=path, config_source="changed.toml")
+    # Settings that do not change the learning problem may differ.
+    train_reference.check_resume_config(
+        _common.config_to_dict(smoke_config(run_dir)),
+        _common.config_to_dict(smoke_config(tmp_path, **{"collector.total_frames": 10_000})),
+        checkpoint=path, source="longer run",
+    )
+
+
+def test_get_tasks_and_curriculum_states_round_trip():
+    config = TerrainConfig()
+    tasks = [SimpleNamespace(curriculum=TerrainCurriculum(config, num_envs=2, max_initial_level=3, seed=s))
+             for s in (1, 2)]
+    batched = SimpleNamespace(tasks=tasks)  # a batched env exposing its tasks
+    assert _common.get_tasks(batched) == tasks
+    assert _common.get_tasks(SimpleNamespace(task=tasks[0])) == [tasks[0]]
+    with pytest.raises(TypeError, match="SimpleNamespace"):
+        _common.get_tasks(SimpleNamespace())
+
+    saved = _common.curriculum_states(batched)
+    tasks[0].curriculum.update([0], [100.0], [1.0], [False])  # promote env 0
+    assert _common.curriculum_states(batched) != saved
+    _common.load_curriculum_states(batched, saved, source="ckpt.pt")
+    assert _common.curriculum_states(batched) == saved
+    with pytest.raises(ValueError, match="ckpt.pt.*1 envs.*has 2"):
+        _common.load_curriculum_states(batched, saved[:1], source="ckpt.pt")
