@@ -24,7 +24,6 @@ from pamp.control.paths import (
     SincPath,
     StraightPath,
     evaluation_paths,
-    wrap_angle,
 )
 from pamp.control.stanley import CommandSource, StanleyController, StanleyStep
 
@@ -53,5 +52,4 @@ __all__ = [
     "YAW_RATE_CMD_MAX",
     "YAW_RATE_CMD_MIN",
     "evaluation_paths",
-    "wrap_angle",
 ]

@@ -69,18 +69,23 @@ class StanleyConfig:
     ``omega = -k_theta * e_head - arctan(k_e * e_tr / (v_target + softening))``
     (``softening = 0`` is exactly the paper's form; Hoffmann et al.'s Stanley controller adds a
     softening constant so the arctan term stays bounded at low speed).
-    Defaults were tuned on :class:`pamp.control.KinematicCart` (``recipes/path_tracking_kinematic.py``).
+    The defaults were tuned by a small grid search on :class:`pamp.control.KinematicCart` over the
+    three evaluation paths (k_theta in 1.5-5, k_e in 1.5-10, cruise 0.5-0.8 m/s, budget 0.3-0.5
+    rad/s, smoothing 0.05-0.2 s); the paper does not give its values. Faster cruise speeds and
+    larger budgets trade accuracy for time on the path.
     """
 
     #: Heading-error gain (1/s).
-    k_theta: float = 2.0
-    #: Cross-track-error gain (1/s); with the arctan divided by v the linearised straight-line
-    #: error dynamics are e'' + k_theta e' + k_e e = 0, independent of speed.
-    k_e: float = 1.5
+    k_theta: float = 4.0
+    #: Cross-track-error gain (1/s). The arctan, a steering angle in Stanley's law, is used as a
+    #: yaw rate (rad/s) as in the paper, so the linearised straight-line error dynamics are
+    #: e'' + k_theta e' + k_e e = 0 (per second squared), independent of speed. On a curve without
+    #: feed-forward the steady cross-track error is v^2 |kappa| / k_e.
+    k_e: float = 6.0
     #: Softening constant added to v_target in the arctan term (m/s).
     softening: float = 0.0
     #: Target speed on a straight path with zero tracking error (m/s).
-    cruise_speed: float = 0.6
+    cruise_speed: float = 0.5
     #: Clipping range of the speed command (m/s); must lie inside [V_CMD_MIN, V_CMD_MAX].
     min_speed: float = V_CMD_MIN
     max_speed: float = V_CMD_MAX
@@ -88,15 +93,16 @@ class StanleyConfig:
     max_yaw_rate: float = YAW_RATE_CMD_MAX
     #: Curvature slow-down: the target speed is at most this yaw rate divided by |kappa|, so that
     #: following the curve needs at most this much of the yaw-rate range (rad/s).
-    curvature_yaw_rate_budget: float = 0.4
+    curvature_yaw_rate_budget: float = 0.3
     #: Tracking-error slow-down: v_target = cruise / (1 + c_e |e_tr| + c_h |e_head|) (1/m, 1/rad).
     track_error_slowdown: float = 2.0
     heading_error_slowdown: float = 1.0
     #: Time constant of the first-order smoothing of both commands (s); 0 disables smoothing.
     smoothing_time_constant: float = 0.1
     #: Look-ahead (off by default, which reproduces the paper's controller): add the feed-forward
-    #: yaw rate v_target * kappa taken ``feedforward_preview`` metres ahead of the closest point,
-    #: and slow down for the largest |kappa| within ``slowdown_preview`` metres ahead.
+    #: yaw rate v_cmd * kappa, kappa taken ``feedforward_preview`` metres ahead of the closest point
+    #: and v_cmd the smoothed speed command, and slow down for the largest |kappa| within
+    #: ``slowdown_preview`` metres ahead (0: the curvature at the closest point only).
     feedforward: bool = False
     feedforward_preview: float = 0.0
     slowdown_preview: float = 0.0
@@ -134,5 +140,10 @@ class StanleyConfig:
                  f"inside the policy's yaw-rate command range (0, {YAW_RATE_CMD_MAX}] rad/s")
 
     def with_lookahead(self) -> "StanleyConfig":
-        """This config with the tuned curvature look-ahead (feed-forward and earlier slow-down) switched on."""
-        return replace(self, feedforward=True, feedforward_preview=0.15, slowdown_preview=0.5)
+        """This config with the tuned curvature look-ahead switched on.
+
+        Feed-forward from 0.15 m ahead (about the distance covered during the plant's lag) and
+        slow-down for the sharpest curvature within 0.25 m ahead; a longer slow-down preview is
+        more accurate on BeatPath but slower (0.5 m: ~75% longer than without look-ahead).
+        """
+        return replace(self, feedforward=True, feedforward_preview=0.15, slowdown_preview=0.25)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 from pamp.control.config import CartPose
-from pamp.control.paths import wrap_angle
+from pamp.tasks.geometry import wrap_angle
 
 #: Default control period (s): the paper's policy runs at 60 Hz.
 DEFAULT_DT: float = 1.0 / 60.0

@@ -8,8 +8,9 @@ differentiable. :class:`PlanarPath` is the general parametric curve (a circle is
 :class:`GraphPath` and :class:`PiecewiseGraphPath` are the paper's form.
 
 The paper names its evaluation paths (BeatPath, RiverPath, SincPath) but gives no formulas; the
-definitions below are ours, scaled for a cart pushed at 0.1-1.0 m/s with |yaw rate| <= 0.8 rad/s
-(12-16 m long, |curvature| up to about 0.5, 1.8 and 3 1/m respectively).
+definitions below are ours, scaled for a cart pushed at 0.1-1.0 m/s with |yaw rate| <= 0.8 rad/s:
+13-15 m long, with peak |curvature| 0.46 1/m (RiverPath, gentle), 1.75 1/m (SincPath, a
+decaying oscillation) and 3.1 1/m (BeatPath, piecewise, the sharpest turns).
 
 Units: metres for positions and arc length; the parameter t is metres along x for graph paths.
 """
@@ -25,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from pamp.control.config import DEFAULT_REACQUIRE_DISTANCE, DEFAULT_WINDOW_AHEAD, DEFAULT_WINDOW_BEHIND
+from pamp.tasks.geometry import wrap_angle
 
 #: A vectorised scalar function of the parameter: maps a 1-d array of t to a 1-d array.
 ScalarFunction = Callable[[np.ndarray], np.ndarray]
@@ -38,12 +40,6 @@ _GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(5)
 _MIN_PANELS = 512
 _PARAMETER_TOLERANCE = 1e-9  # relative to t_max - t_min
 _NEWTON_TOLERANCE = 1e-8  # closest-point polish, relative to t_max - t_min (0.1 um on a 12 m path)
-
-
-def wrap_angle(angle: ArrayLike) -> np.ndarray | float:
-    """Wrap an angle (rad) to [-pi, pi)."""
-    wrapped = (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
-    return float(wrapped) if wrapped.ndim == 0 else wrapped
 
 
 @dataclass(frozen=True)
@@ -165,7 +161,7 @@ class PlanarPath(abc.ABC):
         return np.stack([-tangent[..., 1], tangent[..., 0]], axis=-1)
 
     def max_abs_curvature(self, t0: float, t1: float) -> float:
-        """Largest |curvature| over [t0, t1], sampled on the quadrature grid (about every 3 cm)."""
+        """Largest |curvature| over [t0, t1], sampled at the ends and the quadrature panel edges inside."""
         (t0, t1), _ = self._parameters([t0, t1])
         if t1 < t0:
             raise ValueError(f"max_abs_curvature needs t0 <= t1, got t0={t0}, t1={t1}")
@@ -215,7 +211,10 @@ class PlanarPath(abc.ABC):
         return float(t)
 
     def approximate_parameter_at_arc_length(self, s: ArrayLike) -> np.ndarray | float:
-        """Parameter at arc position s by linear interpolation of the arc-length table (fast; ~1e-4 m accurate)."""
+        """Parameter at arc position s (clamped to [0, length]) by linear interpolation of the arc-length table.
+
+        Fast and accurate to a small fraction of a quadrature panel; for search windows and sampling.
+        """
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
         return _scalar_or_array(np.interp(s, self._cumulative_arc, self._panel_edges))
 
@@ -238,6 +237,10 @@ class PlanarPath(abc.ABC):
         (lo, hi), _ = self._parameters([lo, hi])
         if hi < lo:
             raise ValueError(f"closest_parameter needs t_lo <= t_hi, got t_lo={lo}, t_hi={hi}")
+        return self._closest(q, lo, hi)[0]
+
+    def _closest(self, q: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
+        """(t, |p(t) - q|^2) of the closest point on [lo, hi] (validated bounds)."""
         inner = self._panel_edges[(self._panel_edges > lo) & (self._panel_edges < hi)]
         grid = np.concatenate(([lo], inner, [hi]))
         best = int(np.argmin(np.sum((self._position(grid) - q) ** 2, axis=1)))
@@ -270,7 +273,7 @@ class PlanarPath(abc.ABC):
             raise ValueError(
                 f"path parameter t={flat[bad][0]} is outside [{self._t_min}, {self._t_max}] of path {self.name!r}"
             )
-        return np.clip(flat, self._t_min, self._t_max), array.shape
+        return np.minimum(np.maximum(flat, self._t_min), self._t_max), array.shape
 
     def _integrate_speed(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Gauss-Legendre integral of |p'| over [a_i, b_i] (one panel each)."""
@@ -312,20 +315,22 @@ class PlanarPath(abc.ABC):
                             f"derivative of path {self.name!r} vanishes at t={t[i]} ({values[i].tolist()}): heading undefined"
                         )
 
-    def _refine_closest(self, q: np.ndarray, a: float, b: float, t0: float) -> float:
-        """Minimise |p(t) - q| on [a, b] starting from the best grid point t0."""
+    def _refine_closest(self, q: np.ndarray, a: float, b: float, t0: float) -> tuple[float, float]:
+        """Minimise |p(t) - q| on [a, b] from the best grid point t0; returns (t, squared distance)."""
         p, d, _ = self._jet(np.array([a, b, t0]))
         offsets = p - q
         squared = np.sum(offsets**2, axis=1)
         slopes = np.sum(offsets * d, axis=1)  # d/dt |p - q|^2 / 2
-        best_t, best_squared = (a, b, t0)[int(np.argmin(squared))], float(np.min(squared))
+        best = int(np.argmin(squared))
+        best_t, best_squared = (a, b, t0)[best], float(squared[best])
         if not slopes[0] < 0.0 < slopes[1]:
-            return best_t  # no interior minimum in the bracket
+            return best_t, best_squared  # no interior minimum in the bracket
         lo, hi, t = a, b, t0
         tol = _NEWTON_TOLERANCE * (self._t_max - self._t_min)
         for _ in range(60):
             p, d, dd = self._jet(np.array([t]))
             offset = p[0] - q
+            squared_t = float(offset @ offset)
             slope = float(offset @ d[0])
             if slope < 0.0:
                 lo = t
@@ -333,14 +338,12 @@ class PlanarPath(abc.ABC):
                 hi = t
             hessian = float(d[0] @ d[0] + offset @ dd[0])
             t_next = t - slope / hessian if hessian > 0.0 else 0.5 * (lo + hi)
-            if not lo < t_next < hi:
+            if not lo <= t_next <= hi:
                 t_next = 0.5 * (lo + hi)
-            converged = abs(t_next - t) <= tol
+            if abs(t_next - t) <= tol:
+                break  # t is within tol of the minimum; its squared distance is known
             t = t_next
-            if converged:
-                break
-        squared_t = float(np.sum((self._position(np.array([t]))[0] - q) ** 2))
-        return t if squared_t <= best_squared else best_t
+        return (t, squared_t) if squared_t <= best_squared else (best_t, best_squared)
 
     def project(self, point: ArrayLike, t: float) -> "PathPoint":
         """Geometry of p(t) relative to ``point``: position, heading, curvature, signed cross-track error."""
@@ -467,25 +470,33 @@ class PiecewiseGraphPath(PlanarPath):
         """The pieces, in order."""
         return self._pieces
 
-    def _evaluate(self, t: np.ndarray, which: str) -> np.ndarray:
-        index = np.searchsorted(self._starts, t, side="right") - 1
-        np.clip(index, 0, len(self._pieces) - 1, out=index)
+    def _evaluate(self, t: np.ndarray, *which: str) -> list[np.ndarray]:
+        """The named piece functions ("f", "df", "ddf") at t, each piece on its own interval."""
         if t.size == 1:  # the controller's scalar queries: skip the masking
-            return np.asarray(getattr(self._pieces[index[0]], which)(t), dtype=np.float64)
-        out = np.empty_like(t)
-        for i in np.unique(index):
+            i = min(max(int(np.searchsorted(self._starts, t[0], side="right")) - 1, 0), len(self._pieces) - 1)
+            return [getattr(self._pieces[i], name)(t) for name in which]
+        index = np.searchsorted(self._starts, t, side="right") - 1
+        np.minimum(np.maximum(index, 0), len(self._pieces) - 1, out=index)
+        out = [np.empty_like(t) for _ in which]
+        for i in range(int(index.min()), int(index.max()) + 1):
             mask = index == i
-            out[mask] = getattr(self._pieces[i], which)(t[mask])
+            if mask.any():
+                for values, name in zip(out, which):
+                    values[mask] = getattr(self._pieces[i], name)(t[mask])
         return out
 
     def _position(self, t: np.ndarray) -> np.ndarray:
-        return _graph_point(t, self._evaluate(t, "f"))
+        return _graph_point(t, self._evaluate(t, "f")[0])
 
     def _derivative(self, t: np.ndarray) -> np.ndarray:
-        return _graph_point(1.0, self._evaluate(t, "df"), t.size)
+        return _graph_point(1.0, self._evaluate(t, "df")[0], t.size)
 
     def _second_derivative(self, t: np.ndarray) -> np.ndarray:
-        return _graph_point(0.0, self._evaluate(t, "ddf"), t.size)
+        return _graph_point(0.0, self._evaluate(t, "ddf")[0], t.size)
+
+    def _jet(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        f, df, ddf = self._evaluate(t, "f", "df", "ddf")
+        return _graph_point(t, f), _graph_point(1.0, df, t.size), _graph_point(0.0, ddf, t.size)
 
 
 class StraightPath(PlanarPath):
@@ -725,14 +736,14 @@ class ClosestPointTracker:
         if self._parameter is None:
             raise RuntimeError("ClosestPointTracker.update called before reset")
         path = self.path
+        q = _as_point(point)
         t_lo = float(path.approximate_parameter_at_arc_length(self._arc_position - self.window_behind))
         t_hi = float(path.approximate_parameter_at_arc_length(self._arc_position + self.window_ahead))
-        t = path.closest_parameter(point, max(t_lo, path.t_min), min(t_hi, path.t_max))
-        distance = path.distance(point, t)
+        t, squared = path._closest(q, t_lo, t_hi)
         on_edge = (t <= t_lo and t_lo > path.t_min) or (t >= t_hi and t_hi < path.t_max)
-        if distance > self.reacquire_distance or on_edge:
-            t_global = path.closest_parameter(point)
-            if path.distance(point, t_global) < distance:
+        if squared > self.reacquire_distance**2 or on_edge:
+            t_global, squared_global = path._closest(q, path.t_min, path.t_max)
+            if squared_global < squared:
                 t = t_global
         self._set(t)
         return t

@@ -22,7 +22,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from pamp.control.config import STOP_COMMAND, CartPose, StanleyConfig
-from pamp.control.paths import ClosestPointTracker, PlanarPath, wrap_angle
+from pamp.control.paths import ClosestPointTracker, PlanarPath
+from pamp.tasks.geometry import wrap_angle
 
 
 @runtime_checkable

@@ -2,6 +2,7 @@
 
 from pamp.eval.path_tracking import (
     PAPER_MEAN_CROSS_TRACK_ERROR,
+    SETTLE_ARC_POSITION,
     CartPlant,
     PathTrackingResult,
     TrackingSummary,
@@ -16,6 +17,7 @@ from pamp.eval.path_tracking import (
 
 __all__ = [
     "PAPER_MEAN_CROSS_TRACK_ERROR",
+    "SETTLE_ARC_POSITION",
     "CartPlant",
     "PathTrackingResult",
     "TrackingSummary",

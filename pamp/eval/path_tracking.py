@@ -37,6 +37,8 @@ _T_975 = (
     2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
 )
 _Z_975 = 1.959963984540054
+#: Arc position (m) after which the start offset has been corrected, for the "settled" error figure.
+SETTLE_ARC_POSITION: float = 2.0
 
 
 @runtime_checkable
@@ -92,11 +94,20 @@ class PathTrackingResult:
         """Largest absolute cross-track error over the run (m)."""
         return float(np.max(np.abs(self.cross_track_errors)))
 
+    def mean_cross_track_error_after(self, arc_position: float) -> float:
+        """Mean absolute cross-track error over the steps whose closest point lies beyond ``arc_position`` (m).
+
+        Separates the error while following the path from the initial convergence; nan if no step qualifies.
+        """
+        beyond = self.arc_positions > arc_position
+        return float(np.mean(np.abs(self.cross_track_errors[beyond]))) if beyond.any() else math.nan
+
     def summary(self) -> dict[str, float | bool | str]:
         """Scalar figures of the run, for JSON."""
         return {
             "path": self.path_name,
             "mean_cross_track_error": self.mean_cross_track_error,
+            f"mean_cross_track_error_after_{SETTLE_ARC_POSITION:g}m": self.mean_cross_track_error_after(SETTLE_ARC_POSITION),
             "max_cross_track_error": self.max_cross_track_error,
             "duration": self.duration,
             "reached_end": self.reached_end,
@@ -116,11 +127,11 @@ class TrackingSummary:
     all_reached_end: bool
 
     def as_dict(self) -> dict[str, object]:
-        """Plain-dict form for JSON."""
+        """Plain-dict form for JSON (an undefined confidence interval, from one run, becomes None)."""
         return {
             "num_runs": self.num_runs,
             "mean_cross_track_error": self.mean,
-            "ci95": self.ci95,
+            "ci95": None if math.isnan(self.ci95) else self.ci95,
             "max_cross_track_error": self.max,
             "per_run_mean_cross_track_error": list(self.per_run_mean),
             "all_reached_end": self.all_reached_end,
@@ -270,23 +281,33 @@ def plot_path_tracking(
     file = Path(file)
     file.parent.mkdir(parents=True, exist_ok=True)
 
-    fig = Figure(figsize=(10.0, 7.0), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax_xy, ax_err = fig.subplots(2, 1, height_ratios=(1.4, 1.0))
-
     target = path.position(path.sample_parameters(800))
+    everything = np.concatenate([target] + [run.positions for run in runs])
+    extent = np.ptp(everything, axis=0) + 0.4  # the plot margins below
+    # Size the trajectory panel to the path's aspect ratio so an equal-aspect plot fills it.
+    width = 10.0
+    xy_height = float(np.clip(0.85 * width * extent[1] / extent[0], 2.0, 7.0))
+    fig = Figure(figsize=(width, xy_height + 3.4), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_xy, ax_err = fig.subplots(2, 1, height_ratios=(xy_height, 3.0))
+
     ax_xy.plot(target[:, 0], target[:, 1], ":", color="tab:green", lw=2.5, label="target path")
     for i, run in enumerate(runs):
-        ax_xy.plot(*run.positions.T, color="tab:orange", lw=1.6 if i == 0 else 0.8, alpha=1.0 if i == 0 else 0.45,
-                   label="actual trajectory" if i == 0 else None)
+        ax_xy.plot(*run.positions.T, color="tab:orange", lw=1.4 if i == 0 else 0.8, alpha=1.0 if i == 0 else 0.45,
+                   label=(f"actual trajectories ({len(runs)} runs)" if len(runs) > 1 else "actual trajectory") if i == 0 else None)
         ax_xy.plot(*run.positions[0], "o", color="tab:orange", ms=5 if i == 0 else 3, alpha=1.0 if i == 0 else 0.45)
     first = runs[0]
     travelled = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(first.positions, axis=0), axis=1))))
     marks = np.searchsorted(travelled, np.arange(0.0, travelled[-1], arrow_spacing))
     yaw, speed = first.poses[marks, 2], first.poses[marks, 3]
+    # Arrows 0.6 s of travel long (0.3 m at 0.5 m/s), drawn above the trajectories.
     ax_xy.quiver(first.poses[marks, 0], first.poses[marks, 1], speed * np.cos(yaw), speed * np.sin(yaw),
-                 color="tab:blue", angles="xy", scale_units="xy", scale=2.0, width=0.003, label="velocity")
-    ax_xy.set_aspect("equal", adjustable="datalim")
+                 color="tab:blue", angles="xy", scale_units="xy", scale=1.0 / 0.6, width=0.0035, zorder=4,
+                 label="velocity (run 0)")
+    low, high = everything.min(axis=0) - 0.2, everything.max(axis=0) + 0.2
+    ax_xy.set_xlim(low[0], high[0])
+    ax_xy.set_ylim(low[1], high[1])
+    ax_xy.set_aspect("equal", adjustable="box")
     ax_xy.set_xlabel("x (m)")
     ax_xy.set_ylabel("y (m)")
     ax_xy.grid(alpha=0.3)
