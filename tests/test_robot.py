@@ -23,6 +23,7 @@ def _build(config: str = "training") -> tuple[LeggedManipulator, mjcf.Physics]:
     physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
     robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
     robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
+    physics.forward()  # dm_control's step() assumes mj_step1 ran for the current state
     return robot, physics
 
 
@@ -102,6 +103,7 @@ def test_arm_weight_loads_trunk(training_robot):
     physics.reset()
     robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
     robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
+    physics.forward()
     for _ in range(480):
         robot.apply_action(physics, layout.default_action())
         physics.step()

@@ -12,6 +12,8 @@ placement slightly ahead of the trunk's centre so the arm's weight sits over the
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
@@ -59,6 +61,9 @@ class LeggedManipulator(composer.Entity):
         _strip_for_attachment(go2)
         base = go2.find("body", "base")
         base.freejoint.remove()  # composer's add_free_entity adds the free joint
+        # Menagerie places the trunk 0.445 m above its model origin; put it at the entity's root frame
+        # so that set_pose() positions the trunk itself.
+        base.pos = (0.0, 0.0, 0.0)
         self._base = base
 
         arm = mjcf.from_path(str(menagerie_xml(*WXAI)))
@@ -227,6 +232,26 @@ class LeggedManipulator(composer.Entity):
         return self._physics_config
 
     # -- state access ---------------------------------------------------------------------------
+    # The readers below index ``physics.data`` with ids cached once per compiled model instead of
+    # going through ``physics.bind`` (several microseconds per call, dozens of calls per control
+    # step). They keep ``mjcf.Physics``'s semantics exactly: a binding read of a derived quantity
+    # (poses, sensors, actuator forces) first runs ``physics.forward()`` when a write of qpos, qvel,
+    # ctrl, ... marked the physics dirty; reads of qpos/qvel never do. ``_synced`` does the same.
+    def _indices(self, physics: mjcf.Physics) -> "_ModelIndices":
+        """Ids of this robot's joints, actuators, trunk and sensors in ``physics``' compiled model."""
+        indices = self.__dict__.get("_model_indices")
+        if indices is None or indices.model is not physics.model.ptr:
+            indices = _ModelIndices.from_physics(self, physics)
+            self._model_indices = indices
+        return indices
+
+    @staticmethod
+    def _synced(physics: mjcf.Physics):
+        """``physics.data`` (the raw ``MjData``) after the recompute a binding read would trigger."""
+        if physics.is_dirty:
+            physics.forward()
+        return physics.data.ptr
+
     def apply_action(self, physics: mjcf.Physics, action: np.ndarray, random_state=None) -> None:
         """Sets PD targets from a normalized action of shape (19,), with validation."""
         action = np.asarray(action, dtype=np.float64)
@@ -234,7 +259,9 @@ class LeggedManipulator(composer.Entity):
             raise ValueError(f"action has shape {action.shape}, expected ({layout.NUM_ACTIONS},)")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action has non-finite entries at indices {np.flatnonzero(~np.isfinite(action)).tolist()}")
-        physics.bind(self._actuators).ctrl = layout.action_to_joint_targets(np.clip(action, -1.0, 1.0))
+        targets = layout.action_to_joint_targets(np.clip(action, -1.0, 1.0))
+        physics.data.ptr.ctrl[self._indices(physics).actuators] = targets
+        physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
 
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
         """Writes the 20 observed joint positions (and velocities) directly."""
@@ -243,15 +270,15 @@ class LeggedManipulator(composer.Entity):
 
     def joint_positions(self, physics: mjcf.Physics) -> np.ndarray:
         """Absolute joint positions (20,)."""
-        return np.array(physics.bind(self._joints).qpos)
+        return physics.data.ptr.qpos[self._indices(physics).joint_qpos]
 
     def joint_velocities(self, physics: mjcf.Physics) -> np.ndarray:
         """Joint velocities (20,)."""
-        return np.array(physics.bind(self._joints).qvel)
+        return physics.data.ptr.qvel[self._indices(physics).joint_dof]
 
     def base_rotation(self, physics: mjcf.Physics) -> np.ndarray:
         """Trunk rotation matrix (3, 3), body to world."""
-        return np.array(physics.bind(self._base).xmat).reshape(3, 3)
+        return self._synced(physics).xmat[self._indices(physics).base].reshape(3, 3).copy()
 
     def projected_gravity(self, physics: mjcf.Physics) -> np.ndarray:
         """Unit gravity direction expressed in the trunk frame (0, 0, -1 when level)."""
@@ -259,24 +286,141 @@ class LeggedManipulator(composer.Entity):
 
     def base_angular_velocity(self, physics: mjcf.Physics) -> np.ndarray:
         """Gyro reading (trunk frame, rad/s)."""
-        return np.array(physics.bind(self._gyro).sensordata)
+        return self._synced(physics).sensordata[self._indices(physics).gyro]
 
     def base_linear_velocity(self, physics: mjcf.Physics) -> np.ndarray:
         """Velocimeter reading at the IMU (trunk frame, m/s)."""
-        return np.array(physics.bind(self._velocimeter).sensordata)
+        return self._synced(physics).sensordata[self._indices(physics).velocimeter]
 
     def base_position(self, physics: mjcf.Physics) -> np.ndarray:
         """Trunk position in the world (m)."""
-        return np.array(physics.bind(self._base).xpos)
+        return self._synced(physics).xpos[self._indices(physics).base].copy()
 
     def foot_contact_forces(self, physics: mjcf.Physics) -> np.ndarray:
         """Normal contact force on each foot FL, FR, RL, RR (N), from touch sensors."""
-        return np.array([physics.bind(s).sensordata[0] for s in self._foot_touch])
+        return self._synced(physics).sensordata[self._indices(physics).foot_touch]
 
     def ee_pose_in_base(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
         """Gripper-tip position (3,) and quaternion (w, x, y, z) in the trunk frame."""
-        return np.array(physics.bind(self._ee_pos_sensor).sensordata), np.array(
-            physics.bind(self._ee_quat_sensor).sensordata
+        sensordata = self._synced(physics).sensordata
+        indices = self._indices(physics)
+        return sensordata[indices.ee_pos], sensordata[indices.ee_quat]
+
+    def actuator_forces(self, physics: mjcf.Physics) -> np.ndarray:
+        """Actuator (PD) forces (19,), in ``layout.ACTUATED_JOINT_NAMES`` order (N m, N)."""
+        return self._synced(physics).actuator_force[self._indices(physics).actuators]
+
+    @staticmethod
+    def read_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]") -> "RobotStateBatch":
+        """The raw state of several robots (one per physics) in one pass, stacked over envs.
+
+        Every row holds exactly what the single-env readers above return for that env.
+        """
+        count = len(robots)
+        qpos, qvel = np.empty((count, layout.NUM_JOINTS)), np.empty((count, layout.NUM_JOINTS))
+        xmat, xpos = np.empty((count, 9)), np.empty((count, 3))
+        sensors = np.empty((count, _SENSOR_COLUMNS.stop))
+        torque = np.empty((count, layout.NUM_ACTIONS))
+        for k, (robot, env_physics) in enumerate(zip(robots, physics)):
+            indices = robot._indices(env_physics)
+            data = robot._synced(env_physics)
+            np.take(data.qpos, indices.joint_qpos, out=qpos[k])
+            np.take(data.qvel, indices.joint_dof, out=qvel[k])
+            xmat[k] = data.xmat[indices.base]
+            xpos[k] = data.xpos[indices.base]
+            np.take(data.sensordata, indices.sensors, out=sensors[k])
+            np.take(data.actuator_force, indices.actuators, out=torque[k])
+        columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
+        return RobotStateBatch(
+            qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque, **columns
+        )
+
+
+#: Columns of the sensor block read by :meth:`LeggedManipulator.read_batch` (field name -> columns).
+_SENSOR_LAYOUT: dict[str, slice] = {
+    "gyro": slice(0, 3),
+    "velocimeter": slice(3, 6),
+    "foot_touch": slice(6, 10),
+    "ee_pos": slice(10, 13),
+    "ee_quat": slice(13, 17),
+}
+_SENSOR_COLUMNS = slice(0, 17)
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotStateBatch:
+    """Raw state of N robots (leading env axis), as the single-env readers return it row by row."""
+
+    qpos: np.ndarray  # (N, 20) joint positions
+    qvel: np.ndarray  # (N, 20) joint velocities
+    rotation: np.ndarray  # (N, 3, 3) trunk rotation, body to world
+    base_position: np.ndarray  # (N, 3) trunk position (world)
+    gyro: np.ndarray  # (N, 3) base angular velocity (trunk frame)
+    velocimeter: np.ndarray  # (N, 3) base linear velocity (trunk frame)
+    foot_touch: np.ndarray  # (N, 4) foot normal forces
+    ee_pos: np.ndarray  # (N, 3) gripper tip position (trunk frame)
+    ee_quat: np.ndarray  # (N, 4) gripper tip orientation (trunk frame)
+    torque: np.ndarray  # (N, 19) actuator forces
+
+    def observations(self) -> dict[str, np.ndarray]:
+        """Every :class:`LeggedManipulatorObservables` value, by observable name, stacked over envs."""
+        return {
+            "joint_pos": self.qpos - layout.DEFAULT_JOINT_POS,
+            "joint_vel": self.qvel,
+            "base_ang_vel": self.gyro,
+            "projected_gravity": -self.rotation[:, 2, :],
+            "base_lin_vel": self.velocimeter,
+            "base_height": self.base_position[:, 2:3],
+            "foot_contact_force": self.foot_touch,
+            "ee_pos": self.ee_pos,
+            "ee_quat": self.ee_quat,
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class _ModelIndices:
+    """Where a :class:`LeggedManipulator`'s quantities live in one compiled model's arrays.
+
+    Sensor entries are index arrays (not slices) so that every read returns a fresh copy.
+    """
+
+    model: object  # the ``mujoco.MjModel`` these ids belong to
+    joint_qpos: np.ndarray
+    joint_dof: np.ndarray
+    actuators: np.ndarray
+    base: int
+    gyro: np.ndarray
+    velocimeter: np.ndarray
+    foot_touch: np.ndarray
+    ee_pos: np.ndarray
+    ee_quat: np.ndarray
+    sensors: np.ndarray  # all of the above sensor entries, in ``_SENSOR_LAYOUT`` order
+
+    @classmethod
+    def from_physics(cls, robot: "LeggedManipulator", physics: mjcf.Physics) -> "_ModelIndices":
+        """Looks the ids up once through ``physics.bind``."""
+        model = physics.model
+
+        def sensor(element: mjcf.Element) -> np.ndarray:
+            sensor_id = int(physics.bind(element).element_id)
+            start = int(model.sensor_adr[sensor_id])
+            return np.arange(start, start + int(model.sensor_dim[sensor_id]))
+
+        sensors = {
+            "gyro": sensor(robot._gyro),
+            "velocimeter": sensor(robot._velocimeter),
+            "foot_touch": np.array([sensor(s)[0] for s in robot._foot_touch]),
+            "ee_pos": sensor(robot._ee_pos_sensor),
+            "ee_quat": sensor(robot._ee_quat_sensor),
+        }
+        return cls(
+            model=model.ptr,
+            joint_qpos=np.array(physics.bind(robot._joints).qposadr),
+            joint_dof=np.array(physics.bind(robot._joints).dofadr),
+            actuators=np.array(physics.bind(robot._actuators).element_id),
+            base=int(physics.bind(robot._base).element_id),
+            sensors=np.concatenate([sensors[name] for name in _SENSOR_LAYOUT]),
+            **sensors,
         )
 
 
@@ -300,7 +444,11 @@ def _is_visual(geom: mjcf.Element) -> bool:
 
 
 class LeggedManipulatorObservables(composer.Observables):
-    """Proprioceptive observables of the legged manipulator (float64, as composer emits them)."""
+    """Proprioceptive observables of the legged manipulator (float64, as composer emits them).
+
+    :meth:`RobotStateBatch.observations` computes the same values for many envs at once
+    (tests/test_batched_env.py checks that both agree bit for bit).
+    """
 
     _entity: LeggedManipulator
 
@@ -312,12 +460,12 @@ class LeggedManipulatorObservables(composer.Observables):
     @composer.observable
     def joint_vel(self):
         """Joint velocities (20)."""
-        return observable.MJCFFeature("qvel", self._entity.joints)
+        return observable.Generic(self._entity.joint_velocities)
 
     @composer.observable
     def base_ang_vel(self):
         """Gyro, trunk frame (3)."""
-        return observable.MJCFFeature("sensordata", self._entity._gyro)
+        return observable.Generic(self._entity.base_angular_velocity)
 
     @composer.observable
     def projected_gravity(self):
@@ -327,7 +475,7 @@ class LeggedManipulatorObservables(composer.Observables):
     @composer.observable
     def base_lin_vel(self):
         """Trunk linear velocity, trunk frame (3); for rewards, not for the policy."""
-        return observable.MJCFFeature("sensordata", self._entity._velocimeter)
+        return observable.Generic(self._entity.base_linear_velocity)
 
     @composer.observable
     def base_height(self):
@@ -342,12 +490,12 @@ class LeggedManipulatorObservables(composer.Observables):
     @composer.observable
     def ee_pos(self):
         """Gripper tip position in the trunk frame (3)."""
-        return observable.MJCFFeature("sensordata", self._entity._ee_pos_sensor)
+        return observable.Generic(lambda physics: self._entity.ee_pose_in_base(physics)[0])
 
     @composer.observable
     def ee_quat(self):
         """Gripper tip orientation (w, x, y, z) in the trunk frame (4)."""
-        return observable.MJCFFeature("sensordata", self._entity._ee_quat_sensor)
+        return observable.Generic(lambda physics: self._entity.ee_pose_in_base(physics)[1])
 
     @property
     def proprioception(self) -> list:

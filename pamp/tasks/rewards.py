@@ -123,6 +123,11 @@ def feet_slide(foot_speeds: np.ndarray, in_contact: np.ndarray) -> np.ndarray:
     return np.sum(np.asarray(foot_speeds) * in_contact, axis=-1)
 
 
+def cart_height_violation(handle_height: np.ndarray, nominal: float, tolerance: float) -> np.ndarray:
+    """1 where the cart's handle is more than ``tolerance`` off its resting height (lifted or tipped cart)."""
+    return (np.abs(np.asarray(handle_height) - nominal) > tolerance).astype(np.float64)
+
+
 def weighted_sum(terms: Mapping[str, np.ndarray], weights: Mapping[str, float], dt: float) -> np.ndarray:
     """dt * sum_i w_i * term_i, checking that every weighted term exists."""
     missing = sorted(set(weights) - set(terms))

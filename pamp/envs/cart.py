@@ -1,0 +1,84 @@
+"""The stage-2 cart-pushing env as a batched TorchRL env."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torchrl.envs import EnvBase
+
+from pamp import physics as pamp_physics
+from pamp.envs.factory import make_batched_env
+from pamp.tasks.cart_pushing import CartCurriculum, CartOverrides, CartPushingConfig, CartPushingTask, CommandCallable
+
+
+def _per_env_sources(
+    command_source: CommandCallable | Sequence[CommandCallable] | None, num_envs: int
+) -> list[CommandCallable | None]:
+    """One command source per env (a stateful controller must not be shared between envs)."""
+    if command_source is None:
+        return [None] * num_envs
+    if callable(command_source):
+        if num_envs != 1:
+            raise ValueError(
+                f"a single command_source drives one env, got num_envs={num_envs}; pass a sequence of "
+                f"{num_envs} sources (one controller per env)"
+            )
+        return [command_source]
+    sources = list(command_source)
+    if len(sources) != num_envs or not all(callable(s) for s in sources):
+        raise ValueError(
+            f"command_source must be a callable or a sequence of {num_envs} callables, got {command_source!r}"
+        )
+    return sources
+
+
+def make_cart_env(
+    num_envs: int = 1,
+    *,
+    physics: str | pamp_physics.PhysicsConfig = "training",
+    config: CartPushingConfig | None = None,
+    curriculum: CartCurriculum | None = None,
+    overrides: CartOverrides | None = None,
+    seed: int | None = 0,
+    physics_threads: int = 1,
+    device: str | torch.device = "cpu",
+    command_source: CommandCallable | Sequence[CommandCallable] | None = None,
+) -> EnvBase:
+    """Batched stage-2 env (``SerialEnv`` of :class:`~pamp.tasks.cart_pushing.CartPushingTask`).
+
+    Output keys: ``"observation"`` (83-d policy input, :data:`~pamp.tasks.cart_pushing.CART_OBSERVATION`),
+    ``("robot", ...)`` ground-truth state for the AMP projection (``base_ang_vel``, ``joint_pos``,
+    ``joint_vel``, ``projected_gravity``, ``ee_pos``, ``ee_quat``), ``("commands", ...)`` (``lin_vel``,
+    ``yaw_rate``, ``heading``, ``ee_pos``, ``ee_quat``, ``num_clipped``), ``("reward_terms", NAME)``,
+    ``("metrics", NAME)``, ``"cart_pose"`` (x, y, yaw, forward speed) and ``"curriculum_stage"``.
+
+    ``curriculum`` is shared by all envs (one is made when None): keep a handle on it to save
+    ``curriculum.state_dict()`` with checkpoints. The envs therefore run in this process
+    (:func:`~pamp.envs.make_batched_env` without ``parallel``: worker processes would each advance a
+    copy); ``physics_threads`` threads step their physics. ``overrides`` fix the robustness-sweep
+    parameters. ``command_source`` replaces sampled commands: a callable ``CartPose -> (v, w)`` for one
+    env, or a sequence of one per env (a :class:`pamp.control.StanleyController` is one). The tasks
+    are ``env.base_env.tasks`` (``env.base_env.task`` for one env).
+    """
+    config = config if config is not None else CartPushingConfig()
+    curriculum = curriculum if curriculum is not None else CartCurriculum()
+    if not isinstance(curriculum, CartCurriculum):
+        raise TypeError(f"curriculum must be a CartCurriculum, got {type(curriculum).__name__}")
+    if overrides is not None and not isinstance(overrides, CartOverrides):
+        raise TypeError(f"overrides must be a CartOverrides or None, got {type(overrides).__name__}")
+    if not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs={num_envs!r} must be a positive int")
+    sources = _per_env_sources(command_source, num_envs)
+    physics_config = pamp_physics.get_physics_config(physics)
+    return make_batched_env(
+        lambda i: CartPushingTask(
+            config, physics_config=physics_config, curriculum=curriculum, overrides=overrides, command_source=sources[i]
+        ),
+        # The task ends each episode at its curriculum stage's length; composer's limit is the longest.
+        time_limit=curriculum.config.max_episode_length,
+        num_envs=num_envs,
+        seed=seed,
+        physics_threads=physics_threads,
+        device=device,
+    )

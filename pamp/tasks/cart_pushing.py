@@ -1,0 +1,1232 @@
+"""Stage-2 MDP: pushing the shopping cart with the gripper closed on its handle, on flat ground.
+
+The paper's section "Loco-Manipulation Policy with Partial Adversarial Motion Priors": the task
+reward (its commented-out full reward ``eq:full_reward``, every term reported separately under
+``reward_terms/NAME``), a curriculum from straight-line pushing with short episodes to curved
+pushing with long ones, and the stage-1 domain randomization plus the cart's mass and wheel
+damping. Terrain is removed (flat floor), as in the paper.
+
+Commands are for the **cart**: forward speed v in {0} U [0.1, 1.0] m/s and yaw rate w in
+[-0.8, 0.8] rad/s (the ranges of :mod:`pamp.control.config`, shared with the Stanley controller),
+plus a heading target that integrates the yaw-rate command (see :class:`CartCommand`). Commands
+are sampled, or taken each control step from an external :class:`pamp.control.CommandSource`
+(:meth:`CartPushingTask.set_command_source`), the path-tracking interface.
+
+Observation (:data:`CART_OBSERVATION`, 83 entries) = the stage-1 77-d layout, read for the cart,
+plus the cart state relative to the robot (the paper assumes reliable cart position estimation):
+
+====================  =======  ====  ============================================================
+component             indices  size  meaning in stage 2
+====================  =======  ====  ============================================================
+joint_pos             0:20     20    as stage 1
+joint_vel             20:40    20    as stage 1
+projected_gravity     40:43    3     as stage 1
+base_ang_vel          43:46    3     as stage 1
+lin_vel_cmd           46:48    2     (v_cmd, 0): cart forward-speed command
+yaw_rate_cmd          48:49    1     cart yaw-rate command
+heading_cmd           49:51    2     sin, cos of (heading target - cart yaw)
+ee_pos_cmd            51:54    3     grasp point on the handle, trunk frame
+ee_quat_cmd           54:58    4     grasp orientation on the handle, trunk frame (w, x, y, z)
+prev_action           58:77    19    as stage 1
+cart_pos              77:79    2     cart frame origin - trunk, in the robot's heading frame (m)
+cart_yaw              79:81    2     sin, cos of (cart yaw - robot yaw)
+cart_vel              81:83    2     cart forward speed (m/s), cart yaw rate (rad/s)
+====================  =======  ====  ============================================================
+
+Noise on the cart entries (the paper gives none): 0.02 m, 0.05 and 0.1 (m/s, rad/s), a
+position estimate's and the base velocity command's scale.
+
+Grasp. The WidowX AI jaws close along the gripper's y axis, which the default arm pose (roll pi/2)
+points up: the jaws close on the horizontal bar from above and below. The bar sits between the
+finger pads, between the palm (its face at 0.081 m along the gripper's approach axis x in Menagerie's
+``link_6``) and the fingertip hooks (from 0.141 m; their gap is 2 q, narrower than the 22 mm bar for
+any q below 11 mm): pushing and pulling along the approach axis are held by form, only sideways
+(along the bar) and twisting loads by friction. The grasp point is therefore the bar centre
+:data:`GRASP_DEPTH` behind the tip site ``ee_gripper_link`` (0.156 m). The handle contact gets
+condim 4 (:data:`HANDLE_CONDIM`): see the constant for what it does and does not buy.
+
+Reset. The robot stands in its settled stance (simulated once, nominal parameters) plus the
+randomized leg offsets, lowest foot on the floor, at a random yaw; the cart stands in front, its
+handle at a pose drawn from :class:`GraspResetConfig`. A damped Gauss-Newton IK on MuJoCo's site
+Jacobian puts the tip on the grasp pose, the carriages close until their pads touch the bar, and
+the arm's PD targets carry gravity compensation, so :attr:`CartPushingTask.holding_action` holds
+the handle standing still (tests/test_cart_pushing.py: 3 s, randomized).
+
+Pushing force. Rolling the cart at v against its wheel damping d takes 4 d v / r^2 (r = 0.04 m):
+12.5 N at 1 m/s with the nominal 0.005 N m s/rad, 50 N at the sweep's 0.02 (a 3 N push has a
+terminal speed of only 0.24 m/s). The 19 kg robot's feet give at least 37 N of traction at the
+lowest randomized friction (0.2) and the arm pushes along its approach axis by form closure, so
+1 m/s is feasible with the nominal cart; no change to the cart was needed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, Callable, Mapping
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+from dm_control.composer.observation import observable
+
+from pamp import physics as pamp_physics
+from pamp.control.config import V_CMD_MAX, V_CMD_MIN, YAW_RATE_CMD_MAX, YAW_RATE_CMD_MIN, CartPose
+from pamp.props.cart import DEFAULT_WHEEL_DAMPING, FRAME_HALF_WIDTH, HANDLE_X, REAR_AXLE_X, ShoppingCart
+from pamp.robots import layout
+from pamp.tasks import rewards
+from pamp.tasks.base import SPAWN_HEIGHT, RobotTask, make_floor
+from pamp.tasks.geometry import quat_conjugate, quat_distance, quat_from_euler, quat_multiply, wrap_angle
+from pamp.tasks.locomotion import TRACKING_METRICS, TerminationConfig
+from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationComponent, ObservationLayout
+from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
+
+#: Stage-2 task reward weights: the paper's commented-out full reward (eq:full_reward) for every
+#: term it weights. Three terms of the typeset r_task have no weight there; ours:
+#: ``foot_contact_force`` and ``mechanical_power`` keep their stage-1 weights (same terms, same
+#: scale), ``gripper_closure`` (exp(-40 q_grip), ~0.8 with the bar clamped) gets 10, the
+#: weight of its sibling arm-tracking term ``track_ee_ori``.
+CART_REWARD_WEIGHTS: dict[str, float] = {
+    "track_lin_vel": 65.0,
+    "track_yaw_rate": 7.5,
+    "track_heading": 6.0,
+    "track_ee_pos": 20.0,
+    "track_ee_ori": 10.0,
+    "termination": -1.0,
+    "action_rate": -0.35,
+    "torque": -5.0e-6,
+    "joint_acc": -1.0e-5,
+    "vertical_velocity": -1.0,
+    "hip_deviation": -2.0,
+    "joint_limit": -0.025,
+    "joint_vel": -5.0e-5,
+    "flat_orientation": 5.0,
+    "stand_still": -0.4,
+    "feet_slide": -0.25,
+    "arm_joint_vel": -0.25,
+    "cart_height": -5.0,
+    "foot_contact_force": -0.01,
+    "mechanical_power": -2.0e-5,
+    "gripper_closure": 10.0,
+}
+
+#: Per-step evaluation metrics: the stage-1 tracking errors (for the cart) plus the grasp and survival.
+CART_METRICS: tuple[str, ...] = TRACKING_METRICS + ("gripper_handle_contact", "survival")
+
+#: The failures that end an episode early (``CartPushingTask.termination_reason``).
+TERMINATION_REASONS: tuple[str, ...] = ("robot_fall", "grasp_lost", "cart_tipped")
+
+#: The stage-2 policy observation (83 entries; the table in the module docstring).
+CART_OBSERVATION: ObservationLayout = LOCOMOTION_OBSERVATION.extend(
+    ObservationComponent("cart_pos", 2, 0.02),
+    ObservationComponent("cart_yaw", 2, 0.05),
+    ObservationComponent("cart_vel", 2, 0.1),
+)
+
+#: Bar centre behind the gripper tip site along the approach axis (m): midway between the palm
+#: face (0.081 + bar radius) and the fingertip hooks (0.141 - bar radius) of Menagerie's link_6.
+GRASP_DEPTH = 0.045
+#: Where the bar centre may be, along the approach axis from the tip site (m), for the bar to count
+#: as between the jaws: from the palm face (-0.075) to the fingertip hooks (-0.015).
+JAW_REGION = (-0.075, -0.015)
+#: Distance of each jaw's pad face from the gripper's centre plane with the carriages shut (m):
+#: Menagerie's pads sit 0.01436 m inboard of their carriage (at +-0.023 m), 0.005 m half-thick.
+JAW_FACE_OFFSET = 0.023 - 0.01436 - 0.005
+#: Half-length of the handle bar (m): the gripper past it has slid off the end.
+HANDLE_HALF_LENGTH = FRAME_HALF_WIDTH
+#: Gripper orientation in the handle frame (x forward, y along the bar, z up): roll pi/2, so the
+#: jaw axis (gripper y) is vertical and the approach axis (gripper x) points forward.
+GRASP_QUAT: np.ndarray = quat_from_euler(np.pi / 2, 0.0, 0.0)
+GRASP_QUAT.setflags(write=False)
+#: Contact dimensionality of the handle (MuJoCo uses the larger condim of a pair, so this sets the
+#: finger-handle contacts). condim 4 adds torsional friction about the contact normal, i.e. about the
+#: vertical jaw axis, which condim 3 lacks entirely. Measured (robot holding, 1 N m yaw torque on the
+#: cart for 1 s): the cart turns 0.44 rad relative to the gripper with condim 3, 0.43 rad with
+#: condim 4 at 0.01 m; holding 1 N m needs ~0.1 m, a contact patch no pad on a 22 mm bar has. So
+#: the single-gripper grasp stays close to a pivot about the jaw axis, as a real one would: the
+#: policy steers with sideways force on the handle, 6 cm behind the rear axle the cart turns about.
+HANDLE_CONDIM = 4
+#: Handle friction (slide, torsional, rolling): torsional 0.01 m is a ~1 cm rubber-pad patch
+#: (MuJoCo's default 0.005 m is for hard point contacts).
+HANDLE_FRICTION = (1.0, 0.01, 0.0001)
+#: A jaw within this distance of the handle (m) counts as touching it (see ``_holds_handle``): the
+#: jaws bounce by a millimetre or so while the robot settles, without letting go.
+GRASP_CONTACT_DISTANCE = 0.002
+#: Foot touch force (N) above which a foot counts as in contact (feet-slide term).
+FOOT_CONTACT_THRESHOLD = 1.0
+#: IK convergence tolerance on the position (m) and orientation (rad) residuals, and the residual
+#: beyond which a reset is refused (the sampled relative pose is out of the arm's reach).
+_IK_TOLERANCE = 1e-5
+_IK_MAX_RESIDUAL = 5e-3
+_IK_ITERATIONS = 30
+_IK_DAMPING = 1e-3
+#: Nominal stance: the robot alone holding the default pose settles within this time (s).
+_STANCE_SETTLE_TIME = 1.5
+_FINGER_INDICES = tuple(layout.JOINT_NAMES.index(n) for n in layout.FINGER_JOINT_NAMES)
+#: Where the cart waits while the nominal stance is simulated (m): far enough not to touch anything.
+_CART_PARKING_X = 50.0
+
+
+def _check_interval(owner: str, name: str, interval: tuple[float, float], *, nonnegative: bool = False) -> None:
+    low, high = interval
+    if not (np.isfinite(low) and np.isfinite(high)) or low > high:
+        raise ValueError(f"{owner}.{name}={interval} must be finite with low <= high")
+    if nonnegative and low < 0:
+        raise ValueError(f"{owner}.{name}={interval} must be non-negative")
+
+
+# ============================================================================================ config
+
+
+@dataclass(frozen=True)
+class CartCommandConfig:
+    """Cart command ranges (the policy's, :mod:`pamp.control.config`) and resampling."""
+
+    lin_vel: tuple[float, float] = (V_CMD_MIN, V_CMD_MAX)  # m/s, plus the zero command below
+    zero_velocity_probability: float = 0.1  # share of "stand still" commands (v = w = 0)
+    #: Sampled |w| is capped by the curriculum stage; commands (sampled or external) are clipped
+    #: to this policy range.
+    yaw_rate: tuple[float, float] = (YAW_RATE_CMD_MIN, YAW_RATE_CMD_MAX)
+    resampling_time: tuple[float, float] = (4.0, 8.0)  # s
+    #: The heading target integrates the yaw-rate command but stays within this much of the cart's
+    #: yaw (rad), so a cart that falls behind is not asked to catch up an unbounded angle.
+    max_heading_lag: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("lin_vel", "yaw_rate", "resampling_time"):
+            _check_interval("CartCommandConfig", name, getattr(self, name))
+        if self.lin_vel[0] < 0:
+            raise ValueError(f"CartCommandConfig.lin_vel={self.lin_vel} must be non-negative (forward only)")
+        if not self.yaw_rate[0] <= 0.0 <= self.yaw_rate[1]:
+            raise ValueError(f"CartCommandConfig.yaw_rate={self.yaw_rate} must contain 0")
+        if not 0.0 <= self.zero_velocity_probability <= 1.0:
+            raise ValueError(
+                f"CartCommandConfig.zero_velocity_probability={self.zero_velocity_probability} not in [0, 1]"
+            )
+        if self.resampling_time[0] <= 0 or self.max_heading_lag <= 0:
+            raise ValueError(
+                f"CartCommandConfig.resampling_time={self.resampling_time} and max_heading_lag="
+                f"{self.max_heading_lag} must be positive"
+            )
+
+
+@dataclass(frozen=True)
+class GraspResetConfig:
+    """Range of the handle pose relative to the robot at reset (robot heading frame).
+
+    The centre (0.405, 0, -) is the default arm pose's grasp point: the gripper tip at 0.45 m in front
+    of the trunk (``pamp.robots.layout``) minus :data:`GRASP_DEPTH`; the handle height is the cart's.
+    """
+
+    handle_x: tuple[float, float] = (0.38, 0.43)  # m ahead of the trunk
+    handle_y: tuple[float, float] = (-0.03, 0.03)  # m
+    relative_yaw: tuple[float, float] = (-0.1, 0.1)  # rad, cart yaw - robot yaw
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _check_interval("GraspResetConfig", f.name, getattr(self, f.name))
+
+
+@dataclass(frozen=True)
+class CartRandomizationConfig:
+    """Cart parameters drawn at every reset on top of the stage-1 table (the paper gives no ranges).
+
+    Around the nominal 3 kg cart and 0.005 N m s/rad wheels, inside the robustness sweep's
+    0.5-1.5 x and 0-0.02 N m s/rad, so the sweep also tests generalisation.
+    """
+
+    cart_mass_scale: tuple[float, float] = (0.8, 1.2)
+    wheel_damping: tuple[float, float] = (0.0, 0.01)  # N m s/rad
+
+    def __post_init__(self) -> None:
+        _check_interval("CartRandomizationConfig", "cart_mass_scale", self.cart_mass_scale, nonnegative=True)
+        _check_interval("CartRandomizationConfig", "wheel_damping", self.wheel_damping, nonnegative=True)
+        if self.cart_mass_scale[0] <= 0:
+            raise ValueError(f"CartRandomizationConfig.cart_mass_scale={self.cart_mass_scale} must be positive")
+
+
+@dataclass(frozen=True)
+class CartOverrides:
+    """Fixed values for the paper's robustness sweep; ``None`` leaves a parameter randomized.
+
+    The sweep's ranges: slide friction 0.0-2.0 (feet and floor, ``geom_friction[0]``), robot mass
+    scale 0.5-1.5 (every robot body's mass and inertia, replacing the per-link randomization),
+    cart mass scale 0.5-1.5 and wheel damping 0.0-0.02 N m s/rad. Everything else stays randomized.
+    """
+
+    slide_friction: float | None = None
+    robot_mass_scale: float | None = None
+    cart_mass_scale: float | None = None
+    wheel_damping: float | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"CartOverrides.{f.name} must be a real number or None, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"CartOverrides.{f.name} must be finite, got {value!r}")
+            if f.name.endswith("mass_scale") and value <= 0:
+                raise ValueError(f"CartOverrides.{f.name} must be positive, got {value!r}")
+            if value < 0:
+                raise ValueError(f"CartOverrides.{f.name} must be non-negative, got {value!r}")
+
+
+@dataclass(frozen=True)
+class CartTerminationConfig:
+    """When a cart-pushing episode ends early."""
+
+    robot: TerminationConfig = field(default_factory=TerminationConfig)  # the stage-1 fall criteria
+    #: No grasp (no jaw touching the bar, or the bar out of the jaws) for longer than this ends the
+    #: episode (s); a few control steps of slip are forgiven. The paper's most common failure.
+    max_contact_loss_time: float = 0.25
+    #: Handle height off its nominal value (lifted or tipped cart, m), and cart tilt (rad).
+    max_handle_height_deviation: float = 0.10
+    max_cart_tilt: float = 0.5
+
+    def __post_init__(self) -> None:
+        if (
+            self.max_contact_loss_time < 0
+            or self.max_handle_height_deviation <= 0
+            or not 0 < self.max_cart_tilt < np.pi
+        ):
+            raise ValueError(f"termination thresholds invalid: {self}")
+
+
+@dataclass(frozen=True)
+class CurriculumStage:
+    """One curriculum stage: episode length (s) and the largest sampled |yaw rate| (0 = straight)."""
+
+    name: str
+    episode_length: float
+    max_yaw_rate: float
+
+    def __post_init__(self) -> None:
+        if self.episode_length <= 0:
+            raise ValueError(f"CurriculumStage {self.name!r}: episode_length={self.episode_length} must be positive")
+        if not 0.0 <= self.max_yaw_rate <= YAW_RATE_CMD_MAX:
+            raise ValueError(
+                f"CurriculumStage {self.name!r}: max_yaw_rate={self.max_yaw_rate} must lie in [0, {YAW_RATE_CMD_MAX}]"
+            )
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """The paper's stage-2 curriculum: straight pushing in short episodes, then curves in long ones.
+
+    The paper gives no numbers. Ours: 10 s straight, then 20 s (the evaluation length) with the full
+    yaw-rate range. A stage is passed when, over its last ``window`` finished episodes, at least
+    ``min_success_rate`` survived with a mean cart linear-velocity error of at most
+    ``max_lin_vel_error`` m/s.
+    """
+
+    stages: tuple[CurriculumStage, ...] = (
+        CurriculumStage("straight", episode_length=10.0, max_yaw_rate=0.0),
+        CurriculumStage("curved", episode_length=20.0, max_yaw_rate=YAW_RATE_CMD_MAX),
+    )
+    window: int = 100
+    min_success_rate: float = 0.8
+    max_lin_vel_error: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not self.stages or not all(isinstance(s, CurriculumStage) for s in self.stages):
+            raise ValueError(
+                f"CurriculumConfig.stages must be a non-empty tuple of CurriculumStage, got {self.stages!r}"
+            )
+        if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
+            raise ValueError(f"CurriculumConfig.window={self.window!r} must be an int >= 1")
+        if not 0.0 <= self.min_success_rate <= 1.0:
+            raise ValueError(f"CurriculumConfig.min_success_rate={self.min_success_rate} must be in [0, 1]")
+        if self.max_lin_vel_error <= 0:
+            raise ValueError(f"CurriculumConfig.max_lin_vel_error={self.max_lin_vel_error} must be positive")
+
+    @property
+    def max_episode_length(self) -> float:
+        """The longest episode of any stage (s): the composer time limit of the env."""
+        return max(s.episode_length for s in self.stages)
+
+
+class CartCurriculum:
+    """Stage of the cart-pushing curriculum, advanced from finished episodes (numpy only).
+
+    One instance may be shared by every env of a batch (``make_cart_env`` does), so the whole batch
+    moves on together; save it with checkpoints through :meth:`state_dict`.
+    """
+
+    def __init__(self, config: CurriculumConfig | None = None, stage_index: int = 0) -> None:
+        self._config = config if config is not None else CurriculumConfig()
+        if not isinstance(self._config, CurriculumConfig):
+            raise TypeError(f"config must be a CurriculumConfig, got {type(self._config).__name__}")
+        self._set_stage(stage_index)
+
+    def _set_stage(self, stage_index: int) -> None:
+        if isinstance(stage_index, bool) or not isinstance(stage_index, (int, np.integer)):
+            raise TypeError(f"stage_index must be an int, got {stage_index!r}")
+        if not 0 <= stage_index < len(self._config.stages):
+            raise ValueError(f"stage_index={stage_index} must lie in [0, {len(self._config.stages)})")
+        self._stage_index = int(stage_index)
+        self._successes: list[bool] = []
+
+    @property
+    def config(self) -> CurriculumConfig:
+        """The stages and the promotion criterion."""
+        return self._config
+
+    @property
+    def stage_index(self) -> int:
+        """Index of the current stage."""
+        return self._stage_index
+
+    @property
+    def stage(self) -> CurriculumStage:
+        """The current stage."""
+        return self._config.stages[self._stage_index]
+
+    @property
+    def success_rate(self) -> float:
+        """Share of successful episodes in the current window (nan before the first episode)."""
+        return float(np.mean(self._successes)) if self._successes else float("nan")
+
+    def record_episode(self, survived: bool, mean_lin_vel_error: float) -> bool:
+        """Adds one finished episode; returns whether it moved the curriculum to the next stage."""
+        if not math.isfinite(mean_lin_vel_error) or mean_lin_vel_error < 0:
+            raise ValueError(f"mean_lin_vel_error={mean_lin_vel_error!r} must be finite and >= 0")
+        cfg = self._config
+        self._successes.append(bool(survived) and mean_lin_vel_error <= cfg.max_lin_vel_error)
+        self._successes = self._successes[-cfg.window :]
+        last_stage = self._stage_index == len(cfg.stages) - 1
+        if not last_stage and len(self._successes) == cfg.window and self.success_rate >= cfg.min_success_rate:
+            self._set_stage(self._stage_index + 1)
+            return True
+        return False
+
+    def state_dict(self) -> dict[str, Any]:
+        """Stage and the current window, as plain Python values (safe for ``torch.load(weights_only=True)``)."""
+        return {
+            "stage_names": [s.name for s in self._config.stages],
+            "stage_index": self._stage_index,
+            "successes": list(self._successes),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restores a :meth:`state_dict` taken from a curriculum with the same stages."""
+        missing = {"stage_names", "stage_index", "successes"} - set(state)
+        if missing:
+            raise KeyError(f"curriculum state is missing keys {sorted(missing)}")
+        names = [s.name for s in self._config.stages]
+        if list(state["stage_names"]) != names:
+            raise ValueError(f"curriculum state has stages {list(state['stage_names'])}, this curriculum has {names}")
+        successes = list(state["successes"])
+        if len(successes) > self._config.window or not all(isinstance(s, bool) for s in successes):
+            raise ValueError(
+                f"curriculum state successes must be at most {self._config.window} bools, got {successes!r}"
+            )
+        self._set_stage(state["stage_index"])
+        self._successes = successes
+
+
+@dataclass(frozen=True)
+class CartPushingConfig:
+    """Everything that defines the stage-2 MDP (the episode length comes from the curriculum)."""
+
+    commands: CartCommandConfig = field(default_factory=CartCommandConfig)
+    grasp: GraspResetConfig = field(default_factory=GraspResetConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    cart_randomization: CartRandomizationConfig = field(default_factory=CartRandomizationConfig)
+    termination: CartTerminationConfig = field(default_factory=CartTerminationConfig)
+    reward_weights: Mapping[str, float] = field(default_factory=lambda: dict(CART_REWARD_WEIGHTS))
+    observation_noise: bool = True
+    soft_joint_limit: float = 0.9  # as stage 1 (legged_gym's soft_dof_pos_limit)
+    #: Handle height deviation (m) that counts as a cart-height violation in the reward. Lifting the
+    #: handle 2 cm raises the rear wheels ~2 cm; pressing it 2 cm down (it is 6 cm behind the rear
+    #: axle) raises the front wheels ~15 cm.
+    cart_height_tolerance: float = 0.02
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.reward_weights) - set(CART_REWARD_WEIGHTS))
+        if unknown:
+            raise ValueError(f"reward_weights has unknown terms {unknown}; valid: {sorted(CART_REWARD_WEIGHTS)}")
+        if not 0 < self.soft_joint_limit <= 1:
+            raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
+        if self.cart_height_tolerance <= 0:
+            raise ValueError(f"cart_height_tolerance={self.cart_height_tolerance} must be positive")
+
+
+# ============================================================================================ commands
+
+
+@dataclass
+class CartCommand:
+    """The current cart command: forward speed (m/s), yaw rate (rad/s), world heading target (rad).
+
+    The heading target starts at the cart's yaw and integrates the yaw-rate command every control
+    step, clamped to ``CartCommandConfig.max_heading_lag`` around the cart's yaw.
+    """
+
+    speed: float
+    yaw_rate: float
+    heading: float
+
+
+def sample_cart_command(
+    config: CartCommandConfig, max_yaw_rate: float, rng: np.random.RandomState
+) -> tuple[float, float]:
+    """Draws (speed, yaw rate): stand still (0, 0), or a forward speed with |w| <= max_yaw_rate."""
+    if rng.uniform() < config.zero_velocity_probability:
+        return 0.0, 0.0
+    low, high = max(config.yaw_rate[0], -max_yaw_rate), min(config.yaw_rate[1], max_yaw_rate)
+    yaw_rate = float(rng.uniform(low, high)) if high > low else 0.0
+    return float(rng.uniform(*config.lin_vel)), yaw_rate
+
+
+def clip_cart_command(config: CartCommandConfig, speed: float, yaw_rate: float) -> tuple[float, float, bool]:
+    """(speed, yaw rate) clipped to the policy's range [0, v_max] x [w_min, w_max], and whether it was clipped."""
+    clipped_speed = float(np.clip(speed, 0.0, config.lin_vel[1]))
+    clipped_yaw_rate = float(np.clip(yaw_rate, *config.yaw_rate))
+    return clipped_speed, clipped_yaw_rate, (clipped_speed != speed or clipped_yaw_rate != yaw_rate)
+
+
+CommandCallable = Callable[[CartPose], "tuple[float, float]"]
+
+
+# ============================================================================================ task
+
+
+@dataclass(frozen=True)
+class _Stance:
+    """The robot's settled standing state under its default PD targets (nominal parameters)."""
+
+    height: float  # trunk height (m)
+    tilt_quat: np.ndarray  # trunk orientation with its yaw removed
+    leg_qpos: np.ndarray  # (12,)
+
+
+@dataclass(frozen=True)
+class _CartKinematics:
+    """The cart's planar state (world frame) and its height/tilt, for one physics state."""
+
+    x: float
+    y: float
+    yaw: float
+    speed: float  # along the heading (m/s)
+    skid: float  # sideways velocity of the rear-axle midpoint (m/s)
+    yaw_rate: float  # rad/s
+    tilt: float  # angle of the cart's up axis from the vertical (rad)
+    handle_height: float  # m above the floor
+
+
+def _sensor_slice(physics: mjcf.Physics, sensor: mjcf.Element) -> slice:
+    """Where a sensor's values lie in ``physics.data.sensordata``."""
+    bound = physics.bind(sensor)
+    return slice(int(bound.adr), int(bound.adr) + int(bound.dim))
+
+
+@dataclass
+class EpisodeCartDraw:
+    """This episode's cart parameters and reset pose (for logging and tests)."""
+
+    cart_mass_scale: float
+    wheel_damping: float
+    handle_offset: np.ndarray  # (x, y) of the handle in the robot heading frame
+    relative_yaw: float
+
+
+class CartPushingTask(RobotTask):
+    """The stage-2 composer task (one environment; batch several with :func:`pamp.envs.make_cart_env`)."""
+
+    observation_layout: ObservationLayout = CART_OBSERVATION
+
+    def __init__(
+        self,
+        config: CartPushingConfig | None = None,
+        physics_config: str | pamp_physics.PhysicsConfig = "training",
+        curriculum: CartCurriculum | None = None,
+        overrides: CartOverrides | None = None,
+        command_source: CommandCallable | None = None,
+    ) -> None:
+        """``curriculum`` may be shared between tasks; ``overrides`` and ``command_source`` can be changed later."""
+        self._config = config if config is not None else CartPushingConfig()
+        if not isinstance(self._config, CartPushingConfig):
+            raise TypeError(f"config must be a CartPushingConfig, got {type(self._config).__name__}")
+        super().__init__(arena=make_floor(), physics_config=physics_config)
+        self._cart = ShoppingCart()
+        self._arena.add_free_entity(self._cart)
+        self._cart.handle.condim = HANDLE_CONDIM
+        self._cart.handle.friction = HANDLE_FRICTION
+        self._curriculum = curriculum if curriculum is not None else CartCurriculum()
+        if not isinstance(self._curriculum, CartCurriculum):
+            raise TypeError(f"curriculum must be a CartCurriculum, got {type(self._curriculum).__name__}")
+        self.overrides = overrides
+        self._command_source: CommandCallable | None = None
+        self.set_command_source(command_source)
+        self._randomizer = DomainRandomizer(self._robot, self._arena.ground_geoms, self._config.randomization)
+        self._robot_bodies = tuple(self._robot.mjcf_model.find_all("body"))
+        # The geoms whose slide friction the randomizer draws (feet and floor) and the sweep overrides.
+        self._friction_geoms = tuple(self._robot.foot_geoms) + tuple(self._arena.ground_geoms)
+        self._arm_joints = tuple(self._robot.joints[i] for i in layout.ARM_INDICES)
+        self._leg_joints = tuple(self._robot.joints[i] for i in layout.LEG_INDICES)
+        self._finger_joints = tuple(self._robot.joints[i] for i in _FINGER_INDICES)
+        self._foot_velocimeters = tuple(
+            self._arena.mjcf_model.sensor.add(
+                "framelinvel", name=f"{geom.name}_foot_linvel", objtype="geom", objname=geom
+            )
+            for geom in self._robot.foot_geoms
+        )
+        self._noise_scale = self.observation_layout.noise_vector()
+        layout_names = self.observation_layout.names
+        self._heading_noise = self.observation_layout.components[layout_names.index("heading_cmd")].noise
+        self._noise_scale[self.observation_layout.slice("heading_cmd")] = 0.0  # applied to the angle instead
+        self._random = np.random.RandomState(0)
+        self._stance: _Stance | None = None
+        self._ids: dict[str, Any] | None = None
+        # Placeholders until the first episode (composer evaluates observables at compile time).
+        self._command = CartCommand(speed=0.0, yaw_rate=0.0, heading=0.0)
+        self._ee_target = (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+        self._holding_action = layout.default_action()
+        self._episode_started = False
+        self._episode_done = False
+        self._terminated = False
+        self._termination: str | None = None
+        self._steps = 0
+        self._episode_steps = 0
+        self._next_resample = np.inf
+        self._contact_loss_time = 0.0
+        self._lin_vel_error_sum = 0.0
+        self._num_clipped_commands = 0
+        self._previous_qvel = np.zeros(layout.NUM_JOINTS)
+        self._terms = {name: 0.0 for name in CART_REWARD_WEIGHTS}
+        self._metrics = {name: 0.0 for name in CART_METRICS}
+        self.last_draw: EpisodeCartDraw | None = None
+        self._build_observables()
+
+    # -- observables ------------------------------------------------------------------------------
+    def _build_observables(self) -> None:
+        robot_obs = self._robot.observables
+        for obs in (robot_obs.ee_pos, robot_obs.ee_quat, robot_obs.base_lin_vel, robot_obs.base_height):
+            obs.enabled = True
+        self._task_observables = {"observation": observable.Generic(self._policy_observation)}
+        for name in CART_REWARD_WEIGHTS:
+            self._task_observables[f"reward_terms/{name}"] = observable.Generic(
+                lambda physics, name=name: np.array([self._terms[name]])
+            )
+        for name in CART_METRICS:
+            self._task_observables[f"metrics/{name}"] = observable.Generic(
+                lambda physics, name=name: np.array([self._metrics[name]])
+            )
+        self._task_observables["commands/lin_vel"] = observable.Generic(
+            lambda physics: np.array([self._command.speed, 0.0])
+        )
+        self._task_observables["commands/yaw_rate"] = observable.Generic(
+            lambda physics: np.array([self._command.yaw_rate])
+        )
+        self._task_observables["commands/heading"] = observable.Generic(
+            lambda physics: np.array([self._command.heading])
+        )
+        self._task_observables["commands/ee_pos"] = observable.Generic(lambda physics: self._ee_target[0].copy())
+        self._task_observables["commands/ee_quat"] = observable.Generic(lambda physics: self._ee_target[1].copy())
+        self._task_observables["commands/num_clipped"] = observable.Generic(
+            lambda physics: np.array([float(self._num_clipped_commands)])
+        )
+        self._task_observables["cart_pose"] = observable.Generic(lambda physics: np.array(self.cart_pose(physics)))
+        self._task_observables["curriculum_stage"] = observable.Generic(
+            lambda physics: np.array([float(self._curriculum.stage_index)])
+        )
+        for obs in self._task_observables.values():
+            obs.enabled = True
+
+    @property
+    def task_observables(self) -> dict:
+        """Policy observation, reward terms, metrics, commands, cart pose and curriculum stage."""
+        return self._task_observables
+
+    # -- properties ---------------------------------------------------------------------------------
+    @property
+    def config(self) -> CartPushingConfig:
+        """The MDP configuration."""
+        return self._config
+
+    @property
+    def cart(self) -> ShoppingCart:
+        """The shopping cart."""
+        return self._cart
+
+    @property
+    def curriculum(self) -> CartCurriculum:
+        """The curriculum (possibly shared with other envs; saved with checkpoints)."""
+        return self._curriculum
+
+    @property
+    def randomizer(self) -> DomainRandomizer:
+        """The stage-1 domain randomizer (``randomizer.last`` holds this episode's draw)."""
+        return self._randomizer
+
+    @property
+    def overrides(self) -> CartOverrides | None:
+        """Fixed robustness-sweep values, applied from the next reset on."""
+        return self._overrides
+
+    @overrides.setter
+    def overrides(self, value: CartOverrides | None) -> None:
+        if value is not None and not isinstance(value, CartOverrides):
+            raise TypeError(f"overrides must be a CartOverrides or None, got {type(value).__name__}")
+        self._overrides = value
+
+    @property
+    def command(self) -> CartCommand:
+        """The current cart command."""
+        return self._command
+
+    @property
+    def command_source(self) -> CommandCallable | None:
+        """This episode's external command source, or None when commands are sampled."""
+        return self._command_source
+
+    @property
+    def num_clipped_commands(self) -> int:
+        """External commands clipped to the policy's range this episode."""
+        return self._num_clipped_commands
+
+    @property
+    def termination_reason(self) -> str | None:
+        """Why the episode failed (one of :data:`TERMINATION_REASONS`), None while it runs or after a time-out."""
+        return self._termination
+
+    @property
+    def holding_action(self) -> np.ndarray:
+        """The action that holds this episode's reset pose (legs default, arm on the handle, gripper closed)."""
+        return self._holding_action.copy()
+
+    @property
+    def episode_length(self) -> float:
+        """This episode's length (s), from the curriculum stage at its reset."""
+        if not self._episode_started:
+            return self._curriculum.stage.episode_length
+        return self._episode_steps * self.control_timestep
+
+    def set_command_source(self, source: CommandCallable | None) -> None:
+        """Takes commands from ``source(CartPose) -> (v, w)`` each control step (None: sample them).
+
+        A source with a ``reset(pose)`` method (a :class:`pamp.control.CommandSource`) is reset at
+        every episode start. Takes effect at the next reset, so a controller is never called unreset.
+        """
+        if source is not None and not callable(source):
+            raise TypeError(
+                f"command_source must be callable (CartPose -> (v, w)) or None, got {type(source).__name__}"
+            )
+        self._next_command_source = source
+
+    # -- cart state -----------------------------------------------------------------------------------
+    def cart_pose(self, physics: mjcf.Physics) -> tuple[float, float, float, float]:
+        """Cart (x, y, yaw, forward speed) in the world: what the path-tracking evaluation reads.
+
+        The same quantities as ``ShoppingCart.cart_pose_2d`` / ``cart_velocity_2d``, read from the raw
+        MuJoCo arrays (this runs several times per control step).
+        """
+        cart = self._cart_kinematics(physics)
+        return cart.x, cart.y, cart.yaw, cart.speed
+
+    def _cart_kinematics(self, physics: mjcf.Physics) -> _CartKinematics:
+        self._cache_ids(physics)  # observables may run before the first episode
+        ids, data = self._ids, physics.data
+        position = data.site_xpos[ids["cart_frame"]]
+        xmat = data.site_xmat[ids["cart_frame"]]  # row-major 3x3: xmat[3 * i + j] = R[i, j]
+        yaw = math.atan2(xmat[3], xmat[0])
+        forward, left = (math.cos(yaw), math.sin(yaw)), (-math.sin(yaw), math.cos(yaw))
+        linear = data.sensordata[ids["cart_linvel"]]
+        yaw_rate = float(data.sensordata[ids["cart_angvel"]][2])
+        return _CartKinematics(
+            x=float(position[0]),
+            y=float(position[1]),
+            yaw=yaw,
+            speed=float(linear[0] * forward[0] + linear[1] * forward[1]),
+            # The rear-axle midpoint's sideways velocity: the skid of the fixed rear wheels (a rolling
+            # cart turning at w has none there, while its centre moves sideways at w * |REAR_AXLE_X|).
+            skid=float(linear[0] * left[0] + linear[1] * left[1]) + yaw_rate * REAR_AXLE_X,
+            yaw_rate=yaw_rate,
+            tilt=float(math.acos(min(max(xmat[8], -1.0), 1.0))),
+            handle_height=float(data.site_xpos[ids["handle_site"]][2]),
+        )
+
+    def _cart_pose_message(self, physics: mjcf.Physics) -> CartPose:
+        return CartPose(*self.cart_pose(physics))
+
+    # -- episode ------------------------------------------------------------------------------------
+    def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        """Curriculum update, randomization, robot holding the cart's handle, first command."""
+        self._random = random_state
+        self._cache_ids(physics)
+        if self._episode_started and self._episode_done:
+            mean_error = self._lin_vel_error_sum / max(self._steps, 1)
+            self._curriculum.record_episode(not self._terminated, mean_error)
+        if self._stance is None:
+            self._stance = self._settle_nominal_stance(physics)
+        if not self._config.randomization.enabled:
+            self._restore_nominal_robot(physics)  # undo a previous episode's overrides
+        draw = self._randomizer.apply(physics, random_state)
+        cart_draw = self._apply_cart_parameters(physics, random_state)
+        self._apply_overrides(physics)
+        self._place_robot_and_cart(physics, draw, cart_draw, random_state)
+        stage = self._curriculum.stage
+        self._episode_steps = int(round(stage.episode_length / self.control_timestep))
+        self._steps = 0
+        self._terminated = False
+        self._termination = None
+        self._episode_done = False
+        self._contact_loss_time = 0.0
+        self._lin_vel_error_sum = 0.0
+        self._num_clipped_commands = 0
+        self._previous_qvel = np.array(physics.bind(self._robot.joints).qvel)
+        self._terms = {name: 0.0 for name in CART_REWARD_WEIGHTS}
+        self._metrics = {name: 0.0 for name in CART_METRICS}
+        _, _, cart_yaw, _ = self.cart_pose(physics)
+        self._command = CartCommand(speed=0.0, yaw_rate=0.0, heading=cart_yaw)
+        self._command_source = self._next_command_source
+        if self._command_source is not None and hasattr(self._command_source, "reset"):
+            self._command_source.reset(self._cart_pose_message(physics))
+        self._next_resample = 0.0
+        self._update_command(physics, random_state)
+        self._ee_target = self._grasp_target_in_base(physics)
+        self._episode_started = True
+
+    def _cache_ids(self, physics: mjcf.Physics) -> None:
+        if self._ids is not None:
+            return
+        bind = physics.bind
+        self._ids = {
+            "handle": int(bind(self._cart.handle).element_id),
+            "fingers": np.array(bind(self._robot.finger_geoms).element_id),
+            "trunk": np.array(bind(self._robot.trunk_geoms).element_id),
+            "ground": np.array(bind(self._arena.ground_geoms).element_id),
+            "ee_site": int(bind(self._robot.ee_site).element_id),
+            "arm_qadr": np.array(bind(self._arm_joints).qposadr),
+            "arm_dofadr": np.array(bind(self._arm_joints).dofadr),
+            "arm_range": np.array(bind(self._arm_joints).range),
+            "arm_kp": np.array(
+                [layout.PD_GAINS[layout.ACTUATED_JOINT_NAMES.index(j.name)].kp for j in self._arm_joints]
+            ),
+            "cart_frame": int(bind(self._cart.cart_frame).element_id),
+            "handle_site": int(bind(self._cart.handle_site).element_id),
+            "cart_linvel": _sensor_slice(physics, self._cart.sensors["linear_velocity"]),
+            "cart_angvel": _sensor_slice(physics, self._cart.sensors["angular_velocity"]),
+            "foot_linvel": np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
+            "finger_qadr": np.array(bind(self._finger_joints).qposadr),
+        }
+        # Boolean lookups over all geoms: cheaper than np.isin on every step.
+        ngeom = physics.model.ngeom
+        self._ids["is_trunk"] = np.isin(np.arange(ngeom), self._ids["trunk"])
+        self._ids["is_ground"] = np.isin(np.arange(ngeom), self._ids["ground"])
+        ranges = np.array(bind(self._robot.joints).range)
+        centre = ranges.mean(axis=1)
+        half = 0.5 * (ranges[:, 1] - ranges[:, 0]) * self._config.soft_joint_limit
+        self._soft_limits = (centre - half, centre + half)
+        self._nominal_robot_mass = np.array(bind(self._robot_bodies).mass)
+        self._nominal_robot_inertia = np.array(bind(self._robot_bodies).inertia)
+        self._nominal_friction = np.array(bind(self._friction_geoms).friction[:, 0])
+
+    def _restore_nominal_robot(self, physics: mjcf.Physics) -> None:
+        """The compiled robot masses and foot/floor friction (what an override may have changed)."""
+        bodies = physics.bind(self._robot_bodies)
+        bodies.mass, bodies.inertia = self._nominal_robot_mass, self._nominal_robot_inertia
+        physics.bind(self._friction_geoms).friction[:, 0] = self._nominal_friction
+
+    def _settle_nominal_stance(self, physics: mjcf.Physics) -> _Stance:
+        """Lets the robot (cart parked far away) settle under its default targets once."""
+        self._cart.set_pose(
+            physics, position=np.array([_CART_PARKING_X, 0.0, 0.0]), quaternion=np.array([1.0, 0.0, 0.0, 0.0])
+        )
+        self.reset_robot(physics, position=np.zeros(3), yaw=0.0)
+        self._set_trunk_pose(physics, np.array([0.0, 0.0, SPAWN_HEIGHT]), np.array([1.0, 0.0, 0.0, 0.0]))
+        physics.forward()  # dm_control's step() assumes mj_step1 already ran for the current state
+        for _ in range(int(round(_STANCE_SETTLE_TIME / self.physics_timestep))):
+            physics.step()
+        quat = np.array(physics.bind(self._robot.base_body).xquat)
+        yaw = math.atan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2))
+        tilt = quat_multiply(quat_from_euler(0.0, 0.0, -yaw), quat)
+        return _Stance(
+            height=float(physics.bind(self._robot.base_body).xpos[2]),
+            tilt_quat=tilt / np.linalg.norm(tilt),
+            leg_qpos=np.array(physics.bind(self._leg_joints).qpos),
+        )
+
+    def _set_trunk_pose(self, physics: mjcf.Physics, position: np.ndarray, quat: np.ndarray) -> None:
+        """Places the trunk body itself (Menagerie's Go2 trunk sits 0.445 m above the entity's root frame)."""
+        rotation = np.zeros(9)
+        mujoco.mju_quat2Mat(rotation, quat)
+        offset = np.array(physics.bind(self._robot.base_body).pos)
+        self._robot.set_pose(physics, position=position - rotation.reshape(3, 3) @ offset, quaternion=quat)
+
+    def _apply_cart_parameters(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> EpisodeCartDraw:
+        cfg = self._config.cart_randomization
+        if self._config.randomization.enabled:
+            mass_scale = random_state.uniform(*cfg.cart_mass_scale)
+            damping = random_state.uniform(*cfg.wheel_damping)
+        else:
+            mass_scale, damping = 1.0, DEFAULT_WHEEL_DAMPING
+        grasp = self._config.grasp
+        draw = EpisodeCartDraw(
+            cart_mass_scale=float(mass_scale),
+            wheel_damping=float(damping),
+            handle_offset=np.array([random_state.uniform(*grasp.handle_x), random_state.uniform(*grasp.handle_y)]),
+            relative_yaw=float(random_state.uniform(*grasp.relative_yaw)),
+        )
+        self._cart.set_mass_scale(physics, draw.cart_mass_scale)
+        self._cart.set_wheel_damping(physics, draw.wheel_damping)
+        self.last_draw = draw
+        return draw
+
+    def _apply_overrides(self, physics: mjcf.Physics) -> None:
+        overrides = self._overrides
+        if overrides is None:
+            return
+        if overrides.slide_friction is not None:
+            physics.bind(self._friction_geoms).friction[:, 0] = overrides.slide_friction
+        if overrides.robot_mass_scale is not None:
+            bodies = physics.bind(self._robot_bodies)
+            bodies.mass = self._nominal_robot_mass * overrides.robot_mass_scale
+            bodies.inertia = self._nominal_robot_inertia * overrides.robot_mass_scale
+        if overrides.cart_mass_scale is not None:
+            self._cart.set_mass_scale(physics, overrides.cart_mass_scale)
+            self.last_draw.cart_mass_scale = float(overrides.cart_mass_scale)
+        if overrides.wheel_damping is not None:
+            self._cart.set_wheel_damping(physics, overrides.wheel_damping)
+            self.last_draw.wheel_damping = float(overrides.wheel_damping)
+
+    def _place_robot_and_cart(self, physics, draw, cart_draw: EpisodeCartDraw, random_state) -> None:
+        """Robot in its settled stance (plus leg offsets), cart in front, arm IK onto the handle, jaws shut."""
+        stance = self._stance
+        yaw = random_state.uniform(-np.pi, np.pi)
+        leg_offsets = draw.joint_position_offset[list(layout.LEG_INDICES)]
+        qpos = np.array(layout.DEFAULT_JOINT_POS)
+        qpos[list(layout.LEG_INDICES)] = stance.leg_qpos + leg_offsets
+        qpos[list(_FINGER_INDICES)] = layout.GRIPPER_STROKE  # open while the arm is placed
+        qvel = np.zeros(layout.NUM_JOINTS)
+        qvel[list(layout.LEG_INDICES)] = draw.joint_velocity_offset[list(layout.LEG_INDICES)]
+        quat = quat_multiply(quat_from_euler(0.0, 0.0, yaw), stance.tilt_quat)
+        self._set_trunk_pose(physics, np.array([0.0, 0.0, stance.height]), quat)
+        self._robot.set_joint_positions(physics, qpos, qvel)
+        self._robot.set_velocity(
+            physics, velocity=np.array([*draw.base_velocity_offset, 0.0]), angular_velocity=np.zeros(3)
+        )
+        # Leg offsets move the feet: put the lowest foot exactly on the floor.
+        mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
+        foot_bottom = np.array(physics.bind(self._robot.foot_geoms).xpos)[:, 2] - np.array(
+            physics.bind(self._robot.foot_geoms).size
+        )[:, 0]
+        base_position = np.array([0.0, 0.0, stance.height - float(foot_bottom.min())])
+        self._set_trunk_pose(physics, base_position, quat)
+
+        heading = np.array([math.cos(yaw), math.sin(yaw)])
+        left = np.array([-heading[1], heading[0]])
+        handle_xy = base_position[:2] + cart_draw.handle_offset[0] * heading + cart_draw.handle_offset[1] * left
+        cart_yaw = yaw + cart_draw.relative_yaw
+        cart_heading = np.array([math.cos(cart_yaw), math.sin(cart_yaw)])
+        cart_xy = handle_xy - HANDLE_X * cart_heading
+        self._cart.set_pose(
+            physics, position=np.array([*cart_xy, 0.0]), quaternion=quat_from_euler(0.0, 0.0, cart_yaw)
+        )
+        self._cart.set_velocity(physics, velocity=np.zeros(3), angular_velocity=np.zeros(3))
+        mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
+
+        target_pos, target_quat = self._grasp_target_world(physics)
+        arm_qpos = self._solve_arm_ik(physics, target_pos, target_quat)
+        self._close_jaws_on_handle(physics)
+        mujoco.mj_forward(physics.model.ptr, physics.data.ptr)
+        # Hold the solved arm pose against gravity: target = q + tau_gravity / kp.
+        gravity = np.array(physics.data.qfrc_bias[self._ids["arm_dofadr"]])
+        targets = layout.action_to_joint_targets(layout.default_action())
+        arm_actuated = [layout.ACTUATED_JOINT_NAMES.index(n) for n in layout.ARM_JOINT_NAMES]
+        targets[arm_actuated] = arm_qpos + gravity / self._ids["arm_kp"]
+        action = layout.joint_targets_to_action(targets)
+        action[-1] = -1.0  # gripper closed: squeezes the bar
+        self._holding_action = np.clip(action, -1.0, 1.0)
+        self._previous_action = self._holding_action.copy()
+        physics.bind(self._robot.actuators).ctrl = layout.action_to_joint_targets(self._holding_action)
+
+    # -- grasp geometry -------------------------------------------------------------------------------
+    def _grasp_target_world(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
+        """Where the gripper tip site must be to hold the handle: world position and quaternion."""
+        site = physics.bind(self._cart.handle_site)
+        rotation = np.array(site.xmat).reshape(3, 3)
+        position = np.array(site.xpos) + GRASP_DEPTH * rotation[:, 0]
+        handle_quat = np.zeros(4)
+        mujoco.mju_mat2Quat(handle_quat, np.asarray(site.xmat, dtype=np.float64).ravel())
+        return position, quat_multiply(handle_quat, GRASP_QUAT)
+
+    def _grasp_target_in_base(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
+        """The EE command: the grasp pose on the handle in the trunk frame."""
+        position, quat = self._grasp_target_world(physics)
+        base = physics.bind(self._robot.base_body)
+        rotation = np.array(base.xmat).reshape(3, 3)
+        relative_quat = quat_multiply(quat_conjugate(np.array(base.xquat)), quat)
+        if relative_quat[0] < 0:  # one sign convention, like MuJoCo's framequat sensor output
+            relative_quat = -relative_quat
+        return rotation.T @ (position - np.array(base.xpos)), relative_quat
+
+    def _solve_arm_ik(self, physics: mjcf.Physics, target_pos: np.ndarray, target_quat: np.ndarray) -> np.ndarray:
+        """Damped Gauss-Newton on MuJoCo's site Jacobian: the arm joints that put the tip site on the target."""
+        model, data = physics.model.ptr, physics.data.ptr
+        ids = self._ids
+        qadr, dofadr, site = ids["arm_qadr"], ids["arm_dofadr"], ids["ee_site"]
+        lower, upper = ids["arm_range"][:, 0], ids["arm_range"][:, 1]
+        q = np.array(layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)])
+        jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+        site_quat, rotation_error = np.zeros(4), np.zeros(3)
+        residual = np.inf
+        for _ in range(_IK_ITERATIONS):
+            data.qpos[qadr] = q
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            mujoco.mju_mat2Quat(site_quat, data.site_xmat[site])
+            error_quat = quat_multiply(target_quat, quat_conjugate(site_quat))
+            mujoco.mju_quat2Vel(rotation_error, error_quat if error_quat[0] >= 0 else -error_quat, 1.0)
+            error = np.concatenate([target_pos - data.site_xpos[site], rotation_error])
+            residual = float(np.abs(error).max())
+            if residual < _IK_TOLERANCE:
+                break
+            mujoco.mj_jacSite(model, data, jacp, jacr, site)
+            jac = np.vstack([jacp[:, dofadr], jacr[:, dofadr]])
+            step = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING**2 * np.eye(6), error)
+            q = np.clip(q + step, lower, upper)
+        if residual > _IK_MAX_RESIDUAL:
+            raise RuntimeError(
+                f"arm IK did not reach the handle (residual {residual:.4f} > {_IK_MAX_RESIDUAL}); "
+                f"the GraspResetConfig ranges {self._config.grasp} leave the arm's reach"
+            )
+        data.qpos[qadr] = q
+        return q
+
+    def _close_jaws_on_handle(self, physics: mjcf.Physics) -> None:
+        """Closes both carriages until their pads touch the bar (no interpenetration)."""
+        model, data = physics.model.ptr, physics.data.ptr
+        joints = physics.bind(self._finger_joints)
+        q = float(layout.GRIPPER_STROKE)
+        for _ in range(3):  # the pads are slightly tilted: iterate the gap measurement
+            joints.qpos = q
+            mujoco.mj_kinematics(model, data)
+            gap = self._jaw_handle_distance(physics, max_distance=layout.GRIPPER_STROKE)
+            q = float(np.clip(q - gap, 0.0, layout.GRIPPER_STROKE))
+        joints.qpos = q
+
+    # -- stepping -------------------------------------------------------------------------------------
+    def _update_command(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        """The command for the next control step: from the external source, or resampled when due."""
+        command = self._command
+        time = self._steps * self.control_timestep
+        if self._command_source is not None:
+            speed, yaw_rate = self._command_source(self._cart_pose_message(physics))
+            if not (math.isfinite(speed) and math.isfinite(yaw_rate)):
+                raise ValueError(f"command source returned a non-finite command ({speed!r}, {yaw_rate!r})")
+            command.speed, command.yaw_rate, clipped = clip_cart_command(self._config.commands, speed, yaw_rate)
+            self._num_clipped_commands += int(clipped)
+        elif time >= self._next_resample:
+            command.speed, command.yaw_rate = sample_cart_command(
+                self._config.commands, self._curriculum.stage.max_yaw_rate, random_state
+            )
+            self._next_resample = time + random_state.uniform(*self._config.commands.resampling_time)
+
+    def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        """Reward terms, metrics and terminations of this control step, then the next command."""
+        dt = self.control_timestep
+        self._steps += 1
+        command = self._command
+        _, _, cart_yaw, _ = self.cart_pose(physics)
+        # The heading target follows the commanded yaw rate, lagging the cart by at most max_heading_lag.
+        lag = float(wrap_angle(command.heading + command.yaw_rate * dt - cart_yaw))
+        max_lag = self._config.commands.max_heading_lag
+        command.heading = float(wrap_angle(cart_yaw + np.clip(lag, -max_lag, max_lag)))
+        self._ee_target = self._grasp_target_in_base(physics)
+        state = self._state(physics)
+        self._contact_loss_time = 0.0 if state["grasped"] else self._contact_loss_time + dt
+        self._termination = self._termination_reason(physics, state)
+        self._terminated = self._termination is not None
+        self._episode_done = self._terminated or self._steps >= self._episode_steps
+        self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action)
+        self._metrics = self._tracking_metrics(state)
+        self._lin_vel_error_sum += self._metrics["lin_vel_error"]
+        self._previous_qvel = state["qvel"]
+        super().after_step(physics, random_state)
+        if not self._episode_done:
+            self._update_command(physics, random_state)
+
+    def get_reward(self, physics: mjcf.Physics) -> float:
+        """dt * weighted sum of the reward terms."""
+        return float(rewards.weighted_sum(self._terms, self._config.reward_weights, self.control_timestep))
+
+    def should_terminate_episode(self, physics: mjcf.Physics) -> bool:
+        """A failure, or the curriculum stage's episode length reached (a time-out: discount 1)."""
+        return self._episode_done
+
+    def get_discount(self, physics: mjcf.Physics) -> float:
+        """0 on failure (TorchRL ``terminated``), 1 otherwise (time-outs become ``truncated``)."""
+        return 0.0 if self._terminated else 1.0
+
+    # -- state, rewards, metrics ----------------------------------------------------------------------
+    def _state(self, physics: mjcf.Physics) -> dict[str, Any]:
+        """The quantities the reward, the metrics and the terminations read."""
+        robot = self._robot
+        rotation = robot.base_rotation(physics)
+        qvel = robot.joint_velocities(physics)
+        ee_pos, ee_quat = robot.ee_pose_in_base(physics)
+        cart_state = self._cart_kinematics(physics)
+        foot_speeds = np.linalg.norm(physics.data.sensordata[self._ids["foot_linvel"]][:, :2], axis=1)
+        foot_forces = robot.foot_contact_forces(physics)
+        return {
+            "cart_velocity": np.array([cart_state.speed, cart_state.skid]),
+            "cart_yaw_rate": cart_state.yaw_rate,
+            "heading_error": float(wrap_angle(self._command.heading - cart_state.yaw)),
+            "handle_height": cart_state.handle_height,
+            "cart_tilt": cart_state.tilt,
+            "grasped": self._holds_handle(physics),
+            "base_lin_vel": robot.base_linear_velocity(physics),
+            "projected_gravity": -rotation[2, :],
+            "base_height": float(robot.base_position(physics)[2]),  # flat floor at z = 0
+            "qpos": robot.joint_positions(physics),
+            "qvel": qvel,
+            "qacc": (qvel - self._previous_qvel) / self.control_timestep,
+            "torque": np.array(physics.bind(robot.actuators).force),
+            "actuated_qvel": qvel[list(layout.ACTUATED_INDICES)],
+            "foot_forces": foot_forces,
+            "foot_speeds": foot_speeds,
+            "ee_pos": ee_pos,
+            "ee_quat": ee_quat,
+        }
+
+    def _jaw_handle_distance(self, physics: mjcf.Physics, max_distance: float) -> float:
+        """Smallest signed distance between a finger collision geom and the handle bar (m), at most ``max_distance``."""
+        model, data, handle = physics.model.ptr, physics.data.ptr, self._ids["handle"]
+        fingers = self._ids["fingers"]
+        return min(mujoco.mj_geomDistance(model, data, int(g), handle, max_distance, None) for g in fingers)
+
+    def _holds_handle(self, physics: mjcf.Physics) -> bool:
+        """Whether a jaw touches the handle with the bar between the jaws (a grasp, not a finger resting on it).
+
+        Only one jaw need touch (within :data:`GRASP_CONTACT_DISTANCE`): the two carriages are
+        coupled by a soft equality constraint in Menagerie's model, so a clamped bar can sit a few
+        millimetres off centre, against one jaw only.
+        """
+        if self._jaw_handle_distance(physics, GRASP_CONTACT_DISTANCE) >= GRASP_CONTACT_DISTANCE:
+            return False
+        ids, data = self._ids, physics.data
+        tip, gripper = data.site_xpos[ids["ee_site"]], data.site_xmat[ids["ee_site"]].reshape(3, 3)
+        bar_centre = data.site_xpos[ids["handle_site"]]
+        bar_axis = data.site_xmat[ids["handle_site"]].reshape(3, 3)[:, 1]
+        # The point of the bar axis level with the jaws' centre, in the gripper frame.
+        along_bar = float((tip - GRASP_DEPTH * gripper[:, 0] - bar_centre) @ bar_axis)
+        if abs(along_bar) > HANDLE_HALF_LENGTH:
+            return False
+        in_gripper = gripper.T @ (bar_centre + along_bar * bar_axis - tip)
+        # The jaws close along the gripper's y axis: the left carriage on +y, the right one on -y.
+        q_left, q_right = data.qpos[ids["finger_qadr"]]
+        between = -(JAW_FACE_OFFSET + q_right) <= in_gripper[1] <= JAW_FACE_OFFSET + q_left
+        return bool(between and JAW_REGION[0] <= in_gripper[0] <= JAW_REGION[1])
+
+    def _reward_terms(
+        self, state: Mapping[str, Any], action: np.ndarray, previous_action: np.ndarray
+    ) -> dict[str, float]:
+        """Every stage-2 reward term (unweighted)."""
+        cmd = self._command
+        qpos, qvel = state["qpos"], state["qvel"]
+        ee_pos_cmd, ee_quat_cmd = self._ee_target
+        lower, upper = self._soft_limits
+        terms = {
+            "track_lin_vel": rewards.track_lin_vel(np.array([cmd.speed, 0.0]), state["cart_velocity"]),
+            "track_yaw_rate": rewards.track_yaw_rate(cmd.yaw_rate, state["cart_yaw_rate"]),
+            "track_heading": rewards.track_heading(state["heading_error"]),
+            "track_ee_pos": rewards.track_ee_pos(ee_pos_cmd, state["ee_pos"]),
+            "track_ee_ori": rewards.track_ee_ori(ee_quat_cmd, state["ee_quat"]),
+            "termination": float(self._terminated),
+            "action_rate": rewards.action_rate(action, previous_action),
+            "torque": rewards.squared_norm(state["torque"]),
+            "joint_acc": rewards.squared_norm(state["qacc"]),
+            "vertical_velocity": rewards.vertical_velocity(state["base_lin_vel"][2]),
+            "hip_deviation": rewards.squared_norm(qpos[list(layout.HIP_INDICES)]),
+            "joint_limit": rewards.joint_limit(qpos, lower, upper),
+            "joint_vel": rewards.squared_norm(qvel),
+            "flat_orientation": rewards.flat_orientation(state["projected_gravity"]),
+            "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS)[list(layout.LEG_INDICES)], cmd.speed),
+            "feet_slide": rewards.feet_slide(state["foot_speeds"], state["foot_forces"] > FOOT_CONTACT_THRESHOLD),
+            "arm_joint_vel": rewards.squared_norm(qvel[list(layout.ARM_INDICES)]),
+            "cart_height": rewards.cart_height_violation(
+                state["handle_height"], self._cart.nominal_handle_height, self._config.cart_height_tolerance
+            ),
+            "foot_contact_force": rewards.foot_contact_force(state["foot_forces"]),
+            "mechanical_power": rewards.mechanical_power(state["torque"], state["actuated_qvel"]),
+            "gripper_closure": rewards.gripper_closure(qpos[layout.GRIPPER_INDEX]),
+        }
+        return {name: float(value) for name, value in terms.items()}
+
+    def _tracking_metrics(self, state: Mapping[str, Any]) -> dict[str, float]:
+        """The paper's evaluation errors (for the cart), the grasp and survival of this step."""
+        cmd = self._command
+        ee_pos_cmd, ee_quat_cmd = self._ee_target
+        return {
+            "lin_vel_error": float(np.linalg.norm(np.array([cmd.speed, 0.0]) - state["cart_velocity"])),
+            "ang_vel_error": float(abs(cmd.yaw_rate - state["cart_yaw_rate"])),
+            "heading_error": float(abs(state["heading_error"])),
+            "ee_pos_error": float(np.linalg.norm(ee_pos_cmd - state["ee_pos"])),
+            "ee_ori_error": float(quat_distance(ee_quat_cmd, state["ee_quat"])),
+            "gripper_handle_contact": float(state["grasped"]),
+            "survival": 0.0 if self._terminated else 1.0,
+        }
+
+    def _termination_reason(self, physics: mjcf.Physics, state: Mapping[str, Any]) -> str | None:
+        """Which failure ended the episode at this step (one of :data:`TERMINATION_REASONS`), or None."""
+        cfg = self._config.termination
+        tilt = np.arccos(np.clip(-state["projected_gravity"][2], -1.0, 1.0))
+        if state["base_height"] < cfg.robot.min_base_height or tilt > cfg.robot.max_tilt:
+            return "robot_fall"
+        if self._trunk_touches_ground(physics):
+            return "robot_fall"
+        if self._contact_loss_time > cfg.max_contact_loss_time:
+            return "grasp_lost"
+        height_error = abs(state["handle_height"] - self._cart.nominal_handle_height)
+        if height_error > cfg.max_handle_height_deviation or state["cart_tilt"] > cfg.max_cart_tilt:
+            return "cart_tipped"
+        return None
+
+    def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
+        contact = physics.data.contact
+        if len(contact) == 0:
+            return False
+        g1, g2 = np.asarray(contact.geom1), np.asarray(contact.geom2)
+        trunk, ground = self._ids["is_trunk"], self._ids["is_ground"]
+        return bool(((trunk[g1] & ground[g2]) | (trunk[g2] & ground[g1])).any())
+
+    # -- policy observation -------------------------------------------------------------------------
+    def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
+        """Noise-free components of the 83-d observation, by layout name."""
+        robot = self._robot
+        rotation = robot.base_rotation(physics)
+        robot_yaw = math.atan2(rotation[1, 0], rotation[0, 0])
+        cart = self._cart_kinematics(physics)
+        heading_error = float(wrap_angle(self._command.heading - cart.yaw))
+        offset = np.array([cart.x, cart.y]) - robot.base_position(physics)[:2]
+        c, s = math.cos(robot_yaw), math.sin(robot_yaw)
+        relative_yaw = cart.yaw - robot_yaw
+        return {
+            "joint_pos": robot.joint_positions(physics) - layout.DEFAULT_JOINT_POS,
+            "joint_vel": robot.joint_velocities(physics),
+            "projected_gravity": -rotation[2, :],
+            "base_ang_vel": robot.base_angular_velocity(physics),
+            "lin_vel_cmd": np.array([self._command.speed, 0.0]),
+            "yaw_rate_cmd": np.array([self._command.yaw_rate]),
+            "heading_cmd": np.array([math.sin(heading_error), math.cos(heading_error)]),
+            "ee_pos_cmd": self._ee_target[0],
+            "ee_quat_cmd": self._ee_target[1],
+            "prev_action": self._previous_action,
+            "cart_pos": np.array([c * offset[0] + s * offset[1], -s * offset[0] + c * offset[1]]),
+            "cart_yaw": np.array([math.sin(relative_yaw), math.cos(relative_yaw)]),
+            "cart_vel": np.array([cart.speed, cart.yaw_rate]),
+        }
+
+    def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
+        parts = self.policy_observation_parts(physics)
+        if self._config.observation_noise:
+            # The heading command is noised as an angle, before its sine/cosine encoding (as stage 1).
+            angle = np.arctan2(*parts["heading_cmd"]) + self._random.uniform(-1, 1) * self._heading_noise
+            parts["heading_cmd"] = np.array([np.sin(angle), np.cos(angle)])
+            vector = self.observation_layout.assemble(parts)
+            return vector + self._random.uniform(-1.0, 1.0, size=vector.shape) * self._noise_scale
+        return self.observation_layout.assemble(parts)
