@@ -1,0 +1,76 @@
+"""Plots a training run's CSV logs (TorchRL ``CSVLogger`` layout) as one PNG of curves.
+
+Run: ``python scripts/plot_training.py runs/reference/logs/reference --out checkpoints/reference/training_curves.png``
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: Panels: title -> scalar names (paths under ``scalars/`` without ``.csv``).
+PANELS: dict[str, tuple[str, ...]] = {
+    "episode": ("train/episode_return", "train/episode_length"),
+    "reward per step": ("train/reward",),
+    "tracking terms": tuple(f"train/reward_terms/track_{n}" for n in ("lin_vel", "yaw_rate", "heading", "ee_pos", "ee_ori")),
+    "tracking errors": tuple(f"train/metrics/{n}" for n in ("lin_vel_error", "ang_vel_error", "heading_error", "ee_pos_error")),
+    "posture terms": tuple(f"train/reward_terms/{n}" for n in ("flat_orientation", "base_height", "hip_deviation", "stand_still")),
+    "terrain / termination": ("train/terrain_level", "train/termination_rate"),
+}
+
+
+def read_scalar(log_dir: pathlib.Path, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(steps, values) of one logged scalar, or None if it was not logged."""
+    path = log_dir / "scalars" / f"{name}.csv"
+    if not path.is_file() or path.stat().st_size == 0:
+        return None
+    data = np.loadtxt(path, delimiter=",", ndmin=2)
+    return data[:, 0], data[:, 1]
+
+
+def smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average (NaNs ignored)."""
+    if window <= 1 or len(values) < window:
+        return values
+    out = np.empty_like(values)
+    for i in range(len(values)):
+        chunk = values[max(0, i - window + 1) : i + 1]
+        out[i] = np.nanmean(chunk) if np.isfinite(chunk).any() else np.nan
+    return out
+
+
+def main() -> None:
+    """Writes the curves PNG."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("log_dir", type=pathlib.Path, help="the logger's experiment directory (holds scalars/)")
+    parser.add_argument("--out", type=pathlib.Path, required=True)
+    parser.add_argument("--smooth", type=int, default=10, help="moving-average window (iterations)")
+    args = parser.parse_args()
+    if not (args.log_dir / "scalars").is_dir():
+        raise FileNotFoundError(f"{args.log_dir} has no scalars/ directory (expected a CSVLogger experiment dir)")
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, (title, names) in zip(axes.ravel(), PANELS.items()):
+        for name in names:
+            series = read_scalar(args.log_dir, name)
+            if series is None:
+                continue
+            steps, values = series
+            ax.plot(steps / 1e6, smooth(values, args.smooth), label=name.split("/")[-1])
+        ax.set_title(title)
+        ax.set_xlabel("env steps (M)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
