@@ -7,12 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pamp.tasks.geometry import quat_from_euler, wrap_angle
-
-
-def _check_interval(name: str, interval: tuple[float, float]) -> None:
-    low, high = interval
-    if not (np.isfinite(low) and np.isfinite(high)) or low > high:
-        raise ValueError(f"command range {name}={interval} must be finite with low <= high")
+from pamp.tasks.validation import check_interval
 
 
 @dataclass(frozen=True)
@@ -36,7 +31,7 @@ class CommandConfig:
 
     def __post_init__(self) -> None:
         for name in ("lin_vel_x", "heading_offset", "ee_pos_x", "ee_pos_y", "ee_pos_z", "ee_pitch", "resampling_time"):
-            _check_interval(name, getattr(self, name))
+            check_interval(name, getattr(self, name))
         if self.lin_vel_x[0] < 0:
             raise ValueError(f"command range lin_vel_x={self.lin_vel_x} must be non-negative (forward only)")
         if not 0.0 <= self.zero_velocity_probability <= 1.0:

@@ -28,14 +28,7 @@ from dm_control.composer import variation
 from dm_control.composer.variation import distributions, noises
 
 from pamp.robots import LeggedManipulator
-
-
-def _check_range(name: str, value: tuple[float, float], *, nonnegative: bool = False) -> None:
-    low, high = value
-    if not (np.isfinite(low) and np.isfinite(high)) or low > high:
-        raise ValueError(f"randomization range {name}={value} must be finite with low <= high")
-    if nonnegative and low < 0:
-        raise ValueError(f"randomization range {name}={value} must be non-negative")
+from pamp.tasks.validation import check_interval
 
 
 @dataclass(frozen=True)
@@ -62,7 +55,7 @@ class RandomizationConfig:
             value = getattr(self, f.name)
             if isinstance(value, tuple):
                 nonnegative = f.name not in ("base_force", "base_torque")
-                _check_range(f.name, value, nonnegative=nonnegative)
+                check_interval(f.name, value, nonnegative=nonnegative)
             elif isinstance(value, float) and value < 0:
                 raise ValueError(f"randomization offset {f.name}={value} must be non-negative")
         if self.restitution[1] >= 1.0:
