@@ -75,6 +75,7 @@ from pamp.control.config import V_CMD_MAX, V_CMD_MIN, YAW_RATE_CMD_MAX, YAW_RATE
 from pamp.props.cart import DEFAULT_WHEEL_DAMPING, FRAME_HALF_WIDTH, HANDLE_X, REAR_AXLE_X, ShoppingCart
 from pamp.robots import layout
 from pamp.tasks import rewards
+from pamp.tasks.validation import check_interval
 from pamp.tasks.base import SPAWN_HEIGHT, RobotTask, make_floor
 from pamp.tasks.geometry import quat_conjugate, quat_distance, quat_from_euler, quat_multiply, wrap_angle
 from pamp.tasks.locomotion import TRACKING_METRICS, TerminationConfig
@@ -168,11 +169,7 @@ _CART_PARKING_X = 50.0
 
 
 def _check_interval(owner: str, name: str, interval: tuple[float, float], *, nonnegative: bool = False) -> None:
-    low, high = interval
-    if not (np.isfinite(low) and np.isfinite(high)) or low > high:
-        raise ValueError(f"{owner}.{name}={interval} must be finite with low <= high")
-    if nonnegative and low < 0:
-        raise ValueError(f"{owner}.{name}={interval} must be non-negative")
+    check_interval(f"{owner}.{name}", interval, nonnegative=nonnegative)
 
 
 # ============================================================================================ config
