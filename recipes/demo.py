@@ -86,8 +86,8 @@ def main() -> None:
     task = LocomotionTask(config, physics_config=args.physics)
     env = TransformedEnv(wrap_composer_task(task, time_limit=config.episode_length), DoubleToFloat())
     env.set_seed(args.seed)
-    physics = env.base_env.physics
     td = env.reset()
+    physics = env.base_env.physics  # composer hands out a weak proxy: take it after the reset
     start_yaw = float(yaw_from_rotation(task.robot.base_rotation(physics)))
 
     log: dict[str, list[float]] = {k: [] for k in ("t", "v_cmd", "v", "w_cmd", "w", "heading_err", "ee_err")}

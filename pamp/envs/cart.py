@@ -33,6 +33,25 @@ def _per_env_sources(
     return sources
 
 
+#: Physics engines :func:`make_cart_env` can simulate the cart task in.
+ENGINES: tuple[str, ...] = ("mujoco", "genesis")
+
+
+def _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads, device,
+                           command_source) -> EnvBase:
+    """``make_cart_env(engine="genesis")``: the Genesis env, refusing the MuJoCo-only arguments."""
+    if overrides is not None:
+        raise ValueError("overrides are not supported with engine='genesis' (robustness sweeps run in MuJoCo)")
+    if physics_threads != 1:
+        raise ValueError(f"physics_threads={physics_threads!r} is a MuJoCo option; engine='genesis' needs 1")
+    from pamp.sim2sim import make_genesis_cart_env  # imports no Genesis until a scene is built
+
+    return make_genesis_cart_env(
+        num_envs, physics=physics, config=config, curriculum=curriculum, seed=seed, device=device,
+        command_source=command_source,
+    )
+
+
 def make_cart_env(
     num_envs: int = 1,
     *,
@@ -44,6 +63,7 @@ def make_cart_env(
     physics_threads: int = 1,
     device: str | torch.device = "cpu",
     command_source: CommandCallable | Sequence[CommandCallable] | None = None,
+    engine: str = "mujoco",
 ) -> EnvBase:
     """Batched stage-2 env (``SerialEnv`` of :class:`~pamp.tasks.cart_pushing.CartPushingTask`).
 
@@ -60,7 +80,15 @@ def make_cart_env(
     parameters. ``command_source`` replaces sampled commands: a callable ``CartPose -> (v, w)`` for one
     env, or a sequence of one per env (a :class:`pamp.control.StanleyController` is one). The tasks
     are ``env.base_env.tasks`` (``env.base_env.task`` for one env).
+
+    ``engine="genesis"`` simulates the same MDP in Genesis (:func:`pamp.sim2sim.make_genesis_cart_env`;
+    needs the ``genesis`` extra, nominal physical parameters, no ``overrides``, batch ``[num_envs]``).
     """
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r}; valid: {ENGINES}")
+    if engine == "genesis":
+        return _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads, device,
+                                      command_source)
     config = config if config is not None else CartPushingConfig()
     curriculum = curriculum if curriculum is not None else CartCurriculum()
     if not isinstance(curriculum, CartCurriculum):

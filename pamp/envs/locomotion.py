@@ -20,9 +20,12 @@ def make_locomotion_env(
     config: LocomotionConfig | None = None,
     seed: int | None = 0,
     parallel: bool = False,
+    num_workers: int | None = None,
+    physics_threads: int = 1,
     device: str | torch.device = "cpu",
 ) -> EnvBase:
-    """Batched stage-1 env.
+    """Batched stage-1 env (see :func:`~pamp.envs.make_batched_env` for ``parallel``, ``num_workers``
+    and ``physics_threads``; ``env.tasks`` lists the composer tasks of an in-process env).
 
     Output keys: ``"observation"`` (77-d policy input), ``("robot", ...)`` ground-truth state for the
     AMP projection (``base_ang_vel``, ``joint_pos``, ``joint_vel``, ``projected_gravity``, ``ee_pos``,
@@ -42,5 +45,7 @@ def make_locomotion_env(
         num_envs=num_envs,
         seed=seed,
         parallel=parallel,
+        num_workers=num_workers,
+        physics_threads=physics_threads,
         device=device,
     )

@@ -263,6 +263,22 @@ class LeggedManipulator(composer.Entity):
         physics.data.ptr.ctrl[self._indices(physics).actuators] = targets
         physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
 
+    @staticmethod
+    def apply_action_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]", actions: np.ndarray) -> None:
+        """:meth:`apply_action` for several robots; ``actions`` is (N, 19) float64, row k for robot k."""
+        if actions.shape != (len(robots), layout.NUM_ACTIONS):
+            raise ValueError(f"actions have shape {actions.shape}, expected ({len(robots)}, {layout.NUM_ACTIONS})")
+        finite = np.isfinite(actions)
+        if not finite.all():
+            env = int(np.flatnonzero(~finite.all(axis=1))[0])
+            raise ValueError(
+                f"action of env {env} has non-finite entries at indices {np.flatnonzero(~finite[env]).tolist()}"
+            )
+        targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
+        for robot, env_physics, row in zip(robots, physics, targets):
+            env_physics.data.ptr.ctrl[robot._indices(env_physics).actuators] = row
+            env_physics.mark_as_dirty()
+
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
         """Writes the 20 observed joint positions (and velocities) directly."""
         physics.bind(self._joints).qpos = qpos

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Sequence
+
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
@@ -27,6 +30,16 @@ def set_ground_collision(ground_geoms) -> None:
     for geom in ground_geoms:
         geom.contype = pamp_physics.GROUND_BIT
         geom.conaffinity = pamp_physics.ROBOT_BIT | pamp_physics.CART_BIT
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchedStepOutput:
+    """What N envs' ``after_step`` hooks, observables and reward/discount/termination give, stacked."""
+
+    observations: dict[str, np.ndarray]  # composer observation name -> (N, ...) values
+    reward: list[float]  # get_reward of each env
+    discount: list[float]  # get_discount of each env
+    terminate: list[bool]  # should_terminate_episode of each env
 
 
 class RobotTask(composer.Task):
@@ -105,6 +118,29 @@ class RobotTask(composer.Task):
         self._robot.apply_action(physics, action)
         self._last_action = np.asarray(action, dtype=np.float64)
 
+    @classmethod
+    def batched_before_step(
+        cls,
+        tasks: Sequence["RobotTask"],
+        physics: Sequence[mjcf.Physics],
+        actions: np.ndarray,
+        random_states: Sequence[np.random.RandomState],
+    ) -> bool:
+        """Optional fast path for batched envs: ``before_step`` of every task (``actions`` (N, 19)
+        float64, row k for task k), exactly as env-by-env calls would do it; False (and nothing done)
+        when the task cannot batch. The base task batches plain ``RobotTask``s only."""
+        if not all(type(task) is RobotTask for task in tasks):
+            return False
+        cls._apply_actions_batch(tasks, physics, actions)
+        return True
+
+    @staticmethod
+    def _apply_actions_batch(tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], actions: np.ndarray) -> None:
+        """The PD-target part of :meth:`before_step` for several tasks."""
+        LeggedManipulator.apply_action_batch([task._robot for task in tasks], physics, actions)
+        for task, action in zip(tasks, actions):
+            task._last_action = action
+
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         """Remembers the action for the next observation's previous-action entry."""
         self._previous_action = self._last_action
@@ -112,6 +148,18 @@ class RobotTask(composer.Task):
     def get_reward(self, physics: mjcf.Physics) -> float:
         """No reward in the base task."""
         return 0.0
+
+    @classmethod
+    def batched_after_step(
+        cls, tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], observation_names: Sequence[str]
+    ) -> BatchedStepOutput | None:
+        """Optional fast path for batched envs: ``after_step`` of every task, then the named observations
+        and each env's reward, discount and termination, exactly as env-by-env calls would give them.
+
+        Returns None (and does nothing) when the task cannot batch these envs; the env then calls the
+        hooks and observables one env at a time. The base task never batches.
+        """
+        return None
 
     @property
     def previous_action(self) -> np.ndarray:

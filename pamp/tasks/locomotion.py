@@ -9,7 +9,7 @@ the stage-1 reward below (every term reported separately under ``reward_terms/NA
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 from dm_control import composer, mjcf
@@ -17,9 +17,10 @@ from dm_control.composer.observation import observable
 
 from pamp import physics as pamp_physics
 from pamp.arenas import TerrainArena, TerrainConfig, TerrainCurriculum
-from pamp.robots import layout
+from pamp.robots import LeggedManipulator, layout
+from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
-from pamp.tasks.base import SPAWN_HEIGHT, RobotTask, set_ground_collision
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, set_ground_collision
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout
@@ -248,11 +249,30 @@ class LocomotionTask(RobotTask):
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
         """Resamples commands when due, then sets the PD targets."""
+        self._resample_command_if_due(physics, random_state)
+        super().before_step(physics, action, random_state)
+
+    @classmethod
+    def batched_before_step(
+        cls,
+        tasks: Sequence["LocomotionTask"],
+        physics: Sequence[mjcf.Physics],
+        actions: np.ndarray,
+        random_states: Sequence[np.random.RandomState],
+    ) -> bool:
+        """:meth:`before_step` of several plain ``LocomotionTask``s (see ``RobotTask.batched_before_step``)."""
+        if not all(type(task) is LocomotionTask for task in tasks):
+            return False
+        for task, env_physics, random_state in zip(tasks, physics, random_states):
+            task._resample_command_if_due(env_physics, random_state)
+        cls._apply_actions_batch(tasks, physics, actions)
+        return True
+
+    def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._time >= self._next_resample:
             yaw = float(yaw_from_rotation(self._robot.base_rotation(physics)))
             self._command = sample_command(self._config.commands, yaw, random_state)
             self._next_resample = self._time + random_state.uniform(*self._config.commands.resampling_time)
-        super().before_step(physics, action, random_state)
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         """Computes reward terms, metrics and terminations for this control step."""
@@ -282,69 +302,99 @@ class LocomotionTask(RobotTask):
         return 0.0 if self._terminated else 1.0
 
     # -- state, rewards, metrics ----------------------------------------------------------------------
+    # Every per-step quantity is computed by a ``*_batch`` function over N envs (leading axis); the
+    # single-env methods call them with N = 1. numpy's elementwise ufuncs and last-axis sums give
+    # the same bits for a row whatever the batch size, so both paths agree exactly (checked by
+    # tests/test_batched_env.py); vector norms stay per env (np.linalg.norm of a 1-d vector is a
+    # BLAS dot product, which rounds differently from a batched sum of squares).
     def _yaw_rate_command(self, physics: mjcf.Physics) -> float:
         yaw = float(yaw_from_rotation(self._robot.base_rotation(physics)))
         return heading_yaw_rate(self._config.commands, self._command.heading, yaw)
 
     def _state(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
         """The quantities the reward, the metrics and the terminations read."""
-        robot = self._robot
-        rotation = robot.base_rotation(physics)
-        yaw = float(yaw_from_rotation(rotation))
-        base_pos = robot.base_position(physics)
-        ee_pos, ee_quat = robot.ee_pose_in_base(physics)
-        qvel = robot.joint_velocities(physics)
-        actuated = list(layout.ACTUATED_INDICES)
+        batch = self._state_batch([self], [physics])
+        return {name: _row(batch[name], 0) for name in _STATE_KEYS}
+
+    @staticmethod
+    def _state_batch(
+        tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], commands: "_CommandBatch | None" = None
+    ) -> dict[str, np.ndarray]:
+        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` state batch)."""
+        robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
+        headings = (commands or _CommandBatch.of(tasks)).heading
+        yaw = yaw_from_rotation(robot.rotation)
+        ground = _ground_heights(tasks, robot.base_position[:, 0], robot.base_position[:, 1])
+        dt = np.array([task.control_timestep for task in tasks])[:, None]
+        previous_qvel = np.stack([task._previous_qvel for task in tasks])
         return {
             "yaw": yaw,
-            "heading_error": float(wrap_angle(self._command.heading - yaw)),
-            "yaw_rate_cmd": heading_yaw_rate(self._config.commands, self._command.heading, yaw),
-            "base_lin_vel": robot.base_linear_velocity(physics),
-            "base_ang_vel": robot.base_angular_velocity(physics),
-            "projected_gravity": -rotation[2, :],
-            "base_height": base_pos[2] - float(self._terrain.height_at(base_pos[0], base_pos[1])),
-            "qpos": robot.joint_positions(physics),
-            "qvel": qvel,
-            "qacc": (qvel - self._previous_qvel) / self.control_timestep,
-            "torque": np.array(physics.bind(robot.actuators).force),
-            "actuated_qvel": qvel[actuated],
-            "foot_forces": robot.foot_contact_forces(physics),
-            "ee_pos": ee_pos,
-            "ee_quat": ee_quat,
+            "heading_error": wrap_angle(headings - yaw),
+            "yaw_rate_cmd": np.array([
+                heading_yaw_rate(task._config.commands, heading, yaw_k)
+                for task, heading, yaw_k in zip(tasks, headings.tolist(), yaw.tolist())
+            ]),
+            "base_lin_vel": robot.velocimeter,
+            "base_ang_vel": robot.gyro,
+            "projected_gravity": -robot.rotation[:, 2, :],
+            "base_height": robot.base_position[:, 2] - ground,
+            "qpos": robot.qpos,
+            "qvel": robot.qvel,
+            "qacc": (robot.qvel - previous_qvel) / dt,
+            "torque": robot.torque,
+            "actuated_qvel": robot.qvel[:, _ACTUATED],
+            "foot_forces": robot.foot_touch,
+            "ee_pos": robot.ee_pos,
+            "ee_quat": robot.ee_quat,
+            "robot": robot,
         }
 
     def _reward_terms(
         self, state: Mapping[str, np.ndarray], action: np.ndarray, previous_action: np.ndarray, dt: float
     ) -> dict[str, float]:
         """Every stage-1 reward term (unweighted)."""
-        cfg = self._config
-        cmd = self._command
+        batch = {name: np.asarray(value)[None] for name, value in state.items() if name in _STATE_KEYS}
+        terms = self._reward_terms_batch(
+            [self], batch, np.asarray(action)[None], np.asarray(previous_action)[None], np.array([self._terminated])
+        )
+        return {name: float(value[0]) for name, value in terms.items()}
+
+    @staticmethod
+    def _reward_terms_batch(
+        tasks: Sequence["LocomotionTask"],
+        state: Mapping[str, np.ndarray],
+        action: np.ndarray,
+        previous_action: np.ndarray,
+        terminated: np.ndarray,
+        commands: "_CommandBatch | None" = None,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`_reward_terms` of several envs sharing one config: term name -> (N,) values."""
+        cfg = tasks[0]._config
+        commands = commands or _CommandBatch.of(tasks)
         qpos = state["qpos"]
-        lower, upper = self._soft_joint_limits()
-        terms = {
-            "track_lin_vel": rewards.track_lin_vel(cmd.lin_vel, state["base_lin_vel"][:2]),
-            "track_yaw_rate": rewards.track_yaw_rate(state["yaw_rate_cmd"], state["base_ang_vel"][2]),
+        limits = [task._soft_joint_limits() for task in tasks]
+        lower, upper = np.stack([low for low, _ in limits]), np.stack([high for _, high in limits])
+        return {
+            "track_lin_vel": rewards.track_lin_vel(commands.lin_vel, state["base_lin_vel"][:, :2]),
+            "track_yaw_rate": rewards.track_yaw_rate(state["yaw_rate_cmd"], state["base_ang_vel"][:, 2]),
             "track_heading": rewards.track_heading(state["heading_error"]),
-            "track_ee_pos": rewards.track_ee_pos(cmd.ee_pos, state["ee_pos"]),
-            "track_ee_ori": rewards.track_ee_ori(cmd.ee_quat, state["ee_quat"]),
+            "track_ee_pos": rewards.track_ee_pos(commands.ee_pos, state["ee_pos"]),
+            "track_ee_ori": rewards.track_ee_ori(commands.ee_quat, state["ee_quat"]),
             "action_rate": rewards.action_rate(action, previous_action),
             "torque": rewards.squared_norm(state["torque"]),
             "joint_acc": rewards.squared_norm(state["qacc"]),
             "joint_vel": rewards.squared_norm(state["qvel"]),
             "mechanical_power": rewards.mechanical_power(state["torque"], state["actuated_qvel"]),
             "joint_limit": rewards.joint_limit(qpos, lower, upper),
-            "hip_deviation": rewards.squared_norm(qpos[list(layout.HIP_INDICES)]),
+            "hip_deviation": rewards.squared_norm(qpos[:, _HIP]),
             "flat_orientation": rewards.flat_orientation(state["projected_gravity"]),
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
-            "thigh_posture": rewards.posture_deadband(qpos[list(layout.THIGH_INDICES)], *cfg.thigh_posture),
-            "calf_posture": rewards.posture_deadband(qpos[list(layout.CALF_INDICES)], *cfg.calf_posture),
+            "thigh_posture": rewards.posture_deadband(qpos[:, _THIGH], *cfg.thigh_posture),
+            "calf_posture": rewards.posture_deadband(qpos[:, _CALF], *cfg.calf_posture),
             "foot_contact_force": rewards.foot_contact_force(state["foot_forces"]),
-            "stand_still": rewards.stand_still(
-                (qpos - layout.DEFAULT_JOINT_POS)[list(layout.LEG_INDICES)], cmd.speed
-            ),
-            "termination": float(self._terminated),
+            "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS)[:, _LEG], commands.speed),
+            "termination": np.asarray(terminated, dtype=np.float64),
         }
-        return {name: float(value) for name, value in terms.items()}
 
     def _soft_joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         if not hasattr(self, "_joint_limits"):
@@ -356,61 +406,254 @@ class LocomotionTask(RobotTask):
 
     def _tracking_metrics(self, state: Mapping[str, np.ndarray]) -> dict[str, float]:
         """The paper's evaluation errors for this step."""
-        cmd = self._command
+        batch = {name: np.asarray(value)[None] for name, value in state.items() if name in _STATE_KEYS}
+        return {name: float(value[0]) for name, value in self._tracking_metrics_batch([self], batch).items()}
+
+    @staticmethod
+    def _tracking_metrics_batch(
+        tasks: Sequence["LocomotionTask"], state: Mapping[str, np.ndarray], commands: "_CommandBatch | None" = None
+    ) -> dict[str, np.ndarray]:
+        """:meth:`_tracking_metrics` of several envs: metric name -> (N,) values."""
+        commands = commands or _CommandBatch.of(tasks)
+        lin_vel_error = commands.lin_vel - state["base_lin_vel"][:, :2]
+        ee_pos_error = commands.ee_pos - state["ee_pos"]
         return {
-            "lin_vel_error": float(np.linalg.norm(cmd.lin_vel - state["base_lin_vel"][:2])),
-            "ang_vel_error": float(abs(state["yaw_rate_cmd"] - state["base_ang_vel"][2])),
-            "heading_error": float(abs(state["heading_error"])),
-            "ee_pos_error": float(np.linalg.norm(cmd.ee_pos - state["ee_pos"])),
-            "ee_ori_error": float(quat_distance(cmd.ee_quat, state["ee_quat"])),
+            "lin_vel_error": np.array([np.linalg.norm(error) for error in lin_vel_error]),
+            "ang_vel_error": np.abs(state["yaw_rate_cmd"] - state["base_ang_vel"][:, 2]),
+            "heading_error": np.abs(state["heading_error"]),
+            "ee_pos_error": np.array([np.linalg.norm(error) for error in ee_pos_error]),
+            "ee_ori_error": quat_distance(commands.ee_quat, state["ee_quat"]),
         }
 
     def _check_termination(self, physics: mjcf.Physics, state: Mapping[str, np.ndarray]) -> bool:
-        cfg = self._config.termination
-        if state["base_height"] < cfg.min_base_height:
-            return True
-        if np.arccos(np.clip(-state["projected_gravity"][2], -1.0, 1.0)) > cfg.max_tilt:
-            return True
-        return self._trunk_touches_ground(physics)
+        batch = {name: np.asarray(state[name])[None] for name in ("base_height", "projected_gravity")}
+        return bool(self._termination_batch([self], [physics], batch)[0])
+
+    @staticmethod
+    def _termination_batch(
+        tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], state: Mapping[str, np.ndarray]
+    ) -> np.ndarray:
+        """:meth:`_check_termination` of several envs sharing one config: (N,) bool."""
+        cfg = tasks[0]._config.termination
+        too_low = state["base_height"] < cfg.min_base_height
+        tilted = np.arccos(np.clip(-state["projected_gravity"][:, 2], -1.0, 1.0)) > cfg.max_tilt
+        terminated = too_low | tilted
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            if not terminated[k]:
+                terminated[k] = task._trunk_touches_ground(env_physics)
+        return terminated
 
     def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
-        if not hasattr(self, "_trunk_ids"):
-            self._trunk_ids = np.array(physics.bind(self._robot.trunk_geoms).element_id)
-            self._ground_ids = np.array(physics.bind(self._terrain.ground_geoms).element_id)
-        contact = physics.data.contact
+        model = physics.model.ptr
+        if getattr(self, "_contact_lookup_model", None) is not model:
+            # Per-geom flags, so that a contact test is two lookups instead of np.isin calls.
+            self._is_trunk = np.zeros(model.ngeom, dtype=bool)
+            self._is_trunk[np.array(physics.bind(self._robot.trunk_geoms).element_id)] = True
+            self._is_ground = np.zeros(model.ngeom, dtype=bool)
+            self._is_ground[np.array(physics.bind(self._terrain.ground_geoms).element_id)] = True
+            self._contact_lookup_model = model
+        contact = physics.data.ptr.contact
         if len(contact) == 0:
             return False
-        g1, g2 = np.asarray(contact.geom1), np.asarray(contact.geom2)
-        trunk_ground = (np.isin(g1, self._trunk_ids) & np.isin(g2, self._ground_ids)) | (
-            np.isin(g2, self._trunk_ids) & np.isin(g1, self._ground_ids)
-        )
-        return bool(trunk_ground.any())
+        g1, g2 = contact.geom1, contact.geom2
+        is_trunk, is_ground = self._is_trunk, self._is_ground
+        return bool(((is_trunk[g1] & is_ground[g2]) | (is_trunk[g2] & is_ground[g1])).any())
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
         """Noise-free components of the 77-d observation, by layout name."""
-        robot = self._robot
-        yaw = float(yaw_from_rotation(robot.base_rotation(physics)))
-        heading_error = float(wrap_angle(self._command.heading - yaw))
+        robot = LeggedManipulator.read_batch([self._robot], [physics])
+        return {name: value[0] for name, value in self._policy_observation_parts_batch([self], robot).items()}
+
+    @staticmethod
+    def _policy_observation_parts_batch(
+        tasks: Sequence["LocomotionTask"],
+        robot: RobotStateBatch,
+        yaw_rate_cmd: np.ndarray | None = None,
+        commands: "_CommandBatch | None" = None,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`policy_observation_parts` of several envs, stacked; ``yaw_rate_cmd`` if already known."""
+        commands = commands or _CommandBatch.of(tasks)
+        yaw = yaw_from_rotation(robot.rotation)
+        heading_error = wrap_angle(commands.heading - yaw)
+        if yaw_rate_cmd is None:
+            yaw_rate_cmd = np.array([
+                heading_yaw_rate(task._config.commands, heading, yaw_k)
+                for task, heading, yaw_k in zip(tasks, commands.heading.tolist(), yaw.tolist())
+            ])
         return {
-            "joint_pos": robot.joint_positions(physics) - layout.DEFAULT_JOINT_POS,
-            "joint_vel": robot.joint_velocities(physics),
-            "projected_gravity": robot.projected_gravity(physics),
-            "base_ang_vel": robot.base_angular_velocity(physics),
-            "lin_vel_cmd": self._command.lin_vel,
-            "yaw_rate_cmd": np.array([heading_yaw_rate(self._config.commands, self._command.heading, yaw)]),
-            "heading_cmd": np.array([np.sin(heading_error), np.cos(heading_error)]),
-            "ee_pos_cmd": self._command.ee_pos,
-            "ee_quat_cmd": self._command.ee_quat,
-            "prev_action": self._previous_action,
+            "joint_pos": robot.qpos - layout.DEFAULT_JOINT_POS,
+            "joint_vel": robot.qvel,
+            "projected_gravity": -robot.rotation[:, 2, :],
+            "base_ang_vel": robot.gyro,
+            "lin_vel_cmd": commands.lin_vel,
+            "yaw_rate_cmd": yaw_rate_cmd[:, None],
+            "heading_cmd": np.stack([np.sin(heading_error), np.cos(heading_error)], axis=-1),
+            "ee_pos_cmd": commands.ee_pos,
+            "ee_quat_cmd": commands.ee_quat,
+            "prev_action": np.stack([task._previous_action for task in tasks]),
         }
 
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
-        parts = self.policy_observation_parts(physics)
-        if self._config.observation_noise:
-            # The heading command is noised as an angle, before its sine/cosine encoding.
-            angle = np.arctan2(*parts["heading_cmd"]) + self._random.uniform(-1, 1) * self._heading_noise
-            parts["heading_cmd"] = np.array([np.sin(angle), np.cos(angle)])
-            vector = self.observation_layout.assemble(parts)
-            return vector + self._random.uniform(-1.0, 1.0, size=vector.shape) * self._noise_scale
-        return self.observation_layout.assemble(parts)
+        robot = LeggedManipulator.read_batch([self._robot], [physics])
+        return self._policy_observation_batch([self], self._policy_observation_parts_batch([self], robot))[0]
+
+    @staticmethod
+    def _policy_observation_batch(tasks: Sequence["LocomotionTask"], parts: dict[str, np.ndarray]) -> np.ndarray:
+        """The (noisy) 77-d observations of several envs sharing one config, (N, 77)."""
+        first = tasks[0]
+        layout_ = first.observation_layout
+        if not first._config.observation_noise:
+            return layout_.assemble(parts)
+        # Each env draws from its own random state, in the single-env order: heading, then the vector.
+        heading_draws = np.empty(len(tasks))
+        vector_draws = np.empty((len(tasks), layout_.size))
+        for k, task in enumerate(tasks):
+            heading_draws[k] = task._random.uniform(-1, 1)
+            vector_draws[k] = task._random.uniform(-1.0, 1.0, size=layout_.size)
+        # The heading command is noised as an angle, before its sine/cosine encoding.
+        heading = parts["heading_cmd"]
+        angle = np.arctan2(heading[:, 0], heading[:, 1]) + heading_draws * first._heading_noise
+        parts = {**parts, "heading_cmd": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
+        return layout_.assemble(parts) + vector_draws * first._noise_scale
+
+    # -- batched step ---------------------------------------------------------------------------------
+    @classmethod
+    def batched_after_step(
+        cls,
+        tasks: Sequence["LocomotionTask"],
+        physics: Sequence[mjcf.Physics],
+        observation_names: Sequence[str],
+    ) -> BatchedStepOutput | None:
+        """``after_step``, every observable, reward, discount and termination of N envs at once.
+
+        Bit-identical to calling them env by env; None (nothing done) unless every task is a plain
+        ``LocomotionTask`` of one shared config and every name in ``observation_names`` is covered.
+        """
+        first = tasks[0]
+        if not all(type(task) is LocomotionTask and task._config is first._config for task in tasks):
+            return None
+        robot_prefix = first._robot.mjcf_model.model + "/"
+        robot_names = {robot_prefix + name for name in _ROBOT_OBSERVABLES}
+        if not set(observation_names) <= set(first._task_observables) | robot_names:
+            return None
+        commands = _CommandBatch.of(tasks)  # before_step has run: the commands of this step
+        for task, speed in zip(tasks, commands.speed.tolist()):
+            dt = task.control_timestep
+            task._time += dt
+            task._commanded_distance += speed * dt
+        state = cls._state_batch(tasks, physics, commands)
+        terminated = cls._termination_batch(tasks, physics, state)
+        action = np.stack([task._last_action for task in tasks])
+        previous_action = np.stack([task._previous_action for task in tasks])
+        terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
+        metrics = cls._tracking_metrics_batch(tasks, state, commands)
+        term_values = {name: values.tolist() for name, values in terms.items()}
+        metric_values = {name: values.tolist() for name, values in metrics.items()}
+        base_xy = state["robot"].base_position[:, :2]
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            task._terminated = bool(terminated[k])
+            task._terms = {name: values[k] for name, values in term_values.items()}
+            task._metrics = {name: values[k] for name, values in metric_values.items()}
+            task._previous_qvel = state["qvel"][k]
+            task._steps_in_episode += 1
+            task._last_base_xy = base_xy[k].copy()
+            RobotTask.after_step(task, env_physics, task._random)
+
+        robot = state["robot"]
+        parts = cls._policy_observation_parts_batch(tasks, robot, yaw_rate_cmd=state["yaw_rate_cmd"], commands=commands)
+        observations = {robot_prefix + name: value for name, value in robot.observations().items()}
+        observations.update({
+            "observation": cls._policy_observation_batch(tasks, parts),
+            "commands/lin_vel": commands.lin_vel,
+            "commands/yaw_rate": state["yaw_rate_cmd"][:, None],
+            "commands/ee_pos": commands.ee_pos,
+            "commands/ee_quat": commands.ee_quat,
+            "terrain_level": np.array([[float(task._curriculum.levels[task._env_index])] for task in tasks]),
+        })
+        observations.update({f"reward_terms/{name}": values[:, None] for name, values in terms.items()})
+        observations.update({f"metrics/{name}": values[:, None] for name, values in metrics.items()})
+        total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
+        if first._config.only_positive_rewards:
+            total = [max(value, 0.0) for value in total]
+        return BatchedStepOutput(
+            observations={name: observations[name] for name in observation_names},
+            reward=total,
+            discount=[0.0 if value else 1.0 for value in terminated.tolist()],
+            terminate=terminated.tolist(),
+        )
+
+
+#: Robot observables the batched step computes (``RobotStateBatch.observations``).
+_ROBOT_OBSERVABLES = ("joint_pos", "joint_vel", "base_ang_vel", "projected_gravity", "base_lin_vel", "base_height",
+                      "foot_contact_force", "ee_pos", "ee_quat")
+#: The keys of :meth:`LocomotionTask._state`.
+_STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
+               "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
+_ACTUATED = np.array(layout.ACTUATED_INDICES)
+_HIP = np.array(layout.HIP_INDICES)
+_THIGH = np.array(layout.THIGH_INDICES)
+_CALF = np.array(layout.CALF_INDICES)
+_LEG = np.array(layout.LEG_INDICES)
+
+
+def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``task.terrain.height_at(x[k], y[k])`` of every env.
+
+    Envs whose arenas hold the same heights (same terrain config and seed, the default) share one
+    vectorized query; the content comparison runs only when an arena's height map changes.
+    """
+    heights = np.empty(len(tasks))
+    groups: dict[int, list[int]] = {}
+    representatives: dict[int, TerrainArena] = {}
+    for k, task in enumerate(tasks):
+        arena = task._terrain
+        cached = getattr(task, "_ground_twin", None)
+        # (own height map, twin arena, twin's height map) stays valid while neither map is replaced.
+        if cached is not None and cached[0] is arena.height_map and cached[1].height_map is cached[2]:
+            twin = cached[1]
+        else:
+            twin = next((rep for rep in representatives.values() if _same_ground(rep, arena)), arena)
+            task._ground_twin = (arena.height_map, twin, twin.height_map)
+        representatives.setdefault(id(twin), twin)
+        groups.setdefault(id(twin), []).append(k)
+    for key, members in groups.items():
+        heights[members] = representatives[key].height_at(x[members], y[members])
+    return heights
+
+
+def _same_ground(a: TerrainArena, b: TerrainArena) -> bool:
+    """Whether two arenas answer ``height_at`` identically everywhere."""
+    return a is b or (
+        a.floor_height == b.floor_height
+        and a.height_map.config == b.height_map.config
+        and np.array_equal(a.height_map.heights, b.height_map.heights)
+    )
+
+
+def _row(value: np.ndarray, k: int):
+    """Row ``k`` of a batched value: a float for per-env scalars, an array otherwise."""
+    return float(value[k]) if value.ndim == 1 else value[k]
+
+
+@dataclass(frozen=True)
+class _CommandBatch:
+    """The current commands of several tasks, stacked."""
+
+    lin_vel: np.ndarray  # (N, 2)
+    heading: np.ndarray  # (N,)
+    ee_pos: np.ndarray  # (N, 3)
+    ee_quat: np.ndarray  # (N, 4)
+    speed: np.ndarray  # (N,) LocomotionCommand.speed, per env
+
+    @classmethod
+    def of(cls, tasks: Sequence["LocomotionTask"]) -> "_CommandBatch":
+        """Stacks ``task.command`` of every task."""
+        commands = [task._command for task in tasks]
+        return cls(
+            lin_vel=np.stack([c.lin_vel for c in commands]),
+            heading=np.array([c.heading for c in commands], dtype=np.float64),
+            ee_pos=np.stack([c.ee_pos for c in commands]),
+            ee_quat=np.stack([c.ee_quat for c in commands]),
+            speed=np.array([c.speed for c in commands]),
+        )

@@ -1,0 +1,360 @@
+"""Control steps per second of pamp's batched envs against the raw MuJoCo physics limit.
+
+Both are measured in the same run, interleaved repeat by repeat; the dev machine is shared, so
+the figures are medians over repeats and the ratio is taken within each repeat.
+
+* **env**: ``env.step_and_maybe_reset`` (what a collector calls) of
+  :func:`pamp.envs.make_locomotion_env` and of the stage-2 :func:`pamp.envs.make_cart_env`,
+  with uniform random actions in [-1, 1] (``--actions random``) or the default pose (``default``).
+* **raw physics**: ``mujoco.mj_step(model, data, 4)`` on copies of the same compiled and
+  randomized models, the same PD targets written into ``ctrl``, the same resets (each env's reset
+  state restored at the steps where the env was reset), the same number of threads or processes,
+  and no Python task logic.
+
+Layouts (``--layouts``): ``serial`` (one process, one thread), ``threads`` (one process, the
+physics in 2 threads), ``processes`` (a ``ParallelEnv`` of 2 workers, each a
+``BatchedComposerEnv`` of N/2 envs), ``legacy`` (the former ``SerialEnv`` of ``ComposerWrapper``,
+one thread: the "before" figure).
+
+The cost split (serial layout, microseconds per env step) times the parts of
+:class:`pamp.envs.batched.FastComposerEnvironment`'s step one by one; the physics is the raw
+figure, TorchRL/tensordict overhead and inter-process transfer are differences.
+
+    python -m benchmarks.env_throughput              # full run (a few minutes)
+    python -m benchmarks.env_throughput --quick      # seconds; what tests/test_benchmarks.py runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import multiprocessing
+import statistics
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Sequence
+
+import mujoco
+import numpy as np
+import torch
+from torchrl.envs import DoubleToFloat, EnvBase, SerialEnv, TransformedEnv
+
+from pamp.envs import BatchedComposerEnv, make_locomotion_env, wrap_composer_task
+from pamp.robots import layout as robot_layout
+
+#: The state a raw env is reset to: everything mj_step integrates from (incl. the disturbance wrench).
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+LAYOUTS: dict[str, tuple[int, int]] = {  # name -> (processes, threads per process)
+    "serial": (1, 1),
+    "threads": (1, 2),
+    "processes": (2, 1),
+    "legacy": (1, 1),
+}
+
+
+# ----------------------------------------------------------------------------------------- raw physics
+
+
+@dataclasses.dataclass
+class RawPhysics:
+    """Copies of the envs' compiled models and reset states, stepped without any task logic."""
+
+    models: list[mujoco.MjModel]
+    datas: list[mujoco.MjData]
+    initial_states: list[np.ndarray]
+    actuator_ids: list[np.ndarray]
+    substeps: int
+
+    @classmethod
+    def from_env(cls, batched: BatchedComposerEnv) -> "RawPhysics":
+        """Snapshots every env of an in-process batched env as it is now (call after a reset)."""
+        models, datas, states, ids = [], [], [], []
+        for env in batched.composer_envs:
+            model = copy.deepcopy(env.physics.model.ptr)
+            data = mujoco.MjData(model)
+            state = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC))
+            mujoco.mj_getState(env.physics.model.ptr, env.physics.data.ptr, state, _STATE_SPEC)
+            mujoco.mj_setState(model, data, state, _STATE_SPEC)
+            models.append(model)
+            datas.append(data)
+            states.append(state)
+            ids.append(np.array(env.physics.bind(env.task.robot.actuators).element_id))
+        substeps = batched.composer_envs[0].task.physics_steps_per_control_step
+        return cls(models, datas, states, ids, substeps)
+
+    def restore(self) -> None:
+        """Puts every raw env back into its snapshot state."""
+        for model, data, state in zip(self.models, self.datas, self.initial_states):
+            mujoco.mj_setState(model, data, state, _STATE_SPEC)
+
+
+def _step_raw(raw: RawPhysics, envs: Sequence[int], targets: np.ndarray, resets: np.ndarray) -> float:
+    """Steps envs ``envs`` through ``targets`` (T, N, nu), restoring reset states where ``resets``; seconds."""
+    models, datas, states, ids, substeps = raw.models, raw.datas, raw.initial_states, raw.actuator_ids, raw.substeps
+    start = time.perf_counter()
+    for t in range(targets.shape[0]):
+        for k in envs:
+            model, data = models[k], datas[k]
+            if resets[t, k]:
+                mujoco.mj_setState(model, data, states[k], _STATE_SPEC)
+            data.ctrl[ids[k]] = targets[t, k]
+            mujoco.mj_step(model, data, substeps)
+    return time.perf_counter() - start
+
+
+def _raw_process(raw, envs, targets, resets, barrier, results) -> None:
+    barrier.wait()
+    results.put(_step_raw(raw, envs, targets, resets))
+
+
+def measure_raw(raw: RawPhysics, targets: np.ndarray, resets: np.ndarray, processes: int, threads: int) -> float:
+    """Raw control steps per second over all envs, split over ``processes`` x ``threads`` workers."""
+    if processes > 1 and threads > 1:
+        raise ValueError("measure processes or threads, not both")
+    raw.restore()
+    chunks = [list(c) for c in np.array_split(np.arange(len(raw.models)), max(processes, threads)) if len(c)]
+    steps = targets.shape[0] * len(raw.models)
+    if processes > 1:
+        context = multiprocessing.get_context("fork")  # the children inherit the models; nothing is pickled
+        barrier, results = context.Barrier(len(chunks)), context.Queue()
+        workers = [context.Process(target=_raw_process, args=(raw, c, targets, resets, barrier, results))
+                   for c in chunks]
+        for worker in workers:
+            worker.start()
+        elapsed = max(results.get() for _ in workers)
+        for worker in workers:
+            worker.join()
+    elif threads > 1:
+        start = time.perf_counter()
+        with ThreadPoolExecutor(len(chunks)) as pool:
+            list(pool.map(lambda c: _step_raw(raw, c, targets, resets), chunks))
+        elapsed = time.perf_counter() - start
+    else:
+        elapsed = _step_raw(raw, range(len(raw.models)), targets, resets)
+    return steps / elapsed
+
+
+# ------------------------------------------------------------------------------------------------ envs
+
+
+def make_actions(num_steps: int, num_envs: int, mode: str, seed: int = 0) -> torch.Tensor:
+    """(T, N, 19) float32 actions: uniform in [-1, 1] (``random``) or the default pose (``default``)."""
+    if mode == "random":
+        generator = torch.Generator().manual_seed(seed)
+        return torch.rand(num_steps, num_envs, robot_layout.NUM_ACTIONS, generator=generator) * 2 - 1
+    if mode == "default":
+        default = torch.as_tensor(robot_layout.default_action(), dtype=torch.float32)
+        return default.expand(num_steps, num_envs, -1).clone()
+    raise ValueError(f"actions={mode!r}; valid: 'random', 'default'")
+
+
+def measure_env(env: EnvBase, actions: torch.Tensor, warmup: int) -> tuple[float, np.ndarray]:
+    """Env control steps per second of a reset + ``step_and_maybe_reset`` loop, and its resets (T, N)."""
+    td = env.reset()
+    for t in range(warmup):
+        td["action"] = actions[t % len(actions)]
+        _, td = env.step_and_maybe_reset(td)
+    td = env.reset()
+    resets = np.zeros(actions.shape[:2], dtype=bool)
+    start = time.perf_counter()
+    for t in range(len(actions)):
+        td["action"] = actions[t]
+        stepped, td = env.step_and_maybe_reset(td)
+        if t + 1 < len(actions):
+            resets[t + 1] = stepped["next", "done"].reshape(-1).numpy()
+    elapsed = time.perf_counter() - start
+    return actions.shape[0] * actions.shape[1] / elapsed, resets
+
+
+def base_batched_env(env: EnvBase) -> BatchedComposerEnv:
+    """The ``BatchedComposerEnv`` under an env's transforms."""
+    base = env.base_env if hasattr(env, "base_env") else env
+    if not isinstance(base, BatchedComposerEnv):
+        raise TypeError(f"expected a BatchedComposerEnv under the transforms, got {type(base).__name__}")
+    return base
+
+
+def make_legacy_env(make_task: Callable[[int], object], num_envs: int, time_limit: float, seed: int) -> EnvBase:
+    """The former env: a ``SerialEnv`` of ``ComposerWrapper`` (the "before" figure)."""
+    factories = [lambda i=i: wrap_composer_task(make_task(i), time_limit) for i in range(num_envs)]
+    env = TransformedEnv(SerialEnv(num_envs, factories), DoubleToFloat())
+    env.set_seed(seed)
+    return env
+
+
+def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics: str, seed: int) -> EnvBase:
+    """The stage-1 (``locomotion``) or stage-2 (``cart``) env in one of the LAYOUTS."""
+    processes, threads = LAYOUTS[layout]
+    if stage == "locomotion":
+        if layout == "legacy":
+            from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask
+            from pamp.physics import get_physics_config
+
+            config = LocomotionConfig()
+            if terrain == "flat":
+                config = dataclasses.replace(config, terrain=dataclasses.replace(config.terrain, flat=True))
+            physics_config = get_physics_config(physics)
+            return make_legacy_env(
+                lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=num_envs),
+                num_envs, config.episode_length, seed)
+        return make_locomotion_env(num_envs, terrain=terrain, physics=physics, seed=seed,
+                                   parallel=processes > 1, num_workers=processes if processes > 1 else None,
+                                   physics_threads=threads)
+    if stage == "cart":
+        if layout in ("processes", "legacy"):
+            raise ValueError(f"layout {layout!r} is not measured for the cart env")
+        from pamp.envs import make_cart_env
+
+        env = make_cart_env(num_envs, physics=physics, seed=seed)
+        base_batched_env(env).physics_threads = threads
+        return env
+    raise ValueError(f"stage={stage!r}; valid: 'locomotion', 'cart'")
+
+
+# ---------------------------------------------------------------------------------------------- driver
+
+
+@dataclasses.dataclass
+class LayoutResult:
+    """Medians over repeats for one stage and layout."""
+
+    stage: str
+    layout: str
+    env_steps_per_s: float
+    raw_steps_per_s: float
+    ratio: float  # median over repeats of env / raw measured back to back
+
+
+def run(
+    *,
+    stages: Sequence[str] = ("locomotion", "cart"),
+    layouts: Sequence[str] = ("serial", "threads", "processes"),
+    num_envs: int = 32,
+    steps: int = 200,
+    warmup: int = 20,
+    repeats: int = 3,
+    actions: str = "random",
+    terrain: str = "rough",
+    physics: str = "training",
+    seed: int = 0,
+    out=sys.stdout,
+) -> dict:
+    """Runs the benchmark and prints a report; returns the figures as a dict."""
+    unknown = sorted(set(layouts) - set(LAYOUTS))
+    if unknown:
+        raise ValueError(f"unknown layouts {unknown}; valid: {sorted(LAYOUTS)}")
+    report: dict = {"num_envs": num_envs, "steps": steps, "repeats": repeats, "actions": actions,
+                    "terrain": terrain, "physics": physics, "results": [], "cost_split_us": {}}
+    print(f"# env throughput: {num_envs} envs, {steps} steps x {repeats} repeats, {actions} actions, "
+          f"{terrain} terrain, '{physics}' physics, torch threads {torch.get_num_threads()}", file=out, flush=True)
+    for stage in stages:
+        if stage == "cart":
+            try:
+                from pamp.envs import make_cart_env  # noqa: F401
+            except ImportError as error:
+                print(f"[cart] skipped: make_cart_env is not available ({error})", file=out, flush=True)
+                continue
+        # The in-process env provides the raw models (and the cost split); the same seed gives
+        # every layout the same tasks.
+        print(f"[{stage}] building {num_envs} envs ...", file=out, flush=True)
+        reference = make_stage_env(stage, num_envs, "serial", terrain, physics, seed)
+        reference_base = base_batched_env(reference)
+        reference.reset()
+        raw = RawPhysics.from_env(reference_base)
+        action_seq = make_actions(steps, num_envs, actions, seed)
+        targets = robot_layout.action_to_joint_targets(np.clip(action_seq.double().numpy(), -1.0, 1.0))
+        serial_time = None
+        for layout in layouts:
+            if stage == "cart" and layout in ("processes", "legacy"):
+                print(f"[cart] layout {layout!r} skipped (make_cart_env has no parallel option)", file=out, flush=True)
+                continue
+            processes, threads = LAYOUTS[layout]
+            if layout in ("serial", "threads"):
+                env = reference
+                reference_base.physics_threads = threads
+            else:
+                print(f"[{stage}] building the {layout!r} env ...", file=out, flush=True)
+                env = make_stage_env(stage, num_envs, layout, terrain, physics, seed)
+            env_rates, raw_rates, ratios, phase_runs = [], [], [], []
+            try:
+                for _ in range(repeats):
+                    timer = reference_base.enable_phase_timing() if layout == "serial" else None
+                    env_rate, resets = measure_env(env, action_seq, warmup)
+                    if timer is not None:
+                        reference_base.disable_phase_timing()
+                        phase_runs.append({name: timer[name] / timer["env_steps"] for name in timer if name != "env_steps"})
+                    raw_rate = measure_raw(raw, targets, resets, processes, threads)
+                    env_rates.append(env_rate)
+                    raw_rates.append(raw_rate)
+                    ratios.append(env_rate / raw_rate)
+            finally:
+                if env is not reference:
+                    env.close()  # worker processes must not outlive an error
+            result = LayoutResult(stage, layout, statistics.median(env_rates), statistics.median(raw_rates),
+                                  statistics.median(ratios))
+            report["results"].append(dataclasses.asdict(result))
+            if layout == "serial":
+                serial_time = 1.0 / result.env_steps_per_s
+                serial_raw_time = 1.0 / result.raw_steps_per_s
+                # The phases were timed in the warm-up and the timed loop alike: per env step.
+                phases = {name: statistics.median(run[name] for run in phase_runs) for name in phase_runs[0]}
+            print(f"[{stage}] {layout:9s} (processes {processes}, threads {threads}): env {result.env_steps_per_s:8.1f} "
+                  f"steps/s | raw physics {result.raw_steps_per_s:8.1f} steps/s | ratio {result.ratio:.2f}", file=out, flush=True)
+            if layout == "processes" and serial_time is not None:
+                transfer = 1.0 / result.env_steps_per_s - serial_time / processes
+                report.setdefault("transfer_us", {})[stage] = transfer * 1e6
+        reference_base.physics_threads = 1
+        if serial_time is not None:
+            split = {
+                "physics (raw mj_step x4)": serial_raw_time,
+                "acc-stage refresh + step glue (physics phase - raw)": phases["physics"] - serial_raw_time,
+                "before_step (commands, PD targets)": phases["before_step_and_resets"],
+                "task: after_step, observations, reward": phases["task"],
+                "output TensorDict": phases["tensordict"],
+                "env resets (step_and_maybe_reset)": phases["resets"],
+            }
+            split["TorchRL step/transforms/step_mdp (difference)"] = serial_time - sum(split.values())
+            if stage in report.get("transfer_us", {}):
+                split["inter-process transfer (difference, processes layout)"] = report["transfer_us"][stage] / 1e6
+            report["cost_split_us"][stage] = {name: value * 1e6 for name, value in split.items()}
+            print(f"[{stage}] cost split, serial layout, us per env step (total {serial_time * 1e6:.0f}):", file=out, flush=True)
+            for name, value in split.items():
+                print(f"    {name:55s} {value * 1e6:8.1f}  ({value / serial_time:5.1%})", file=out, flush=True)
+        reference.close()
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="2 envs, a few steps, flat terrain, serial and threads layouts (for tests)")
+    parser.add_argument("--stages", default="locomotion,cart")
+    parser.add_argument("--layouts", default="serial,threads,processes")
+    parser.add_argument("--num-envs", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--actions", choices=("random", "default"), default="random")
+    parser.add_argument("--terrain", choices=("rough", "flat"), default="rough")
+    parser.add_argument("--physics", default="training")
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    args = parser.parse_args(argv)
+    options = dict(stages=args.stages.split(","), layouts=args.layouts.split(","), num_envs=args.num_envs,
+                   steps=args.steps, warmup=args.warmup, repeats=args.repeats, actions=args.actions,
+                   terrain=args.terrain, physics=args.physics)
+    if args.quick:
+        # A ParallelEnv start (worker spawn) alone takes tens of seconds: processes are left out.
+        options.update(num_envs=2, steps=8, warmup=2, repeats=1, terrain="flat", layouts=["serial", "threads"])
+    report = run(**options)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,578 @@
+"""One TorchRL env that steps N dm_control composer environments in one process.
+
+A ``SerialEnv`` of :class:`~pamp.envs.ComposerWrapper` pays TorchRL's per-env overhead (spec
+encoding per key, ``TensorDict`` construction, ``update_`` into shared buffers) and composer's
+observation machinery (update schedules, buffers, aggregation) on every env step, several times
+the cost of the physics. :class:`BatchedComposerEnv` keeps the composer environments, steps them
+in a loop and writes every result into preallocated numpy arrays, then builds one ``TensorDict``
+of batch size ``[N]`` per step.
+
+Each environment is a :class:`FastComposerEnvironment`: a ``composer.Environment`` whose step
+does exactly what ``composer.Environment.step`` does (same hooks, same MuJoCo calls in the same
+order, same observable callables), without the observation buffers. Rollouts are bit-identical
+to a ``SerialEnv`` of ``ComposerWrapper`` for the same seed and actions (tests/test_batched_env.py).
+Environments whose observables use composer's delays, buffers, update intervals or aggregators,
+or whose task has per-substep hooks, fall back to ``composer.Environment.step``.
+
+A task class may also step all its envs at once: ``RobotTask.batched_before_step`` and
+``RobotTask.batched_after_step`` (implemented by :class:`~pamp.tasks.locomotion.LocomotionTask`)
+replace the per-env hooks and observables with one vectorized pass over the N envs, again
+bit-identical; other tasks use the per-env path.
+
+The physics of a step can run in a thread pool (``physics_threads``): MuJoCo's Python bindings
+release the GIL inside ``mj_step1``/``mj_step2``, so two threads advance two models at once.
+Outputs are float64 as composer emits them, or float32 (``dtype``), cast while building the one
+output TensorDict instead of in a ``DoubleToFloat`` pass.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Sequence
+
+import mujoco
+import numpy as np
+import torch
+from dm_control import composer
+from dm_control.composer import environment as composer_environment
+from dm_control.composer.observation import updater as composer_updater
+from dm_control.rl import control
+from tensordict import TensorDict, TensorDictBase
+from torchrl._utils import seed_generator
+from torchrl.data import Composite
+from torchrl.envs import EnvBase
+
+from pamp.envs.composer_wrapper import ComposerWrapper
+
+__all__ = ["BatchedComposerEnv", "FastComposerEnvironment"]
+
+_LOG = logging.getLogger(__name__)
+_WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
+
+
+class FastComposerEnvironment(composer.Environment):
+    """A ``composer.Environment`` that can step with its observations written into given arrays.
+
+    :meth:`begin_step`, :meth:`simulate` and :meth:`finish_step` together are
+    ``composer.Environment.step`` split at the physics (so a thread pool can run the physics of
+    several environments at once), minus the observation updater: every enabled observable is
+    evaluated once after ``after_step`` -- what the updater does for observables with composer's
+    default schedule -- and written into ``outputs`` in observation-spec order.
+
+    composer compiles the model in ``__init__`` and again at the first reset; the second compile
+    is skipped when no entity (nor the task) edits the MJCF in ``initialize_episode_mjcf``, since
+    it would build the same model.
+    """
+
+    def __init__(self, task: composer.Task, **kwargs) -> None:
+        super().__init__(task, **kwargs)
+        edits_mjcf = [
+            entity
+            for entity in task.root_entity.iter_entities()
+            if not composer_environment._callable_is_trivial(entity.initialize_episode_mjcf)
+        ]
+        if not (edits_mjcf or self._recompile_mjcf_every_episode
+                or not composer_environment._callable_is_trivial(task.initialize_episode_mjcf)):
+            self._mjcf_never_compiled = False
+        self._observables: list[Callable[[], np.ndarray]] = []
+        self._observation_names: tuple[str, ...] = ()
+        self._fast = False
+        self._divergent = False
+        self._observations_stale = False
+
+    # -- episode -----------------------------------------------------------------------------------
+    @property
+    def needs_reset(self) -> bool:
+        """True before the first episode and after an episode ended (composer would reset on step)."""
+        return self._reset_next_step
+
+    def reset_into(self, outputs: Sequence[np.ndarray]) -> None:
+        """``reset()``, with the first observation written into ``outputs``."""
+        timestep = self.reset()
+        for output, value in zip(outputs, timestep.observation.values()):
+            output[...] = value
+        self._bind_fast_path()
+
+    def _bind_fast_path(self) -> None:
+        """Caches the observable callables and MuJoCo handles of the current episode."""
+        enabled = self._observation_updater._enabled_structure
+        self._observables = [item.observation_callable for item in enabled.values()]
+        self._observation_names = tuple(enabled)
+        default_schedule = all(
+            item.update_interval == composer_updater.DEFAULT_UPDATE_INTERVAL
+            and item.delay == composer_updater.DEFAULT_DELAY
+            and item.buffer_size == 1
+            and item.observable.aggregator is None
+            for item in enabled.values()
+        )
+        hooks = self._hooks
+        trivial_substeps = (
+            composer_environment._callable_is_trivial(self._task.before_substep)
+            and composer_environment._callable_is_trivial(self._task.after_substep)
+            and not any(getattr(hooks, "_" + name).entity_hooks or getattr(hooks, "_" + name).extra_hooks
+                        for name in ("before_substep", "after_substep"))
+        )
+        physics = self._physics
+        self._fast = (
+            default_schedule
+            and trivial_substeps
+            and self._strip_singleton_obs_buffer_dim
+            and physics.legacy_step
+            and physics.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+        )
+        self._model = physics.model.ptr
+        self._data = physics.data.ptr
+        self._warnings = physics.data.warning.number
+        self._warnings_before = np.empty_like(self._warnings)
+
+    # -- step ------------------------------------------------------------------------------------------
+    def begin_step(self, action: np.ndarray) -> None:
+        """``before_step`` hooks (the task sets the PD targets)."""
+        self._hooks.before_step(self._physics_proxy, action, self._random_state)
+        if not self._fast:
+            self._observation_updater.prepare_for_next_control_step()
+
+    def simulate(self, action: np.ndarray) -> None:
+        """The physics substeps of one control step, then the acceleration-stage refresh.
+
+        ``Physics.step`` with ``legacy_step`` is ``mj_step2`` then ``mj_step1`` under a check for
+        new MuJoCo warnings; the same calls and checks are made here without the Python wrappers,
+        stopping at the first substep that warns, as composer does. After the last ``mj_step1`` the
+        position and velocity stages are current, so the recompute that the first ``physics.bind``
+        read would trigger (``mj_forward``, since the task's ctrl write marked the physics dirty)
+        reduces to its acceleration stage: bit-identical, a third of the cost.
+        """
+        self._divergent = False
+        self._observations_stale = False
+        if not self._fast:
+            self._simulate_with_composer(action)
+            return
+        model, data, warnings, before = self._model, self._data, self._warnings, self._warnings_before
+        try:
+            for substep in range(self._n_sub_steps):
+                np.copyto(before, warnings)
+                mujoco.mj_step2(model, data)
+                mujoco.mj_step1(model, data)
+                if (warnings > before).any():
+                    raise control.PhysicsError(_warning_message(warnings, before))
+        except control.PhysicsError as error:
+            if self._raise_exception_on_physics_error:
+                raise
+            _LOG.warning(error)
+            self._divergent = True
+            # composer's observation schedule then misses its update unless this was the last
+            # substep: the observables are not evaluated and the previous observation is returned.
+            self._observations_stale = substep < self._n_sub_steps - 1
+            return
+        physics = self._physics
+        if physics.is_dirty:
+            np.copyto(before, warnings)
+            mujoco.mj_forwardSkip(model, data, mujoco.mjtStage.mjSTAGE_VEL, 0)
+            mujoco.mj_checkAcc(model, data)  # the rest of mj_forward (its pos/vel checks ran in mj_step1)
+            if (warnings > before).any():
+                raise control.PhysicsError(_warning_message(warnings, before))
+            physics._dirty = False  # what mjcf.Physics.forward() does after recomputing
+
+    def _simulate_with_composer(self, action: np.ndarray) -> None:
+        try:
+            for i in range(self._n_sub_steps):
+                self._substep(action)
+                if i < self._n_sub_steps - 1:
+                    self._observation_updater.update()
+        except control.PhysicsError as error:
+            if self._raise_exception_on_physics_error:
+                raise
+            _LOG.warning(error)
+            self._divergent = True
+
+    def finish_step(self, outputs: Sequence[np.ndarray]) -> tuple[float, float, bool]:
+        """``after_step`` hooks, observations into ``outputs``; returns (reward, discount, episode over)."""
+        self.run_after_step()
+        self.write_observations(outputs)
+        return self.step_outcome()
+
+    # The three parts of finish_step, public so that benchmarks can time them separately.
+    def run_after_step(self) -> None:
+        """The ``after_step`` hooks (the task computes its state, reward terms and termination)."""
+        self._hooks.after_step(self._physics_proxy, self._random_state)
+        if not self._fast:
+            self._observation_updater.update()
+
+    def write_observations(self, outputs: Sequence[np.ndarray]) -> None:
+        """Evaluates every enabled observable once, in observation-spec order, into ``outputs``."""
+        if self._observations_stale:
+            return  # outputs keep the previous observation, as composer's buffers do
+        if self._fast:
+            for output, observe in zip(outputs, self._observables):
+                output[...] = observe()
+        else:
+            for output, value in zip(outputs, self._observation_updater.get_observation().values()):
+                output[...] = value
+
+    def step_outcome(self) -> tuple[float, float, bool]:
+        """(reward, discount, episode over) of the step, as ``composer.Environment.step`` decides them."""
+        if self._divergent:
+            return self.complete_step(0.0, 0.0, True)
+        physics = self._physics_proxy
+        task = self._task
+        return self.complete_step(
+            task.get_reward(physics), task.get_discount(physics), task.should_terminate_episode(physics)
+        )
+
+    def complete_step(self, reward: float, discount: float, task_terminates: bool) -> tuple[float, float, bool]:
+        """The step's outcome from the task's reward, discount and termination (divergence, time limit)."""
+        if self._divergent:
+            reward, discount, terminating = 0.0, 0.0, True
+        else:
+            terminating = task_terminates or self._physics.time() >= self._time_limit
+        if terminating:
+            self._reset_next_step = True
+        return reward, discount, terminating
+
+    # -- batching -------------------------------------------------------------------------------------
+    @property
+    def hook_physics(self):
+        """The physics handle composer passes to task hooks (a weak proxy)."""
+        return self._physics_proxy
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        """Names of the enabled observables, in observation-spec order."""
+        return self._observation_names
+
+    @property
+    def divergent(self) -> bool:
+        """Whether the last :meth:`simulate` hit a MuJoCo warning (the episode then ends)."""
+        return self._divergent
+
+    @property
+    def batchable(self) -> bool:
+        """Whether the task's step hooks may run batched with other envs' (fast path, task-only hooks)."""
+        return self._fast and not any(
+            hook.entity_hooks or hook.extra_hooks for hook in (self._hooks._before_step, self._hooks._after_step)
+        )
+
+    def count_step(self) -> None:
+        """The bookkeeping ``before_step`` hooks do besides calling the task (when the task is batched)."""
+        hooks = self._hooks
+        hooks._episode_step_count += 1
+        if hooks._episode_step_count % composer_environment._STEPS_LOGGING_INTERVAL == 0:
+            _LOG.info("The current episode has been running for %d steps.", hooks._episode_step_count)
+
+
+def _nested_tensordict(group: dict, batch_size: torch.Size) -> TensorDict:
+    """A TensorDict of a nested dict of tensors (built without validation)."""
+    return TensorDict._new_unsafe(
+        {k: _nested_tensordict(v, batch_size) if isinstance(v, dict) else v for k, v in group.items()},
+        batch_size=batch_size,
+    )
+
+
+def _cast_floats(spec, dtype: torch.dtype):
+    """A copy of ``spec`` with its float64 leaves in ``dtype`` (what DoubleToFloat does to specs)."""
+    if dtype == torch.float64:
+        return spec.clone()
+    if not isinstance(spec, Composite):
+        return spec.to(dtype) if spec.dtype == torch.float64 else spec.clone()
+    spec = spec.clone()
+    for key in list(spec.keys(True, True)):
+        if spec[key].dtype == torch.float64:
+            spec[key] = spec[key].to(dtype)
+    return spec
+
+
+def _warning_message(warnings: np.ndarray, before: np.ndarray) -> str:
+    names = [name for name, new in zip(_WARNING_NAMES, warnings > before) if new]
+    return f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
+
+
+class BatchedComposerEnv(EnvBase):
+    """``len(env_indices)`` composer tasks ``make_task(i)`` as one TorchRL env of batch size ``[N]``.
+
+    Keys and specs are :class:`~pamp.envs.ComposerWrapper`'s (whose spec conversion is reused),
+    stacked over the batch, in ``dtype`` (float64 as composer emits them, or float32 as a
+    ``DoubleToFloat`` transform would give them). Seeding follows ``SerialEnv``: env ``k`` gets
+    the ``k``-th seed of TorchRL's seed chain started at ``seed``, and :meth:`set_seed` returns the
+    next one (so a ``ParallelEnv`` of batched envs seeds like one ``SerialEnv`` of all envs).
+    Partial resets (a ``"_reset"`` mask) reset only the masked envs.
+
+    ``physics_threads > 1`` runs the physics substeps of the envs in that many threads.
+    """
+
+    def __init__(
+        self,
+        make_task: Callable[[int], composer.Task],
+        env_indices: Sequence[int],
+        time_limit: float,
+        *,
+        physics_threads: int = 1,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        from pamp.envs.factory import make_composer_environment  # factory imports this module
+
+        if dtype not in (torch.float64, torch.float32):
+            raise ValueError(f"dtype={dtype!r}; valid: torch.float64 (as composer emits), torch.float32")
+
+        env_indices = list(env_indices)
+        if not env_indices or not all(isinstance(i, int) and i >= 0 for i in env_indices):
+            raise ValueError(f"env_indices={env_indices!r} must be a non-empty sequence of ints >= 0")
+        num_envs = len(env_indices)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self._envs: list[FastComposerEnvironment] = [
+            make_composer_environment(make_task(i), time_limit, environment_class=FastComposerEnvironment)
+            for i in env_indices
+        ]
+        # One wrapper reads the specs; it owns env 0 (closing it closes that env).
+        self._spec_wrapper = ComposerWrapper(self._envs[0], device=device)
+        spec_source = self._spec_wrapper
+        self._dtype = dtype
+        self.observation_spec = _cast_floats(spec_source.observation_spec, dtype).expand(num_envs)
+        action_spec = _cast_floats(spec_source.action_spec, dtype)
+        self.action_spec = action_spec.expand(num_envs, *action_spec.shape)
+        reward_spec = _cast_floats(spec_source.reward_spec, dtype)
+        self.reward_spec = reward_spec.expand(num_envs, *reward_spec.shape)
+        self.full_done_spec = spec_source.full_done_spec.expand(num_envs)
+
+        flat_spec = self._envs[0].observation_spec()
+        self._observation_keys = [tuple(name.split("/")) for name in flat_spec]
+        self._observations = [
+            np.zeros((num_envs, *spec.shape), dtype=spec.dtype) for spec in flat_spec.values()
+        ]
+        # Row views: env k writes its observation values straight into the batch arrays.
+        self._rows = [[array[k] for array in self._observations] for k in range(num_envs)]
+        self._reward = np.zeros((num_envs, *self.reward_spec.shape[1:]), dtype=np.float64)
+        self._terminated = np.zeros((num_envs, 1), dtype=bool)
+        self._truncated = np.zeros((num_envs, 1), dtype=bool)
+        self._pool: ThreadPoolExecutor | None = None
+        self.physics_threads = physics_threads
+        self._phase_timer: dict[str, float] | None = None
+        self.is_closed = False  # EnvBase starts "closed" unless a subclass says otherwise
+
+    # -- accessors ----------------------------------------------------------------------------------
+    @property
+    def tasks(self) -> list[composer.Task]:
+        """The composer task of every env, in batch order."""
+        return [env.task for env in self._envs]
+
+    @property
+    def composer_envs(self) -> list[FastComposerEnvironment]:
+        """The composer environments, in batch order (for rendering and inspection)."""
+        return list(self._envs)
+
+    @property
+    def physics_threads(self) -> int:
+        """Threads stepping the physics (settable)."""
+        return self._physics_threads
+
+    @physics_threads.setter
+    def physics_threads(self, threads: int) -> None:
+        if not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"physics_threads={threads!r} must be a positive int")
+        if self._pool is not None:
+            self._pool.shutdown()
+        self._physics_threads = threads
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mujoco") if threads > 1 else None
+        num_envs = len(self._envs)
+        bounds = np.linspace(0, num_envs, min(threads, num_envs) + 1).astype(int)
+        self._thread_chunks = [range(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    # -- EnvBase -------------------------------------------------------------------------------------
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        """Seeds env ``k`` with the ``k``-th seed of TorchRL's chain from ``seed``; returns the next."""
+        for env in self._envs:
+            if seed is not None:
+                # composer hands this RandomState to every hook, as ComposerWrapper._set_seed does.
+                env._random_state = np.random.RandomState(seed)
+                if not static_seed:
+                    seed = seed_generator(seed)
+        return seed
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.set_seed(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if kwargs:
+            raise TypeError(f"BatchedComposerEnv.reset takes no keyword arguments, got {sorted(kwargs)}")
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            to_reset = range(self.batch_size[0])
+        else:
+            to_reset = np.flatnonzero(mask.reshape(self.batch_size[0], -1).any(-1).cpu().numpy()).tolist()
+        start = time.perf_counter()
+        for k in to_reset:
+            self._envs[k].reset_into(self._rows[k])
+            self._terminated[k] = self._truncated[k] = False
+        output = self._output(with_reward=False)
+        if self._phase_timer is not None:
+            self._phase_timer["resets"] += time.perf_counter() - start
+        return output
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        partial = tensordict.get("_step", None)
+        if partial is not None and not bool(partial.all()):
+            raise NotImplementedError("BatchedComposerEnv steps all envs together; partial steps are not supported")
+        timer = self._phase_timer
+        clock = time.perf_counter
+        t0 = clock()
+        # A copy: tasks keep the action as the next step's previous action.
+        actions = np.array(tensordict.get(self.action_key).detach().cpu().numpy(), dtype=np.float64)
+        envs = self._envs
+        stepping = []
+        for k, env in enumerate(envs):
+            if env.needs_reset:
+                self._step_through_reset(k, actions[k])
+            else:
+                stepping.append(k)
+        if stepping and not self._begin_batched(stepping, actions):
+            for k in stepping:
+                envs[k].begin_step(actions[k])
+        t1 = clock()
+        if self._pool is None:
+            for k in stepping:
+                envs[k].simulate(actions[k])
+        else:
+            selected = set(stepping)
+
+            def simulate(chunk: range) -> None:
+                for k in chunk:
+                    if k in selected:
+                        envs[k].simulate(actions[k])
+
+            for _ in self._pool.map(simulate, self._thread_chunks):
+                pass
+        t2 = clock()
+        # Diverged envs (rare) take the per-env path: their observables may not be evaluated.
+        batched = [k for k in stepping if not envs[k].divergent]
+        single = [k for k in stepping if envs[k].divergent]
+        if batched and not self._finish_batched(batched):
+            single = stepping
+        for k in single:
+            self._record(k, *envs[k].finish_step(self._rows[k]))
+        t3 = clock()
+        output = self._output(with_reward=True)
+        if timer is not None:
+            timer["before_step_and_resets"] += t1 - t0
+            timer["physics"] += t2 - t1
+            timer["task"] += t3 - t2
+            timer["tensordict"] += clock() - t3
+            timer["env_steps"] += len(envs)
+        return output
+
+    def enable_phase_timing(self) -> dict[str, float]:
+        """Starts accumulating wall time per step phase (seconds) into the returned dict (for benchmarks).
+
+        Phases: ``before_step_and_resets`` (action copy, before_step hooks, auto-resets), ``physics``
+        (substeps and the acceleration-stage refresh), ``task`` (after_step, observables, reward),
+        ``tensordict`` (building the output), ``resets`` (``reset`` calls, e.g. from
+        ``step_and_maybe_reset``); ``env_steps`` counts env steps.
+        """
+        self._phase_timer = dict.fromkeys(("before_step_and_resets", "physics", "task", "tensordict", "resets"), 0.0)
+        self._phase_timer["env_steps"] = 0
+        return self._phase_timer
+
+    def disable_phase_timing(self) -> None:
+        """Stops the phase timing."""
+        self._phase_timer = None
+
+    def _batch_class(self, envs: list[FastComposerEnvironment]) -> type | None:
+        """The task class of ``envs`` if their step hooks may run batched, else None."""
+        first = envs[0]
+        task_class = type(first.task)
+        if all(env.batchable and type(env.task) is task_class for env in envs):
+            return task_class
+        return None
+
+    def _begin_batched(self, stepping: list[int], actions: np.ndarray) -> bool:
+        """The task's batched ``before_step`` for the stepped envs; False if it cannot batch them."""
+        envs = [self._envs[k] for k in stepping]
+        task_class = self._batch_class(envs)
+        if task_class is None:
+            return False
+        batched = task_class.batched_before_step(
+            [env.task for env in envs], [env.hook_physics for env in envs], actions[stepping],
+            [env.random_state for env in envs],
+        )
+        if batched:
+            for env in envs:
+                env.count_step()
+        return batched
+
+    def _finish_batched(self, stepping: list[int]) -> bool:
+        """The task's batched ``after_step`` for the stepped envs; False if it cannot batch them."""
+        envs = [self._envs[k] for k in stepping]
+        first = envs[0]
+        task_class = self._batch_class(envs)
+        if task_class is None or not all(env.observation_names == first.observation_names for env in envs):
+            return False
+        output = task_class.batched_after_step(
+            [env.task for env in envs], [env.hook_physics for env in envs], first.observation_names
+        )
+        if output is None:
+            return False
+        rows = stepping if len(stepping) < len(self._envs) else slice(None)
+        for name, array in zip(first.observation_names, self._observations):
+            array[rows] = output.observations[name]
+        for j, (k, env) in enumerate(zip(stepping, envs)):
+            self._record(k, *env.complete_step(output.reward[j], output.discount[j], output.terminate[j]))
+        return True
+
+    def _step_through_reset(self, k: int, action: np.ndarray) -> None:
+        """What ``composer.Environment.step`` does before the first/after the last step: a reset."""
+        self._envs[k].reset_into(self._rows[k])
+        self._reward[k] = 0.0
+        self._terminated[k] = self._truncated[k] = False
+
+    def _record(self, k: int, reward: float, discount: float, episode_over: bool) -> None:
+        # DMControlWrapper's reading of a LAST timestep: discount 1 is a time-out, else termination.
+        self._reward[k] = reward
+        truncated = episode_over and bool(np.isclose(discount, 1))
+        self._truncated[k] = truncated
+        self._terminated[k] = episode_over and not truncated
+
+    def _output(self, *, with_reward: bool) -> TensorDictBase:
+        cast = np.float32 if self._dtype == torch.float32 else None
+        batch_size = self.batch_size
+
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            # Casting in numpy rounds exactly as DoubleToFloat's tensor.to(float32) does.
+            if cast is not None and array.dtype == np.float64:
+                return torch.from_numpy(array.astype(cast))
+            return torch.from_numpy(array.copy())
+
+        source: dict = {}
+        groups: dict = {}
+        for key, array in zip(self._observation_keys, self._observations):
+            if len(key) == 1:
+                source[key[0]] = tensor(array)
+            else:
+                node = groups.setdefault(key[0], {})
+                for part in key[1:-1]:
+                    node = node.setdefault(part, {})
+                node[key[-1]] = tensor(array)
+        for name, group in groups.items():
+            source[name] = _nested_tensordict(group, batch_size)
+        terminated = torch.from_numpy(self._terminated.copy())
+        truncated = torch.from_numpy(self._truncated.copy())
+        source["terminated"] = terminated
+        source["truncated"] = truncated
+        source["done"] = terminated | truncated
+        if with_reward:
+            source[self.reward_key] = tensor(self._reward)
+        # The values are fresh tensors of the spec shapes and dtypes: no validation needed.
+        return TensorDict._new_unsafe(source, batch_size=batch_size, device=self.device)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Closes every composer environment and the physics thread pool."""
+        if self.is_closed:
+            if raise_if_closed:
+                raise RuntimeError("BatchedComposerEnv is already closed")
+            return
+        if self._pool is not None:
+            self._pool.shutdown()
+        self._spec_wrapper.close()  # closes env 0
+        for env in self._envs[1:]:
+            env.close()
+        super().close()

@@ -1,0 +1,209 @@
+"""BatchedComposerEnv: bit-identical to a SerialEnv of ComposerWrapper, batched fast paths, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from dm_control import composer
+from torchrl.envs import DoubleToFloat, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from pamp.envs import BatchedComposerEnv, make_composer_environment, make_locomotion_env, wrap_composer_task
+from pamp.envs.batched import FastComposerEnvironment
+from pamp.robots import LeggedManipulator, layout
+from pamp.tasks.base import RobotTask
+from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask
+
+NUM_ENVS = 3
+SEED = 5
+# Short episodes and actions beyond [-1, 1] (clipped by the robot): time-outs, falls and resets
+# within a couple of hundred steps, so every branch of the step is compared.
+CONFIG = dataclasses.replace(LocomotionConfig(), episode_length=1.5)
+
+
+def _actions(steps: int, num_envs: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(0)
+    return torch.rand(steps, num_envs, layout.NUM_ACTIONS, generator=generator) * 2.4 - 1.2
+
+
+def _rollout(env, actions: torch.Tensor) -> list:
+    """Every reset/step output of a step_and_maybe_reset loop."""
+    td = env.reset()
+    records = [td.clone()]
+    for action in actions:
+        td["action"] = action.clone()
+        stepped, td = env.step_and_maybe_reset(td)
+        records.append(stepped["next"].clone())
+        records.append(td.exclude("action").clone())
+    return records
+
+
+def _assert_identical(reference: list, other: list) -> None:
+    assert len(reference) == len(other)
+    for index, (a, b) in enumerate(zip(reference, other)):
+        assert set(a.keys(True, True)) == set(b.keys(True, True)), index
+        for key in a.keys(True, True):
+            assert a[key].dtype == b[key].dtype, (index, key)
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True, msg=f"record {index} {key}")
+
+
+def _serial_env(make_task, num_envs: int) -> TransformedEnv:
+    """The former make_batched_env: a SerialEnv of ComposerWrapper, cast to float32."""
+    factories = [lambda i=i: wrap_composer_task(make_task(i), CONFIG.episode_length) for i in range(num_envs)]
+    env = TransformedEnv(SerialEnv(num_envs, factories), DoubleToFloat())
+    env.set_seed(SEED)
+    return env
+
+
+@pytest.fixture(scope="module")
+def serial_reference():
+    """Rollout of the SerialEnv reference on the rough terrain (its tile heights are queried)."""
+    env = _serial_env(lambda i: LocomotionTask(CONFIG, env_index=i, num_envs=NUM_ENVS), NUM_ENVS)
+    actions = _actions(200, NUM_ENVS)
+    records = _rollout(env, actions)
+    specs = {name: getattr(env, name).clone() for name in
+             ("full_observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec")}
+    env.close()
+    done = torch.stack([r["done"] for r in records[1::2]])
+    assert done.any(0).all(), "every env should finish an episode in the reference rollout"
+    return actions, records, specs
+
+
+@pytest.mark.parametrize("physics_threads", [1, 2])
+def test_batched_env_matches_serial_env(serial_reference, physics_threads):
+    actions, reference, specs = serial_reference
+    env = make_locomotion_env(NUM_ENVS, config=CONFIG, seed=SEED, physics_threads=physics_threads)
+    assert isinstance(env.base_env, BatchedComposerEnv)
+    for name, spec in specs.items():
+        assert getattr(env, name) == spec, name
+    calls = {"before": 0, "after": 0}
+    before, after = LocomotionTask.batched_before_step, LocomotionTask.batched_after_step
+
+    def count(kind, method):
+        def wrapped(*args, **kwargs):
+            calls[kind] += 1
+            return method(*args, **kwargs)
+        return wrapped
+
+    # The batched task hooks must really be taken (not a silent per-env fallback).
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(LocomotionTask, "batched_before_step", count("before", before))
+        patch.setattr(LocomotionTask, "batched_after_step", count("after", after))
+        records = _rollout(env, actions)
+    assert calls["before"] > 0 and calls["after"] == calls["before"]
+    _assert_identical(reference, records)
+    assert [type(t) for t in env.tasks] == [LocomotionTask] * NUM_ENVS
+    env.close()
+
+
+def test_per_env_path_matches_serial_env():
+    """A task without batched hooks (the base RobotTask) goes through the per-env fast path."""
+    actions = _actions(40, 2)
+    reference = _rollout(_serial_env(lambda i: RobotTask(), 2), actions)
+    env = TransformedEnv(
+        BatchedComposerEnv(lambda i: RobotTask(), range(2), CONFIG.episode_length, dtype=torch.float32)
+    )
+    env.set_seed(SEED)
+    assert RobotTask.batched_after_step(env.tasks, [e.hook_physics for e in env.base_env.composer_envs], ()) is None
+    _assert_identical(reference, _rollout(env, actions))
+    check_env_specs(env)
+    env.close()
+
+
+def test_partial_reset_resets_only_masked_envs():
+    env = make_locomotion_env(2, terrain="flat", seed=1)
+    td = env.reset()
+    for action in _actions(5, 2):
+        _, td = env.step_and_maybe_reset(td.set("action", action))
+    before = td["observation"].clone()
+    reset = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+    assert not torch.equal(reset["observation"][0], before[0])
+    torch.testing.assert_close(reset["observation"][1], before[1], rtol=0, atol=0)
+    assert env.tasks[0].command is not None
+    with pytest.raises(NotImplementedError, match="partial steps"):
+        env.step(reset.set("action", torch.zeros(2, layout.NUM_ACTIONS)).set("_step", torch.tensor([True, False])))
+    env.close()
+
+
+def test_divergence_replay_matches_composer():
+    """A MuJoCo warning in the first substep ends the step where composer's Environment.step ends it."""
+    config = dataclasses.replace(CONFIG, terrain=dataclasses.replace(CONFIG.terrain, flat=True))
+
+    def build(environment_class):
+        env = make_composer_environment(LocomotionTask(config), config.episode_length,
+                                        environment_class=environment_class)
+        env._random_state = np.random.RandomState(3)
+        return env
+
+    reference, fast = build(composer.Environment), build(FastComposerEnvironment)
+    outputs = [np.zeros(s.shape, s.dtype) for s in fast.observation_spec().values()]
+    first = reference.reset()
+    fast.reset_into(outputs)
+    for value, output in zip(first.observation.values(), outputs):
+        np.testing.assert_array_equal(value, output)
+    rng = np.random.default_rng(0)
+    for step in range(6):
+        action = rng.uniform(-1, 1, layout.NUM_ACTIONS)
+        if step == 3:  # a velocity beyond MuJoCo's limit: mj_step1 of the first substep warns and resets
+            for env in (reference, fast):
+                env.physics.data.qvel[8] = 1e12
+        timestep = reference.step(action)
+        fast.begin_step(action)
+        fast.simulate(action)
+        reward, discount, over = fast.finish_step(outputs)
+        assert (reward, discount, over) == (timestep.reward, timestep.discount, timestep.last()), step
+        for value, output in zip(timestep.observation.values(), outputs):
+            np.testing.assert_array_equal(value, output)
+        np.testing.assert_array_equal(reference.physics.data.qpos, fast.physics.data.qpos)
+        if over:
+            break
+    assert step == 3 and over and discount == 0.0  # the divergent step ended the episode
+
+
+def test_robot_batch_reader_matches_single_env_readers():
+    env = make_composer_environment(LocomotionTask(CONFIG), CONFIG.episode_length)
+    env.reset()
+    for _ in range(3):
+        env.step(np.zeros(layout.NUM_ACTIONS))
+    physics, robot = env.physics, env.task.robot
+    batch = LeggedManipulator.read_batch([robot], [physics])
+    np.testing.assert_array_equal(batch.qpos[0], robot.joint_positions(physics))
+    np.testing.assert_array_equal(batch.rotation[0], robot.base_rotation(physics))
+    np.testing.assert_array_equal(batch.torque[0], robot.actuator_forces(physics))
+    observations = batch.observations()
+    for name, observable in robot.observables.as_dict(fully_qualified=False).items():
+        np.testing.assert_array_equal(observations[name][0], observable(physics), err_msg=name)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="env_indices"):
+        BatchedComposerEnv(lambda i: RobotTask(), [], 1.0)
+    with pytest.raises(ValueError, match="dtype"):
+        BatchedComposerEnv(lambda i: RobotTask(), [0], 1.0, dtype=torch.float16)
+    with pytest.raises(ValueError, match="num_workers"):
+        make_locomotion_env(2, num_workers=2)
+    robots, physics = [], []
+    for _ in range(2):
+        env = make_composer_environment(RobotTask(), 1.0)
+        robots.append(env.task.robot)
+        physics.append(env.physics)
+    actions = np.zeros((2, layout.NUM_ACTIONS))
+    actions[1, 4] = np.nan
+    with pytest.raises(ValueError, match=r"env 1 .*indices \[4\]"):
+        LeggedManipulator.apply_action_batch(robots, physics, actions)
+
+
+@pytest.mark.slow
+def test_parallel_env_matches_in_process_env():
+    """Two worker processes of two envs each: the same rollout as one in-process env of four."""
+    actions = _actions(150, 4)
+    reference_env = make_locomotion_env(4, config=CONFIG, seed=SEED)
+    reference = _rollout(reference_env, actions)
+    reference_env.close()
+    env = make_locomotion_env(4, config=CONFIG, seed=SEED, parallel=True, num_workers=2)
+    assert env.batch_size == torch.Size([4])
+    _assert_identical(reference, _rollout(env, actions))
+    env.close()
