@@ -16,9 +16,11 @@ physics in 2 threads), ``processes`` (a ``ParallelEnv`` of 2 workers, each a
 ``BatchedComposerEnv`` of N/2 envs), ``legacy`` (the former ``SerialEnv`` of ``ComposerWrapper``,
 one thread: the "before" figure).
 
-The cost split (serial layout, microseconds per env step) times the parts of
-:class:`pamp.envs.batched.FastComposerEnvironment`'s step one by one; the physics is the raw
-figure, TorchRL/tensordict overhead and inter-process transfer are differences.
+The cost split (serial layout, microseconds per env step) comes from the batched env's phase
+timer (``BatchedComposerEnv.enable_phase_timing``) during the timed loop: the physics is the raw
+figure, "acc-stage refresh + step glue" the env's physics phase minus it, TorchRL (step wrapper,
+transforms, ``step_mdp``) and inter-process transfer (``processes`` step time minus the serial step
+time divided by the workers) are differences.
 
     python -m benchmarks.env_throughput              # full run (a few minutes)
     python -m benchmarks.env_throughput --quick      # seconds; what tests/test_benchmarks.py runs
@@ -151,13 +153,17 @@ def make_actions(num_steps: int, num_envs: int, mode: str, seed: int = 0) -> tor
     raise ValueError(f"actions={mode!r}; valid: 'random', 'default'")
 
 
-def measure_env(env: EnvBase, actions: torch.Tensor, warmup: int) -> tuple[float, np.ndarray]:
-    """Env control steps per second of a reset + ``step_and_maybe_reset`` loop, and its resets (T, N)."""
+def measure_env(
+    env: EnvBase, actions: torch.Tensor, warmup: int, timed: BatchedComposerEnv | None = None
+) -> tuple[float, np.ndarray, dict | None]:
+    """Env control steps per second of a reset + ``step_and_maybe_reset`` loop, its resets (T, N),
+    and, if ``timed`` (the env's in-process base) is given, its step phases (s per env step)."""
     td = env.reset()
     for t in range(warmup):
         td["action"] = actions[t % len(actions)]
         _, td = env.step_and_maybe_reset(td)
     td = env.reset()
+    timer = timed.enable_phase_timing() if timed is not None else None
     resets = np.zeros(actions.shape[:2], dtype=bool)
     start = time.perf_counter()
     for t in range(len(actions)):
@@ -166,7 +172,11 @@ def measure_env(env: EnvBase, actions: torch.Tensor, warmup: int) -> tuple[float
         if t + 1 < len(actions):
             resets[t + 1] = stepped["next", "done"].reshape(-1).numpy()
     elapsed = time.perf_counter() - start
-    return actions.shape[0] * actions.shape[1] / elapsed, resets
+    phases = None
+    if timed is not None:
+        timed.disable_phase_timing()
+        phases = {name: timer[name] / timer["env_steps"] for name in timer if name != "env_steps"}
+    return actions.shape[0] * actions.shape[1] / elapsed, resets, phases
 
 
 def base_batched_env(env: EnvBase) -> BatchedComposerEnv:
@@ -269,7 +279,8 @@ def run(
         serial_time = None
         for layout in layouts:
             if stage == "cart" and layout in ("processes", "legacy"):
-                print(f"[cart] layout {layout!r} skipped (make_cart_env has no parallel option)", file=out, flush=True)
+                print(f"[cart] layout {layout!r} skipped (make_cart_env has no parallel or legacy variant)", file=out,
+                      flush=True)
                 continue
             processes, threads = LAYOUTS[layout]
             if layout in ("serial", "threads"):
@@ -281,11 +292,10 @@ def run(
             env_rates, raw_rates, ratios, phase_runs = [], [], [], []
             try:
                 for _ in range(repeats):
-                    timer = reference_base.enable_phase_timing() if layout == "serial" else None
-                    env_rate, resets = measure_env(env, action_seq, warmup)
-                    if timer is not None:
-                        reference_base.disable_phase_timing()
-                        phase_runs.append({name: timer[name] / timer["env_steps"] for name in timer if name != "env_steps"})
+                    timed = reference_base if layout == "serial" else None
+                    env_rate, resets, phases = measure_env(env, action_seq, warmup, timed)
+                    if phases is not None:
+                        phase_runs.append(phases)
                     raw_rate = measure_raw(raw, targets, resets, processes, threads)
                     env_rates.append(env_rate)
                     raw_rates.append(raw_rate)
@@ -299,8 +309,7 @@ def run(
             if layout == "serial":
                 serial_time = 1.0 / result.env_steps_per_s
                 serial_raw_time = 1.0 / result.raw_steps_per_s
-                # The phases were timed in the warm-up and the timed loop alike: per env step.
-                phases = {name: statistics.median(run[name] for run in phase_runs) for name in phase_runs[0]}
+                serial_phases = {name: statistics.median(run[name] for run in phase_runs) for name in phase_runs[0]}
             print(f"[{stage}] {layout:9s} (processes {processes}, threads {threads}): env {result.env_steps_per_s:8.1f} "
                   f"steps/s | raw physics {result.raw_steps_per_s:8.1f} steps/s | ratio {result.ratio:.2f}", file=out, flush=True)
             if layout == "processes" and serial_time is not None:
@@ -310,11 +319,11 @@ def run(
         if serial_time is not None:
             split = {
                 "physics (raw mj_step x4)": serial_raw_time,
-                "acc-stage refresh + step glue (physics phase - raw)": phases["physics"] - serial_raw_time,
-                "before_step (commands, PD targets)": phases["before_step_and_resets"],
-                "task: after_step, observations, reward": phases["task"],
-                "output TensorDict": phases["tensordict"],
-                "env resets (step_and_maybe_reset)": phases["resets"],
+                "acc-stage refresh + step glue (physics phase - raw)": serial_phases["physics"] - serial_raw_time,
+                "before_step (commands, PD targets)": serial_phases["before_step_and_resets"],
+                "task: after_step, observations, reward": serial_phases["task"],
+                "output TensorDict": serial_phases["tensordict"],
+                "env resets (step_and_maybe_reset)": serial_phases["resets"],
             }
             split["TorchRL step/transforms/step_mdp (difference)"] = serial_time - sum(split.values())
             if stage in report.get("transfer_us", {}):

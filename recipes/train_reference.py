@@ -102,6 +102,25 @@ class EnvSection:
 
 
 @dataclass(frozen=True)
+class TaskSection:
+    """Stage-1 MDP settings that differ from the paper's defaults (see ``LocomotionConfig``)."""
+
+    lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
+    yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
+
+    def __post_init__(self) -> None:
+        if not (self.lin_vel_tracking_sharpness > 0 and self.yaw_rate_tracking_sharpness > 0):
+            raise ValueError(f"task tracking sharpness must be positive, got {self}")
+
+    def locomotion_config(self, episode_length: float) -> LocomotionConfig:
+        """The ``LocomotionConfig`` these settings describe."""
+        sharpness = dict(LocomotionConfig().tracking_sharpness,
+                         track_lin_vel=self.lin_vel_tracking_sharpness,
+                         track_yaw_rate=self.yaw_rate_tracking_sharpness)
+        return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness)
+
+
+@dataclass(frozen=True)
 class CollectorSection:
     """How much data per iteration and in total."""
 
@@ -186,6 +205,7 @@ class ReferenceTrainConfig:
     torch_num_threads: int  # intra-op threads of torch (0: torch's default)
     output_dir: str
     env: EnvSection
+    task: TaskSection
     model: ModelConfig
     collector: CollectorSection
     loss: LossSection
@@ -275,7 +295,7 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         config.env.num_envs,
         terrain=config.env.terrain,
         physics=config.env.physics,
-        config=dataclasses.replace(LocomotionConfig(), episode_length=config.env.episode_length),
+        config=config.task.locomotion_config(config.env.episode_length),
         seed=config.seed,
         device=config.device,
     )

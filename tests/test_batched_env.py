@@ -206,4 +206,5 @@ def test_parallel_env_matches_in_process_env():
     env = make_locomotion_env(4, config=CONFIG, seed=SEED, parallel=True, num_workers=2)
     assert env.batch_size == torch.Size([4])
     _assert_identical(reference, _rollout(env, actions))
+    check_env_specs(env)
     env.close()

@@ -117,6 +117,26 @@ def test_task_reward_terms_on_constructed_state(env):
     assert terms["termination"] == 0.0
 
 
+def test_tracking_sharpness_is_configurable():
+    """A softer lin-vel kernel changes only the tracking terms it names, on the same state."""
+    soft = _env(_config(tracking_sharpness={"track_lin_vel": 4.0}))
+    soft.reset()
+    task: LocomotionTask = soft.task
+    task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
+                                       ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    state = {
+        "yaw": 0.0, "heading_error": 0.2, "yaw_rate_cmd": 0.1, "base_lin_vel": np.array([0.0, 0.0, 0.0]),
+        "base_ang_vel": np.zeros(3), "projected_gravity": np.array([0.0, 0.0, -1.0]), "base_height": 0.31,
+        "qpos": layout.DEFAULT_JOINT_POS.copy(), "qvel": np.zeros(20), "qacc": np.zeros(20), "torque": np.zeros(19),
+        "actuated_qvel": np.zeros(19), "foot_forces": np.zeros(4),
+        "ee_pos": np.array([0.4, 0.0, 0.2]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
+    }
+    terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.zeros(19), dt=1 / 60)
+    assert terms["track_lin_vel"] == pytest.approx(np.exp(-4 * 0.25))  # not exp(-16 * 0.25)
+    assert terms["track_heading"] == pytest.approx(np.exp(-16 * 0.04))  # the paper's k, untouched
+    assert terms["track_yaw_rate"] == pytest.approx(np.exp(-4 * 0.01))
+
+
 # ---------------------------------------------------------------------------- observation layout
 
 
@@ -218,6 +238,10 @@ def test_config_validation_names_the_field():
         CommandConfig(ee_pos_z=(0.4, 0.15))
     with pytest.raises(ValueError, match="reward_weights"):
         LocomotionConfig(reward_weights={"not_a_term": 1.0})
+    with pytest.raises(ValueError, match="track_speed"):
+        LocomotionConfig(tracking_sharpness={"track_speed": 4.0})
+    with pytest.raises(ValueError, match="track_lin_vel.*-1"):
+        LocomotionConfig(tracking_sharpness={"track_lin_vel": -1.0})
     with pytest.raises(ValueError, match="terrain="):
         make_locomotion_env(1, terrain="lava")
 

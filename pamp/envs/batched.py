@@ -27,10 +27,11 @@ output TensorDict instead of in a ``DoubleToFloat`` pass.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -39,14 +40,15 @@ from dm_control import composer
 from dm_control.composer import environment as composer_environment
 from dm_control.composer.observation import updater as composer_updater
 from dm_control.rl import control
+from dm_env import specs
 from tensordict import TensorDict, TensorDictBase
 from torchrl._utils import seed_generator
-from torchrl.data import Composite
-from torchrl.envs import EnvBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase, Transform
 
 from pamp.envs.composer_wrapper import ComposerWrapper
 
-__all__ = ["BatchedComposerEnv", "FastComposerEnvironment"]
+__all__ = ["BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "cast_float64_specs", "observation_packing"]
 
 _LOG = logging.getLogger(__name__)
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
@@ -270,7 +272,7 @@ def _nested_tensordict(group: dict, batch_size: torch.Size) -> TensorDict:
     )
 
 
-def _cast_floats(spec, dtype: torch.dtype):
+def cast_float64_specs(spec, dtype: torch.dtype):
     """A copy of ``spec`` with its float64 leaves in ``dtype`` (what DoubleToFloat does to specs)."""
     if dtype == torch.float64:
         return spec.clone()
@@ -281,6 +283,70 @@ def _cast_floats(spec, dtype: torch.dtype):
         if spec[key].dtype == torch.float64:
             spec[key] = spec[key].to(dtype)
     return spec
+
+
+#: The one observation key of a ``packed`` BatchedComposerEnv.
+PACKED_OBSERVATION_KEY = "packed_observation"
+
+
+@dataclasses.dataclass(frozen=True)
+class PackedSlot:
+    """Where one observation lives in the packed observation block: columns ``[start, stop)``."""
+
+    key: tuple[str, ...]  # nested TensorDict key ("robot", "joint_pos")
+    start: int
+    stop: int
+    shape: tuple[int, ...]  # per-env shape of the observation
+
+
+def observation_packing(observation_spec: Mapping[str, specs.Array]) -> list[PackedSlot]:
+    """The packed layout of a composer observation spec (``entity/name`` keys, in spec order)."""
+    slots, start = [], 0
+    for name, spec in observation_spec.items():
+        if np.dtype(spec.dtype) != np.float64:
+            raise ValueError(f"observation {name!r} is {spec.dtype}; packing needs float64 observations")
+        width = int(np.prod(spec.shape, dtype=int))
+        slots.append(PackedSlot(tuple(name.split("/")), start, start + width, tuple(spec.shape)))
+        start += width
+    return slots
+
+
+class UnpackObservations(Transform):
+    """Splits a packed BatchedComposerEnv's observation block back into its observation keys.
+
+    Worker processes of a ``ParallelEnv`` then exchange one observation tensor per step instead
+    of one per key (TorchRL's per-key copies and reshapes cost more than the data).
+    ``observation_spec`` is the unbatched, unpacked spec (e.g. a ComposerWrapper's, cast).
+    """
+
+    def __init__(self, slots: Sequence[PackedSlot], observation_spec: Composite) -> None:
+        super().__init__()
+        self._slots = list(slots)
+        self._unpacked_spec = observation_spec.clone()
+
+    def _unpack(self, tensordict: TensorDictBase) -> TensorDictBase:
+        packed = tensordict.pop(PACKED_OBSERVATION_KEY)
+        batch = packed.shape[:-1]
+        for slot in self._slots:
+            tensordict.set(slot.key, packed[..., slot.start:slot.stop].reshape(*batch, *slot.shape).contiguous())
+        return tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._unpack(next_tensordict)
+
+    forward = _call
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._unpack(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """The packed entry replaced by the unpacked observation specs, batched like the env."""
+        observation_spec = observation_spec.clone()
+        del observation_spec[PACKED_OBSERVATION_KEY]
+        for key in self._unpacked_spec.keys(True, True):
+            leaf = self._unpacked_spec[key]
+            observation_spec[key] = leaf.expand(*observation_spec.shape, *leaf.shape)
+        return observation_spec
 
 
 def _warning_message(warnings: np.ndarray, before: np.ndarray) -> str:
@@ -299,6 +365,8 @@ class BatchedComposerEnv(EnvBase):
     Partial resets (a ``"_reset"`` mask) reset only the masked envs.
 
     ``physics_threads > 1`` runs the physics substeps of the envs in that many threads.
+    ``packed=True`` emits every observation in one ``"packed_observation"`` tensor (N, D), the
+    transport format of ``ParallelEnv`` workers (:class:`UnpackObservations` restores the keys).
     """
 
     def __init__(
@@ -309,6 +377,7 @@ class BatchedComposerEnv(EnvBase):
         *,
         physics_threads: int = 1,
         dtype: torch.dtype = torch.float64,
+        packed: bool = False,
         device: str | torch.device = "cpu",
     ) -> None:
         from pamp.envs.factory import make_composer_environment  # factory imports this module
@@ -329,14 +398,21 @@ class BatchedComposerEnv(EnvBase):
         self._spec_wrapper = ComposerWrapper(self._envs[0], device=device)
         spec_source = self._spec_wrapper
         self._dtype = dtype
-        self.observation_spec = _cast_floats(spec_source.observation_spec, dtype).expand(num_envs)
-        action_spec = _cast_floats(spec_source.action_spec, dtype)
+        self.observation_spec = cast_float64_specs(spec_source.observation_spec, dtype).expand(num_envs)
+        action_spec = cast_float64_specs(spec_source.action_spec, dtype)
         self.action_spec = action_spec.expand(num_envs, *action_spec.shape)
-        reward_spec = _cast_floats(spec_source.reward_spec, dtype)
+        reward_spec = cast_float64_specs(spec_source.reward_spec, dtype)
         self.reward_spec = reward_spec.expand(num_envs, *reward_spec.shape)
         self.full_done_spec = spec_source.full_done_spec.expand(num_envs)
 
         flat_spec = self._envs[0].observation_spec()
+        self._packing = observation_packing(flat_spec) if packed else None
+        if packed:
+            width = self._packing[-1].stop
+            self.observation_spec = Composite(
+                {PACKED_OBSERVATION_KEY: Unbounded(shape=(num_envs, width), dtype=dtype, device=device)},
+                shape=(num_envs,),
+            )
         self._observation_keys = [tuple(name.split("/")) for name in flat_spec]
         self._observations = [
             np.zeros((num_envs, *spec.shape), dtype=spec.dtype) for spec in flat_spec.values()
@@ -423,7 +499,7 @@ class BatchedComposerEnv(EnvBase):
         stepping = []
         for k, env in enumerate(envs):
             if env.needs_reset:
-                self._step_through_reset(k, actions[k])
+                self._step_through_reset(k)
             else:
                 stepping.append(k)
         if stepping and not self._begin_batched(stepping, actions):
@@ -519,7 +595,7 @@ class BatchedComposerEnv(EnvBase):
             self._record(k, *env.complete_step(output.reward[j], output.discount[j], output.terminate[j]))
         return True
 
-    def _step_through_reset(self, k: int, action: np.ndarray) -> None:
+    def _step_through_reset(self, k: int) -> None:
         """What ``composer.Environment.step`` does before the first/after the last step: a reset."""
         self._envs[k].reset_into(self._rows[k])
         self._reward[k] = 0.0
@@ -544,7 +620,10 @@ class BatchedComposerEnv(EnvBase):
 
         source: dict = {}
         groups: dict = {}
-        for key, array in zip(self._observation_keys, self._observations):
+        if self._packing is not None:
+            block = np.concatenate([array.reshape(len(array), -1) for array in self._observations], axis=1)
+            source[PACKED_OBSERVATION_KEY] = tensor(block) if cast is not None else torch.from_numpy(block)
+        for key, array in zip(self._observation_keys, self._observations if self._packing is None else ()):
             if len(key) == 1:
                 source[key[0]] = tensor(array)
             else:

@@ -9,9 +9,9 @@ from typing import Callable
 
 import torch
 from dm_control import composer
-from torchrl.envs import BatchSizeTransform, DoubleToFloat, EnvBase, ParallelEnv, TransformedEnv
+from torchrl.envs import BatchSizeTransform, Compose, DoubleToFloat, EnvBase, ParallelEnv, TransformedEnv
 
-from pamp.envs.batched import BatchedComposerEnv
+from pamp.envs.batched import BatchedComposerEnv, UnpackObservations, cast_float64_specs, observation_packing
 from pamp.envs.composer_wrapper import ComposerWrapper
 from pamp.physics import SIM_TIMESTEP
 
@@ -55,6 +55,12 @@ class SleepingParallelEnv(ParallelEnv):
     #: Seconds between two looks at the workers' done flags.
     poll_interval = 5e-5
 
+    @property
+    def tasks(self):
+        """Not available: the composer tasks live in the worker processes (TypeError)."""
+        raise TypeError("the composer tasks of a ParallelEnv live in its worker processes; "
+                        "build the env with parallel=False to reach them")
+
     def _wait_for_workers(self, workers_range) -> None:
         if not self._use_buffers:
             return super()._wait_for_workers(workers_range)
@@ -88,6 +94,16 @@ class FlattenWorkers(BatchSizeTransform):
     def __init__(self) -> None:
         super().__init__(reshape_fn=_flatten_workers)
 
+    def _inv_call(self, tensordict):
+        # Only the workers' inputs travel: reshaping (and the ParallelEnv copying) the whole root
+        # TensorDict, observations included, cost more than the step's data exchange.
+        parent = self.parent
+        if parent is not None:
+            inputs = [*parent.full_action_spec.keys(True, True), *parent.full_state_spec.keys(True, True),
+                      *parent.reset_keys, "_step"]
+            tensordict = tensordict.select(*inputs, strict=False)
+        return super()._inv_call(tensordict)
+
 
 def make_batched_env(
     make_task: Callable[[int], composer.Task],
@@ -106,7 +122,9 @@ def make_batched_env(
     (``physics_threads`` threads run the MuJoCo substeps); one env alone is a plain
     :class:`~pamp.envs.ComposerWrapper` (batch size ``[]``). ``parallel=True`` splits the envs over
     ``num_workers`` worker processes (default: one per CPU core), each a ``BatchedComposerEnv``
-    of ``num_envs / num_workers`` envs, in a ``ParallelEnv`` flattened back to batch ``[num_envs]``.
+    of ``num_envs / num_workers`` envs, in a :class:`SleepingParallelEnv` flattened back to batch
+    ``[num_envs]``; workers send one packed observation tensor per step (:class:`FlattenWorkers`,
+    :class:`~pamp.envs.batched.UnpackObservations`). Both give bit-identical rollouts for a seed.
     """
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs={num_envs!r} must be a positive int")
@@ -130,12 +148,18 @@ def make_batched_env(
         factories = [
             functools.partial(
                 BatchedComposerEnv, make_task, range(w * per_worker, (w + 1) * per_worker), time_limit,
-                physics_threads=physics_threads, dtype=torch.float32, device=device,
+                physics_threads=physics_threads, dtype=torch.float32, packed=True, device=device,
             )
             for w in range(num_workers)
         ]
         workers = SleepingParallelEnv(num_workers, factories, device=device)
-        env = TransformedEnv(workers, FlattenWorkers())
+        # The unpacked observation layout and specs, read from one env compiled here.
+        composer_env = make_composer_environment(make_task(0), time_limit)
+        slots = observation_packing(composer_env.observation_spec())
+        spec_source = ComposerWrapper(composer_env, device=device)
+        unpacked_spec = cast_float64_specs(spec_source.observation_spec, torch.float32)
+        spec_source.close()
+        env = TransformedEnv(workers, Compose(FlattenWorkers(), UnpackObservations(slots, unpacked_spec)))
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -94,6 +94,10 @@ class LocomotionConfig:
     #: weight (-1) a negative per-step reward would teach the policy to fall as early as possible.
     #: The terms are still reported unclipped under ``reward_terms``.
     only_positive_rewards: bool = True
+    #: Sharpness k of the exp(-k error) tracking kernels; missing terms keep the paper's value.
+    #: A softer lin-vel kernel (legged_gym's k = 4) still rewards a policy that is 0.5 m/s off,
+    #: where the paper's k = 16 gives exp(-4) ~ 0.02 and almost no gradient towards walking.
+    tracking_sharpness: Mapping[str, float] = field(default_factory=lambda: dict(rewards.PAPER_TRACKING_SHARPNESS))
 
     def __post_init__(self) -> None:
         if self.episode_length <= 0:
@@ -101,6 +105,13 @@ class LocomotionConfig:
         unknown = sorted(set(self.reward_weights) - set(LOCOMOTION_REWARD_WEIGHTS))
         if unknown:
             raise ValueError(f"reward_weights has unknown terms {unknown}; valid: {sorted(LOCOMOTION_REWARD_WEIGHTS)}")
+        unknown = sorted(set(self.tracking_sharpness) - set(rewards.PAPER_TRACKING_SHARPNESS))
+        if unknown:
+            raise ValueError(f"tracking_sharpness has unknown terms {unknown}; "
+                             f"valid: {sorted(rewards.PAPER_TRACKING_SHARPNESS)}")
+        bad = {name: k for name, k in self.tracking_sharpness.items() if not k > 0}
+        if bad:
+            raise ValueError(f"tracking_sharpness must be positive, got {bad}")
         if not 0 < self.soft_joint_limit <= 1:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
 
@@ -372,13 +383,18 @@ class LocomotionTask(RobotTask):
         cfg = tasks[0]._config
         commands = commands or _CommandBatch.of(tasks)
         qpos = state["qpos"]
+
+        def sharp(term: str) -> float:
+            return cfg.tracking_sharpness.get(term, rewards.PAPER_TRACKING_SHARPNESS[term])
+
         limits = [task._soft_joint_limits() for task in tasks]
         lower, upper = np.stack([low for low, _ in limits]), np.stack([high for _, high in limits])
         return {
-            "track_lin_vel": rewards.track_lin_vel(commands.lin_vel, state["base_lin_vel"][:, :2]),
-            "track_yaw_rate": rewards.track_yaw_rate(state["yaw_rate_cmd"], state["base_ang_vel"][:, 2]),
-            "track_heading": rewards.track_heading(state["heading_error"]),
-            "track_ee_pos": rewards.track_ee_pos(commands.ee_pos, state["ee_pos"]),
+            "track_lin_vel": rewards.track_lin_vel(commands.lin_vel, state["base_lin_vel"][:, :2], k=sharp("track_lin_vel")),
+            "track_yaw_rate": rewards.track_yaw_rate(state["yaw_rate_cmd"], state["base_ang_vel"][:, 2],
+                                                     k=sharp("track_yaw_rate")),
+            "track_heading": rewards.track_heading(state["heading_error"], k=sharp("track_heading")),
+            "track_ee_pos": rewards.track_ee_pos(commands.ee_pos, state["ee_pos"], k=sharp("track_ee_pos")),
             "track_ee_ori": rewards.track_ee_ori(commands.ee_quat, state["ee_quat"]),
             "action_rate": rewards.action_rate(action, previous_action),
             "torque": rewards.squared_norm(state["torque"]),

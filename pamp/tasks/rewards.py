@@ -15,25 +15,33 @@ import numpy as np
 
 from pamp.tasks.geometry import quat_distance
 
+#: The paper's exponential-kernel sharpness k of each tracking term (its commented full reward).
+PAPER_TRACKING_SHARPNESS: Mapping[str, float] = {
+    "track_lin_vel": 16.0,
+    "track_yaw_rate": 4.0,
+    "track_heading": 16.0,
+    "track_ee_pos": 3.0,
+}
+
 # --------------------------------------------------------------------------------------------- tracking
 
 
-def track_lin_vel(command_xy: np.ndarray, velocity_xy: np.ndarray, k: float = 16.0) -> np.ndarray:
+def track_lin_vel(command_xy: np.ndarray, velocity_xy: np.ndarray, k: float = PAPER_TRACKING_SHARPNESS["track_lin_vel"]) -> np.ndarray:
     """exp(-k ||v_cmd - v_xy||^2); k = 16 from the paper's full reward."""
     return np.exp(-k * np.sum(np.square(np.asarray(command_xy) - velocity_xy), axis=-1))
 
 
-def track_yaw_rate(command: np.ndarray, yaw_rate: np.ndarray, k: float = 4.0) -> np.ndarray:
+def track_yaw_rate(command: np.ndarray, yaw_rate: np.ndarray, k: float = PAPER_TRACKING_SHARPNESS["track_yaw_rate"]) -> np.ndarray:
     """exp(-k (w_cmd - w_z)^2); k = 4 from the paper's full reward."""
     return np.exp(-k * np.square(np.asarray(command) - yaw_rate))
 
 
-def track_heading(heading_error: np.ndarray, k: float = 16.0) -> np.ndarray:
+def track_heading(heading_error: np.ndarray, k: float = PAPER_TRACKING_SHARPNESS["track_heading"]) -> np.ndarray:
     """exp(-k (beta_cmd - beta)^2) with the wrapped heading error; k = 16 from the paper."""
     return np.exp(-k * np.square(heading_error))
 
 
-def track_ee_pos(command: np.ndarray, position: np.ndarray, k: float = 3.0) -> np.ndarray:
+def track_ee_pos(command: np.ndarray, position: np.ndarray, k: float = PAPER_TRACKING_SHARPNESS["track_ee_pos"]) -> np.ndarray:
     """exp(-k ||p_cmd - p||_1); k = 3 from the paper's full reward."""
     return np.exp(-k * np.sum(np.abs(np.asarray(command) - position), axis=-1))
 
