@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -224,6 +225,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     report = evaluate(args.checkpoint, terrains=args.terrains, num_episodes=args.episodes, num_envs=args.num_envs,
                       episode_length=args.episode_length, physics=args.physics, seed=args.seed,
                       contact_threshold=args.contact_threshold)
+    report["command"] = shlex.join(["python", "recipes/evaluate_reference.py", *(sys.argv[1:] if argv is None else argv)])
     output = args.output or args.checkpoint.with_suffix(".eval.json")
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(report, indent=2))

@@ -45,6 +45,32 @@ def smooth(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
+def plot_training_curves(log_dir: pathlib.Path, out: pathlib.Path, smooth_window: int = 10) -> pathlib.Path:
+    """Writes the panels of :data:`PANELS` for the CSV experiment ``log_dir`` to the PNG ``out``."""
+    log_dir, out = pathlib.Path(log_dir), pathlib.Path(out)
+    if not (log_dir / "scalars").is_dir():
+        raise FileNotFoundError(f"{log_dir} has no scalars/ directory (expected a CSVLogger experiment dir)")
+    if smooth_window < 1:
+        raise ValueError(f"smooth_window={smooth_window} must be >= 1")
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, (title, names) in zip(axes.ravel(), PANELS.items()):
+        for name in names:
+            series = read_scalar(log_dir, name)
+            if series is None:
+                continue
+            steps, values = series
+            ax.plot(steps / 1e6, smooth(values, smooth_window), label=name.split("/")[-1])
+        ax.set_title(title)
+        ax.set_xlabel("env steps (M)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main() -> None:
     """Writes the curves PNG."""
     parser = argparse.ArgumentParser(description=__doc__)
@@ -52,24 +78,7 @@ def main() -> None:
     parser.add_argument("--out", type=pathlib.Path, required=True)
     parser.add_argument("--smooth", type=int, default=10, help="moving-average window (iterations)")
     args = parser.parse_args()
-    if not (args.log_dir / "scalars").is_dir():
-        raise FileNotFoundError(f"{args.log_dir} has no scalars/ directory (expected a CSVLogger experiment dir)")
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
-    for ax, (title, names) in zip(axes.ravel(), PANELS.items()):
-        for name in names:
-            series = read_scalar(args.log_dir, name)
-            if series is None:
-                continue
-            steps, values = series
-            ax.plot(steps / 1e6, smooth(values, args.smooth), label=name.split("/")[-1])
-        ax.set_title(title)
-        ax.set_xlabel("env steps (M)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    print(f"wrote {args.out}")
+    print(f"wrote {plot_training_curves(args.log_dir, args.out, args.smooth)}")
 
 
 if __name__ == "__main__":

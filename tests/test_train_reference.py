@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -24,6 +25,8 @@ from recipes import _common, collect_reference, evaluate_reference, train_refere
 from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
 
 RECIPES = Path(train_reference.__file__).parent
+sys.path.insert(0, str(RECIPES.parent / "scripts"))
+import package_reference  # noqa: E402  (scripts/ is not a package)
 SMOKE_CONFIG = RECIPES / "config_reference_smoke.toml"
 WEIGHT_PARTS = ("actor", "critic", "normalizer")
 
@@ -228,6 +231,27 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
         assert "foot_contact_force" in flat["gait_unavailable"]
     else:
         assert 0.0 <= flat["gait"]["duty_factor/FL"]["mean"] <= 1.0
+
+
+def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    interval = run_dir / "checkpoints" / "iteration_000002.pt"
+    report = tmp_path / "eval_flat.json"
+    evaluate_reference.main([str(interval), "--episodes", "2", "--num-envs", "2", "--episode-length", "0.25",
+                             "--terrains", "flat", "--output", str(report)])
+    out = tmp_path / "shipped"
+    card = package_reference.package(interval, [report], run_dir / "logs" / "reference", out, "smoke")
+    assert {p.name for p in out.iterdir()} == {"policy.pt", "policy.json", "evaluation.json", "training_curves.png", "logs"}
+    assert json.loads((out / "policy.json").read_text()) == card
+    assert card["iterations"] == 2 and card["env_steps"] == 64 and card["config"]["env"]["num_envs"] == 2
+    assert "--episodes 2" in card["evaluation"]["commands"][0]
+    assert card["evaluation"]["results_mean_ci95"]["flat"]["episodes"] == 2
+    assert_same_training_state(torch.load(out / "policy.pt", weights_only=False), torch.load(interval, weights_only=False))
+    with pytest.raises(ValueError, match="latest.pt is not an interval checkpoint"):
+        package_reference.package(run_dir / "checkpoints" / "latest.pt", [report], run_dir / "logs" / "reference",
+                                  tmp_path / "other", "final checkpoints do not resume exactly")
+    with pytest.raises(ValueError, match="flat.*more than one report"):
+        package_reference.merge_evaluations([json.loads(report.read_text())] * 2, interval)
 
 
 # -------------------------------------------------------------------------------- reference data

@@ -1,0 +1,101 @@
+"""Packages a stage-1 training checkpoint as the shipped reference policy (``checkpoints/reference/``).
+
+Copies an interval checkpoint (one that resumes exactly) to ``policy.pt``, the run's CSV logs to
+``logs/``, plots ``training_curves.png``, merges the evaluation reports of
+``recipes/evaluate_reference.py`` (e.g. one per terrain, run side by side) into ``evaluation.json``
+and writes ``policy.json``: config, git commit, env steps, wall time and the evaluation figures.
+
+Run::
+
+    python scripts/package_reference.py runs/reference_v2/checkpoints/iteration_004000.pt \\
+        --evaluations eval_flat.json eval_rough.json --log-dir runs/reference_v2/logs/reference \\
+        --out checkpoints/reference --description "..."
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from plot_training import plot_training_curves  # noqa: E402  (scripts/ is on sys.path when run)
+
+from recipes._common import load_checkpoint  # noqa: E402
+
+
+def merge_evaluations(reports: Sequence[dict[str, Any]], checkpoint: Path) -> dict[str, Any]:
+    """One report holding every terrain of ``reports``; they must share settings and checkpoint meta."""
+    if not reports:
+        raise ValueError("no evaluation reports given")
+    merged = {key: reports[0][key] for key in ("checkpoint_meta", "settings")}
+    merged["checkpoint"] = str(checkpoint)
+    merged["results"] = {}
+    for report in reports:
+        for key in ("checkpoint_meta", "settings"):
+            if report[key] != merged[key]:
+                raise ValueError(f"evaluation reports disagree on {key}: {report[key]} vs {merged[key]}")
+        clash = set(report["results"]) & set(merged["results"])
+        if clash:
+            raise ValueError(f"terrain(s) {sorted(clash)} evaluated in more than one report")
+        merged["results"].update(report["results"])
+    return merged
+
+
+def package(checkpoint: Path, evaluations: Sequence[Path], log_dir: Path, out: Path, description: str) -> dict[str, Any]:
+    """Writes ``out``/{policy.pt, policy.json, evaluation.json, training_curves.png, logs/}; returns policy.json."""
+    meta = load_checkpoint(checkpoint)["meta"]
+    if not meta.get("segment_boundary"):
+        raise ValueError(f"{checkpoint} is not an interval checkpoint (meta.segment_boundary is not set): "
+                         "only those resume exactly; pick one from checkpoints/iteration_*.pt")
+    reports = [json.loads(Path(path).read_text()) for path in evaluations]
+    for path, report in zip(evaluations, reports):
+        if report["checkpoint_meta"]["iterations"] != meta["iterations"]:
+            raise ValueError(f"{path} evaluates iteration {report['checkpoint_meta']['iterations']}, "
+                             f"but {checkpoint} is iteration {meta['iterations']}")
+    out.mkdir(parents=True, exist_ok=True)
+    shipped = out / "policy.pt"
+    shutil.copyfile(checkpoint, shipped)
+    evaluation = merge_evaluations(reports, shipped)
+    (out / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
+    if (out / "logs").exists():
+        shutil.rmtree(out / "logs")
+    shutil.copytree(log_dir / "scalars", out / "logs" / "scalars")
+    plot_training_curves(log_dir, out / "training_curves.png")
+    card = {
+        "description": description,
+        "config": meta["config"],
+        "config_source": meta["config_source"],
+        "git_commit": meta["git_commit"],
+        "iterations": meta["iterations"],
+        "env_steps": meta["env_steps"],
+        "wall_time_s": round(meta["wall_time"], 1),
+        "saved_at": meta["saved_at"],
+        "resume": (f"python recipes/train_reference.py --config {meta['config_source']} "
+                   f"--output-dir {meta['config']['output_dir']} --resume {shipped}"),
+        "evaluation": {"commands": [report.get("command") for report in reports], "settings": evaluation["settings"],
+                       "results_mean_ci95": evaluation["results"]},
+    }
+    (out / "policy.json").write_text(json.dumps(card, indent=2))
+    return card
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """CLI entry point."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", type=Path, help="an interval checkpoint of train_reference.py")
+    parser.add_argument("--evaluations", type=Path, nargs="+", required=True, help="evaluate_reference.py JSON reports")
+    parser.add_argument("--log-dir", type=Path, required=True, help="the run's CSVLogger experiment dir")
+    parser.add_argument("--out", type=Path, default=Path("checkpoints/reference"))
+    parser.add_argument("--description", required=True)
+    args = parser.parse_args(argv)
+    card = package(args.checkpoint, args.evaluations, args.log_dir, args.out, args.description)
+    print(f"packaged iteration {card['iterations']} ({card['env_steps']} env steps) into {args.out}")
+
+
+if __name__ == "__main__":
+    main()
