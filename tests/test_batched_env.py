@@ -11,10 +11,24 @@ from dm_control import composer
 from torchrl.envs import DoubleToFloat, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from pamp.envs import BatchedComposerEnv, make_composer_environment, make_locomotion_env, wrap_composer_task
+from pamp.envs import (
+    BatchedComposerEnv,
+    make_cart_env,
+    make_composer_environment,
+    make_locomotion_env,
+    wrap_composer_task,
+)
 from pamp.envs.batched import FastComposerEnvironment
 from pamp.robots import LeggedManipulator, layout
 from pamp.tasks.base import RobotTask
+from pamp.tasks.cart_pushing import (
+    CartCommandConfig,
+    CartCurriculum,
+    CartPushingConfig,
+    CartPushingTask,
+    CurriculumConfig,
+    CurriculumStage,
+)
 from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask
 
 NUM_ENVS = 3
@@ -50,9 +64,9 @@ def _assert_identical(reference: list, other: list) -> None:
             torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True, msg=f"record {index} {key}")
 
 
-def _serial_env(make_task, num_envs: int) -> TransformedEnv:
+def _serial_env(make_task, num_envs: int, time_limit: float = CONFIG.episode_length) -> TransformedEnv:
     """The former make_batched_env: a SerialEnv of ComposerWrapper, cast to float32."""
-    factories = [lambda i=i: wrap_composer_task(make_task(i), CONFIG.episode_length) for i in range(num_envs)]
+    factories = [lambda i=i: wrap_composer_task(make_task(i), time_limit) for i in range(num_envs)]
     env = TransformedEnv(SerialEnv(num_envs, factories), DoubleToFloat())
     env.set_seed(SEED)
     return env
@@ -79,23 +93,67 @@ def test_batched_env_matches_serial_env(serial_reference, physics_threads):
     assert isinstance(env.base_env, BatchedComposerEnv)
     for name, spec in specs.items():
         assert getattr(env, name) == spec, name
+    records = _rollout_batched_hooks(LocomotionTask, env, actions)
+    _assert_identical(reference, records)
+    assert [type(t) for t in env.tasks] == [LocomotionTask] * NUM_ENVS
+    env.close()
+
+
+def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor) -> list:
+    """:func:`_rollout`, checking that every step took the task's batched hooks (no silent per-env fallback)."""
     calls = {"before": 0, "after": 0}
-    before, after = LocomotionTask.batched_before_step, LocomotionTask.batched_after_step
+    before, after = task_class.batched_before_step, task_class.batched_after_step
 
     def count(kind, method):
         def wrapped(*args, **kwargs):
-            calls[kind] += 1
-            return method(*args, **kwargs)
+            result = method(*args, **kwargs)
+            calls[kind] += result is not False and result is not None
+            return result
         return wrapped
 
-    # The batched task hooks must really be taken (not a silent per-env fallback).
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(LocomotionTask, "batched_before_step", count("before", before))
-        patch.setattr(LocomotionTask, "batched_after_step", count("after", after))
+        patch.setattr(task_class, "batched_before_step", count("before", before))
+        patch.setattr(task_class, "batched_after_step", count("after", after))
         records = _rollout(env, actions)
     assert calls["before"] > 0 and calls["after"] == calls["before"]
+    return records
+
+
+#: Stage 2 with half-second episodes and commands resampled every 0.1-0.2 s (randomization and
+#: observation noise on): time-outs, failures and resampling within a hundred steps.
+CART_CONFIG = CartPushingConfig(commands=CartCommandConfig(resampling_time=(0.1, 0.2)))
+CART_STAGES = CurriculumConfig(stages=(CurriculumStage("short", episode_length=0.5, max_yaw_rate=0.8),))
+
+
+def _cart_sources(num_envs: int) -> list:
+    """External command sources, one per env: beyond the policy range at times (clipped and counted)."""
+    return [lambda pose, k=k: (0.4 * k + pose.x, 0.5 * np.sin(pose.yaw)) for k in range(num_envs)]
+
+
+@pytest.mark.parametrize("commands, physics_threads", [("sampled", 1), ("external", 2)])
+def test_batched_cart_env_matches_per_env_composer_steps(commands, physics_threads):
+    """The cart task's batched hooks give the SerialEnv-of-composer rollout bit for bit, resets included."""
+    actions = _actions(100, NUM_ENVS)
+    sources = _cart_sources(NUM_ENVS) if commands == "external" else [None] * NUM_ENVS
+    curriculum = CartCurriculum(CART_STAGES)  # shared by the envs, as make_cart_env shares one
+    reference_env = _serial_env(
+        lambda i: CartPushingTask(CART_CONFIG, curriculum=curriculum, command_source=sources[i]), NUM_ENVS,
+        CART_STAGES.max_episode_length,
+    )
+    reference = _rollout(reference_env, actions)
+    reference_env.close()
+    steps = reference[1::2]
+    assert torch.stack([r["terminated"] for r in steps]).any(), "the reference rollout should include a failure"
+    assert torch.stack([r["truncated"] for r in steps]).any(), "the reference rollout should include a time-out"
+
+    env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_STAGES), seed=SEED,
+                        physics_threads=physics_threads, command_source=None if commands == "sampled" else sources)
+    assert isinstance(env.base_env, BatchedComposerEnv)
+    records = _rollout_batched_hooks(CartPushingTask, env, actions)
     _assert_identical(reference, records)
-    assert [type(t) for t in env.tasks] == [LocomotionTask] * NUM_ENVS
+    assert ("reward_terms", "feet_slide") in records[1].keys(True, True)
+    if commands == "external":
+        assert any(r["commands", "num_clipped"].sum() > 0 for r in steps)
     env.close()
 
 

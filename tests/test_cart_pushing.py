@@ -15,6 +15,7 @@ from torchrl.envs.utils import check_env_specs
 from pamp.envs import make_cart_env
 from pamp.props.cart import HANDLE_X, REAR_AXLE_X
 from pamp.robots import layout
+from pamp.sim2sim.open_loop import scripted_trot
 from pamp.tasks.cart_pushing import (
     CART_OBSERVATION,
     CART_REWARD_WEIGHTS,
@@ -77,16 +78,6 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def _trot(holding_action: np.ndarray, time: float, frequency=2.5, stride=0.3, lift=0.4) -> np.ndarray:
-    """An open-loop trot on the legs' PD targets: diagonal pairs swing forward while lifted."""
-    action = holding_action.copy()
-    for leg, phase in enumerate((0.0, np.pi, np.pi, 0.0)):  # FL, FR, RL, RR
-        angle = 2 * np.pi * frequency * time + phase
-        action[3 * leg + 1] -= stride * np.sin(angle)  # thigh: forward (negative) while the foot is up
-        action[3 * leg + 2] -= lift * max(np.sin(angle), 0.0)  # calf: flexes to lift the foot
-    return action
-
-
 # ------------------------------------------------------------------------------------------- reset
 
 
@@ -146,7 +137,7 @@ def test_reward_terms_match_hand_computed_values(nominal):
     yaw0 = ts.observation["cart_pose"][2]
     steps = 20
     for i in range(steps):  # trot a little: joints, feet and cart all move
-        ts = env.step(_trot(task.holding_action, i * DT))
+        ts = env.step(scripted_trot(task.holding_action, i * DT))
     terms = {name: ts.observation[f"reward_terms/{name}"][0] for name in CART_REWARD_WEIGHTS}
     named = physics.named.data
 
@@ -413,7 +404,7 @@ def test_a_scripted_trot_pushes_the_cart_and_lowers_the_velocity_error(nominal):
         start = np.array(ts.observation["cart_pose"])
         errors = []
         for i in range(180):
-            action = task.holding_action if gait == "stand" else _trot(task.holding_action, i * DT)
+            action = task.holding_action if gait == "stand" else scripted_trot(task.holding_action, i * DT)
             ts = env.step(action)
             assert not ts.last(), task.termination_reason
             errors.append(ts.observation["metrics/lin_vel_error"][0])

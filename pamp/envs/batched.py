@@ -15,9 +15,9 @@ Environments whose observables use composer's delays, buffers, update intervals 
 or whose task has per-substep hooks, fall back to ``composer.Environment.step``.
 
 A task class may also step all its envs at once: ``RobotTask.batched_before_step`` and
-``RobotTask.batched_after_step`` (implemented by :class:`~pamp.tasks.locomotion.LocomotionTask`)
-replace the per-env hooks and observables with one vectorized pass over the N envs, again
-bit-identical; other tasks use the per-env path.
+``RobotTask.batched_after_step`` (implemented by :class:`~pamp.tasks.locomotion.LocomotionTask` and
+:class:`~pamp.tasks.cart_pushing.CartPushingTask`) replace the per-env hooks and observables with
+one vectorized pass over the N envs, again bit-identical; other tasks use the per-env path.
 
 The physics of a step can run in a thread pool (``physics_threads``): MuJoCo's Python bindings
 release the GIL inside ``mj_step1``/``mj_step2``, so two threads advance two models at once.

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
+import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
@@ -12,7 +13,13 @@ from dm_control.locomotion.arenas import floors
 
 from pamp import physics as pamp_physics
 from pamp.robots import LeggedManipulator, layout
+from pamp.robots.legged_manipulator import RobotStateBatch
 
+#: Robot observables a batched step computes for every env (``RobotStateBatch.observations``).
+BATCHED_ROBOT_OBSERVABLES: tuple[str, ...] = (
+    "joint_pos", "joint_vel", "base_ang_vel", "projected_gravity", "base_lin_vel", "base_height",
+    "foot_contact_force", "ee_pos", "ee_quat",
+)
 #: Height at which a robot in its default pose is spawned above the ground (m): the feet then drop
 #: a few millimetres onto the ground instead of starting interpenetrated.
 SPAWN_HEIGHT = 0.345
@@ -30,6 +37,19 @@ def set_ground_collision(ground_geoms) -> None:
     for geom in ground_geoms:
         geom.contype = pamp_physics.GROUND_BIT
         geom.conaffinity = pamp_physics.ROBOT_BIT | pamp_physics.CART_BIT
+
+
+def contact_between(data: mujoco.MjData, is_a: np.ndarray, is_b: np.ndarray) -> bool:
+    """Whether an active contact of ``data`` pairs a geom flagged in ``is_a`` with one flagged in ``is_b``.
+
+    ``is_a`` and ``is_b`` are per-geom bool lookups (``ngeom``,): two lookups per contact instead of
+    ``np.isin`` calls.
+    """
+    if data.ncon == 0:
+        return False
+    geoms = data.contact.geom  # (ncon, 2)
+    a, b = is_a[geoms], is_b[geoms]
+    return bool(((a[:, 0] & b[:, 1]) | (a[:, 1] & b[:, 0])).any())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +148,9 @@ class RobotTask(composer.Task):
     ) -> bool:
         """Optional fast path for batched envs: ``before_step`` of every task (``actions`` (N, 19)
         float64, row k for task k), exactly as env-by-env calls would do it; False (and nothing done)
-        when the task cannot batch. The base task batches plain ``RobotTask``s only."""
-        if not all(type(task) is RobotTask for task in tasks):
+        when the task cannot batch. This one batches tasks of one class that keeps the base
+        ``before_step`` (the PD targets only); a task that extends ``before_step`` overrides it."""
+        if not all(type(task) is cls for task in tasks) or cls.before_step is not RobotTask.before_step:
             return False
         cls._apply_actions_batch(tasks, physics, actions)
         return True
@@ -160,6 +181,96 @@ class RobotTask(composer.Task):
         hooks and observables one env at a time. The base task never batches.
         """
         return None
+
+    def _build_task_observables(
+        self,
+        policy_observation: Callable[[mjcf.Physics], np.ndarray],
+        reward_terms: Iterable[str],
+        metrics: Iterable[str],
+        commands: Mapping[str, Callable[[mjcf.Physics], np.ndarray]],
+        extras: Mapping[str, Callable[[mjcf.Physics], np.ndarray]],
+        robot_observables: Iterable[str] = (),
+    ) -> dict[str, observable.Generic]:
+        """The task observables every pamp task reports, enabled, in spec order.
+
+        ``"observation"`` (the policy input), ``reward_terms/NAME`` and ``metrics/NAME`` (read from
+        ``self._terms`` and ``self._metrics``, the name -> float dicts a task's ``after_step`` fills),
+        ``commands/NAME`` for each of ``commands``, then ``extras`` under their own names. The
+        robot's ``robot_observables`` (names of :class:`LeggedManipulatorObservables`) are enabled too.
+        """
+        for name in robot_observables:
+            getattr(self._robot.observables, name).enabled = True
+        observables = {"observation": observable.Generic(policy_observation)}
+        for name in reward_terms:
+            observables[f"reward_terms/{name}"] = observable.Generic(
+                lambda physics, name=name: np.array([self._terms[name]])
+            )
+        for name in metrics:
+            observables[f"metrics/{name}"] = observable.Generic(
+                lambda physics, name=name: np.array([self._metrics[name]])
+            )
+        observables.update({f"commands/{name}": observable.Generic(read) for name, read in commands.items()})
+        observables.update({name: observable.Generic(read) for name, read in extras.items()})
+        for obs in observables.values():
+            obs.enabled = True
+        return observables
+
+    # -- shared by the batched_after_step of the subclasses --------------------------------------------
+    @staticmethod
+    def _can_batch_after_step(
+        tasks: Sequence["RobotTask"], task_class: type, observation_names: Sequence[str]
+    ) -> bool:
+        """Whether ``task_class.batched_after_step`` covers these envs: every task a plain ``task_class``
+        (not a subclass, which may change the hooks) of one shared ``_config``, every observation named
+        one of the task's observables or a robot observable of :data:`BATCHED_ROBOT_OBSERVABLES`."""
+        first = tasks[0]
+        if not all(type(task) is task_class and task._config is first._config for task in tasks):
+            return False
+        prefix = first._robot_observation_prefix
+        covered = set(first.task_observables) | {prefix + name for name in BATCHED_ROBOT_OBSERVABLES}
+        return set(observation_names) <= covered
+
+    @property
+    def _robot_observation_prefix(self) -> str:
+        """How composer names the robot's observables (``robot/joint_pos``)."""
+        return self._robot.mjcf_model.model + "/"
+
+    @staticmethod
+    def _record_terms_batch(
+        tasks: Sequence["RobotTask"], terms: Mapping[str, np.ndarray], metrics: Mapping[str, np.ndarray]
+    ) -> None:
+        """Row k of the batched reward terms and metrics as task k's ``_terms`` and ``_metrics`` (floats)."""
+        term_values = {name: values.tolist() for name, values in terms.items()}
+        metric_values = {name: values.tolist() for name, values in metrics.items()}
+        for k, task in enumerate(tasks):
+            task._terms = {name: values[k] for name, values in term_values.items()}
+            task._metrics = {name: values[k] for name, values in metric_values.items()}
+
+    @staticmethod
+    def _batched_output(
+        tasks: Sequence["RobotTask"],
+        observation_names: Sequence[str],
+        robot: RobotStateBatch,
+        observations: Mapping[str, np.ndarray],
+        terms: Mapping[str, np.ndarray],
+        metrics: Mapping[str, np.ndarray],
+        reward: Sequence[float],
+        terminated: np.ndarray,
+        episode_over: Sequence[bool],
+    ) -> BatchedStepOutput:
+        """The named observations (robot observables, the task's ``observations``, reward terms and
+        metrics, each (N, ...)) with reward, discount (0 on ``terminated``) and ``episode_over``."""
+        prefix = tasks[0]._robot_observation_prefix
+        values = {prefix + name: value for name, value in robot.observations().items()}
+        values.update(observations)
+        values.update({f"reward_terms/{name}": value[:, None] for name, value in terms.items()})
+        values.update({f"metrics/{name}": value[:, None] for name, value in metrics.items()})
+        return BatchedStepOutput(
+            observations={name: values[name] for name in observation_names},
+            reward=list(reward),
+            discount=[0.0 if value else 1.0 for value in np.asarray(terminated).tolist()],
+            terminate=list(episode_over),
+        )
 
     @property
     def previous_action(self) -> np.ndarray:

@@ -63,22 +63,32 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import mujoco
 import numpy as np
 from dm_control import mjcf
-from dm_control.composer.observation import observable
 
 from pamp import physics as pamp_physics
 from pamp.control.config import V_CMD_MAX, V_CMD_MIN, YAW_RATE_CMD_MAX, YAW_RATE_CMD_MIN, CartPose
 from pamp.props.cart import DEFAULT_WHEEL_DAMPING, FRAME_HALF_WIDTH, HANDLE_X, REAR_AXLE_X, ShoppingCart
-from pamp.robots import layout
+from pamp.robots import LeggedManipulator, layout
+from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
 from pamp.tasks.validation import check_interval
-from pamp.tasks.base import SPAWN_HEIGHT, RobotTask, make_floor
-from pamp.tasks.geometry import quat_conjugate, quat_distance, quat_from_euler, quat_multiply, wrap_angle
-from pamp.tasks.locomotion import TRACKING_METRICS, TerminationConfig
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, contact_between, make_floor
+from pamp.tasks.geometry import quat_conjugate, quat_from_euler, quat_multiply, wrap_angle, yaw_from_rotation
+from pamp.tasks.locomotion import (
+    TRACKING_METRICS,
+    TerminationConfig,
+    TrackingBatch,
+    noisy_policy_observations,
+    proprioception_parts,
+    robot_state_batch,
+    shared_regularization_terms,
+    tracking_metrics,
+    tracking_terms,
+)
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationComponent, ObservationLayout
 from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
 
@@ -150,7 +160,7 @@ HANDLE_CONDIM = 4
 #: Handle friction (slide, torsional, rolling): torsional 0.01 m is a ~1 cm rubber-pad patch
 #: (MuJoCo's default 0.005 m is for hard point contacts).
 HANDLE_FRICTION = (1.0, 0.01, 0.0001)
-#: A jaw within this distance of the handle (m) counts as touching it (see ``_holds_handle``): the
+#: A jaw within this distance of the handle (m) counts as touching it (see ``_holds_handle_batch``): the
 #: jaws bounce by a millimetre or so while the robot settles, without letting go.
 GRASP_CONTACT_DISTANCE = 0.002
 #: Foot touch force (N) above which a foot counts as in contact (feet-slide term).
@@ -502,16 +512,73 @@ class _Stance:
 
 @dataclass(frozen=True)
 class _CartKinematics:
-    """The cart's planar state (world frame) and its height/tilt, for one physics state."""
+    """The cart's planar state (world frame) and its height/tilt in N physics states, (N,) each."""
 
-    x: float
-    y: float
-    yaw: float
-    speed: float  # along the heading (m/s)
-    skid: float  # sideways velocity of the rear-axle midpoint (m/s)
-    yaw_rate: float  # rad/s
-    tilt: float  # angle of the cart's up axis from the vertical (rad)
-    handle_height: float  # m above the floor
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray  # along the heading (m/s)
+    skid: np.ndarray  # sideways velocity of the rear-axle midpoint (m/s)
+    yaw_rate: np.ndarray  # rad/s
+    tilt: np.ndarray  # angle of the cart's up axis from the vertical (rad)
+    handle_height: np.ndarray  # m above the floor
+
+    @classmethod
+    def read(cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]) -> "_CartKinematics":
+        """The cart state of every env, read from the raw MuJoCo arrays."""
+        count = len(tasks)
+        position, xmat = np.empty((count, 3)), np.empty((count, 9))
+        linear, yaw_rate, handle_height = np.empty((count, 3)), np.empty(count), np.empty(count)
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            task._cache_ids(env_physics)  # observables may run before the first episode
+            ids, data = task._ids, env_physics.data.ptr
+            position[k] = data.site_xpos[ids["cart_frame"]]
+            xmat[k] = data.site_xmat[ids["cart_frame"]]  # row-major 3x3: xmat[3 * i + j] = R[i, j]
+            linear[k] = data.sensordata[ids["cart_linvel"]]
+            yaw_rate[k] = data.sensordata[ids["cart_angvel"]][2]
+            handle_height[k] = data.site_xpos[ids["handle_site"], 2]
+        yaw = np.arctan2(xmat[:, 3], xmat[:, 0])
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        return cls(
+            x=position[:, 0],
+            y=position[:, 1],
+            yaw=yaw,
+            speed=linear[:, 0] * cos + linear[:, 1] * sin,
+            # The rear-axle midpoint's sideways velocity: the skid of the fixed rear wheels (a rolling
+            # cart turning at w has none there, while its centre moves sideways at w * |REAR_AXLE_X|).
+            skid=(linear[:, 0] * -sin + linear[:, 1] * cos) + yaw_rate * REAR_AXLE_X,
+            yaw_rate=yaw_rate,
+            tilt=np.arccos(np.clip(xmat[:, 8], -1.0, 1.0)),
+            handle_height=handle_height,
+        )
+
+
+@dataclass(frozen=True)
+class _CartCommandBatch:
+    """The current cart commands and grasp targets of several tasks, stacked."""
+
+    speed: np.ndarray  # (N,)
+    yaw_rate: np.ndarray  # (N,)
+    heading: np.ndarray  # (N,)
+    ee_pos: np.ndarray  # (N, 3) grasp point, trunk frame
+    ee_quat: np.ndarray  # (N, 4)
+
+    @classmethod
+    def of(cls, tasks: Sequence["CartPushingTask"]) -> "_CartCommandBatch":
+        """Stacks ``task.command`` and the grasp target of every task."""
+        commands = [task._command for task in tasks]
+        return cls(
+            speed=np.array([c.speed for c in commands], dtype=np.float64),
+            yaw_rate=np.array([c.yaw_rate for c in commands], dtype=np.float64),
+            heading=np.array([c.heading for c in commands], dtype=np.float64),
+            ee_pos=np.stack([task._ee_target[0] for task in tasks]),
+            ee_quat=np.stack([task._ee_target[1] for task in tasks]),
+        )
+
+    @property
+    def lin_vel(self) -> np.ndarray:
+        """(v_cmd, 0): the commanded cart velocity in its heading frame, (N, 2)."""
+        return np.stack([self.speed, np.zeros_like(self.speed)], axis=-1)
 
 
 def _sensor_slice(physics: mjcf.Physics, sensor: mjcf.Element) -> slice:
@@ -600,38 +667,24 @@ class CartPushingTask(RobotTask):
 
     # -- observables ------------------------------------------------------------------------------
     def _build_observables(self) -> None:
-        robot_obs = self._robot.observables
-        for obs in (robot_obs.ee_pos, robot_obs.ee_quat, robot_obs.base_lin_vel, robot_obs.base_height):
-            obs.enabled = True
-        self._task_observables = {"observation": observable.Generic(self._policy_observation)}
-        for name in CART_REWARD_WEIGHTS:
-            self._task_observables[f"reward_terms/{name}"] = observable.Generic(
-                lambda physics, name=name: np.array([self._terms[name]])
-            )
-        for name in CART_METRICS:
-            self._task_observables[f"metrics/{name}"] = observable.Generic(
-                lambda physics, name=name: np.array([self._metrics[name]])
-            )
-        self._task_observables["commands/lin_vel"] = observable.Generic(
-            lambda physics: np.array([self._command.speed, 0.0])
+        self._task_observables = self._build_task_observables(
+            self._policy_observation,
+            reward_terms=CART_REWARD_WEIGHTS,
+            metrics=CART_METRICS,
+            commands={
+                "lin_vel": lambda physics: np.array([self._command.speed, 0.0]),
+                "yaw_rate": lambda physics: np.array([self._command.yaw_rate]),
+                "heading": lambda physics: np.array([self._command.heading]),
+                "ee_pos": lambda physics: self._ee_target[0].copy(),
+                "ee_quat": lambda physics: self._ee_target[1].copy(),
+                "num_clipped": lambda physics: np.array([float(self._num_clipped_commands)]),
+            },
+            extras={
+                "cart_pose": lambda physics: np.array(self.cart_pose(physics)),
+                "curriculum_stage": lambda physics: np.array([float(self._curriculum.stage_index)]),
+            },
+            robot_observables=_ROBOT_OBSERVABLES,
         )
-        self._task_observables["commands/yaw_rate"] = observable.Generic(
-            lambda physics: np.array([self._command.yaw_rate])
-        )
-        self._task_observables["commands/heading"] = observable.Generic(
-            lambda physics: np.array([self._command.heading])
-        )
-        self._task_observables["commands/ee_pos"] = observable.Generic(lambda physics: self._ee_target[0].copy())
-        self._task_observables["commands/ee_quat"] = observable.Generic(lambda physics: self._ee_target[1].copy())
-        self._task_observables["commands/num_clipped"] = observable.Generic(
-            lambda physics: np.array([float(self._num_clipped_commands)])
-        )
-        self._task_observables["cart_pose"] = observable.Generic(lambda physics: np.array(self.cart_pose(physics)))
-        self._task_observables["curriculum_stage"] = observable.Generic(
-            lambda physics: np.array([float(self._curriculum.stage_index)])
-        )
-        for obs in self._task_observables.values():
-            obs.enabled = True
 
     @property
     def task_observables(self) -> dict:
@@ -721,30 +774,8 @@ class CartPushingTask(RobotTask):
         The same quantities as ``ShoppingCart.cart_pose_2d`` / ``cart_velocity_2d``, read from the raw
         MuJoCo arrays (this runs several times per control step).
         """
-        cart = self._cart_kinematics(physics)
-        return cart.x, cart.y, cart.yaw, cart.speed
-
-    def _cart_kinematics(self, physics: mjcf.Physics) -> _CartKinematics:
-        self._cache_ids(physics)  # observables may run before the first episode
-        ids, data = self._ids, physics.data
-        position = data.site_xpos[ids["cart_frame"]]
-        xmat = data.site_xmat[ids["cart_frame"]]  # row-major 3x3: xmat[3 * i + j] = R[i, j]
-        yaw = math.atan2(xmat[3], xmat[0])
-        forward, left = (math.cos(yaw), math.sin(yaw)), (-math.sin(yaw), math.cos(yaw))
-        linear = data.sensordata[ids["cart_linvel"]]
-        yaw_rate = float(data.sensordata[ids["cart_angvel"]][2])
-        return _CartKinematics(
-            x=float(position[0]),
-            y=float(position[1]),
-            yaw=yaw,
-            speed=float(linear[0] * forward[0] + linear[1] * forward[1]),
-            # The rear-axle midpoint's sideways velocity: the skid of the fixed rear wheels (a rolling
-            # cart turning at w has none there, while its centre moves sideways at w * |REAR_AXLE_X|).
-            skid=float(linear[0] * left[0] + linear[1] * left[1]) + yaw_rate * REAR_AXLE_X,
-            yaw_rate=yaw_rate,
-            tilt=float(math.acos(min(max(xmat[8], -1.0), 1.0))),
-            handle_height=float(data.site_xpos[ids["handle_site"]][2]),
-        )
+        cart = _CartKinematics.read([self], [physics])
+        return float(cart.x[0]), float(cart.y[0]), float(cart.yaw[0]), float(cart.speed[0])
 
     def _cart_pose_message(self, physics: mjcf.Physics) -> CartPose:
         return CartPose(*self.cart_pose(physics))
@@ -797,6 +828,7 @@ class CartPushingTask(RobotTask):
             "trunk": np.array(bind(self._robot.trunk_geoms).element_id),
             "ground": np.array(bind(self._arena.ground_geoms).element_id),
             "ee_site": int(bind(self._robot.ee_site).element_id),
+            "base": int(bind(self._robot.base_body).element_id),
             "arm_qadr": np.array(bind(self._arm_joints).qposadr),
             "arm_dofadr": np.array(bind(self._arm_joints).dofadr),
             "arm_range": np.array(bind(self._arm_joints).range),
@@ -944,22 +976,54 @@ class CartPushingTask(RobotTask):
     # -- grasp geometry -------------------------------------------------------------------------------
     def _grasp_target_world(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
         """Where the gripper tip site must be to hold the handle: world position and quaternion."""
-        site = physics.bind(self._cart.handle_site)
-        rotation = np.array(site.xmat).reshape(3, 3)
-        position = np.array(site.xpos) + GRASP_DEPTH * rotation[:, 0]
-        handle_quat = np.zeros(4)
-        mujoco.mju_mat2Quat(handle_quat, np.asarray(site.xmat, dtype=np.float64).ravel())
-        return position, quat_multiply(handle_quat, GRASP_QUAT)
+        position, quat = self._grasp_targets_world_batch([self], [physics])
+        return position[0], quat[0]
+
+    @staticmethod
+    def _grasp_targets_world_batch(
+        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_grasp_target_world` of several envs: (N, 3) positions, (N, 4) quaternions."""
+        count = len(tasks)
+        position, xmat, quat = np.empty((count, 3)), np.empty((count, 9)), np.empty((count, 4))
+        handle_quat = np.empty(4)
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            task._cache_ids(env_physics)
+            # The recompute a binding read of the site pose would trigger (mjcf.Physics semantics).
+            data = LeggedManipulator._synced(env_physics)
+            site = task._ids["handle_site"]
+            position[k] = data.site_xpos[site]
+            xmat[k] = data.site_xmat[site]
+            # MuJoCo's quaternion routines: a numpy product costs more than the rest of the step's geometry.
+            mujoco.mju_mat2Quat(handle_quat, xmat[k])
+            mujoco.mju_mulQuat(quat[k], handle_quat, GRASP_QUAT)
+        return position + GRASP_DEPTH * xmat[:, _X_AXIS], quat
 
     def _grasp_target_in_base(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
         """The EE command: the grasp pose on the handle in the trunk frame."""
-        position, quat = self._grasp_target_world(physics)
-        base = physics.bind(self._robot.base_body)
-        rotation = np.array(base.xmat).reshape(3, 3)
-        relative_quat = quat_multiply(quat_conjugate(np.array(base.xquat)), quat)
-        if relative_quat[0] < 0:  # one sign convention, like MuJoCo's framequat sensor output
-            relative_quat = -relative_quat
-        return rotation.T @ (position - np.array(base.xpos)), relative_quat
+        position, quat = self._grasp_targets_in_base_batch([self], [physics])
+        return position[0], quat[0]
+
+    @classmethod
+    def _grasp_targets_in_base_batch(
+        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_grasp_target_in_base` of several envs: (N, 3) positions, (N, 4) quaternions."""
+        position, quat = cls._grasp_targets_world_batch(tasks, physics)
+        count = len(tasks)
+        base_position, base_xmat, relative_quat = np.empty((count, 3)), np.empty((count, 9)), np.empty((count, 4))
+        inverse = np.empty(4)
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            data, base = env_physics.data.ptr, task._ids["base"]  # synced by the world-frame read
+            base_position[k] = data.xpos[base]
+            base_xmat[k] = data.xmat[base]
+            mujoco.mju_negQuat(inverse, data.xquat[base])
+            mujoco.mju_mulQuat(relative_quat[k], inverse, quat[k])
+        # One sign convention, like MuJoCo's framequat sensor output.
+        relative_quat = np.where(relative_quat[:, :1] < 0, -relative_quat, relative_quat)
+        # R^T (p - p_base) as an elementwise product and sum: the same bits for a row whatever N.
+        rotation = base_xmat.reshape(count, 3, 3)
+        return np.sum(rotation * (position - base_position)[:, :, None], axis=1), relative_quat
 
     def _solve_arm_ik(self, physics: mjcf.Physics, target_pos: np.ndarray, target_quat: np.ndarray) -> np.ndarray:
         """Damped Gauss-Newton on MuJoCo's site Jacobian: the arm joints that put the tip site on the target."""
@@ -1025,27 +1089,46 @@ class CartPushingTask(RobotTask):
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         """Reward terms, metrics and terminations of this control step, then the next command."""
-        dt = self.control_timestep
         self._steps += 1
-        command = self._command
-        _, _, cart_yaw, _ = self.cart_pose(physics)
-        # The heading target follows the commanded yaw rate, lagging the cart by at most max_heading_lag.
-        lag = float(wrap_angle(command.heading + command.yaw_rate * dt - cart_yaw))
-        max_lag = self._config.commands.max_heading_lag
-        command.heading = float(wrap_angle(cart_yaw + np.clip(lag, -max_lag, max_lag)))
+        self._advance_heading_targets([self], _CartKinematics.read([self], [physics]).yaw)
         self._ee_target = self._grasp_target_in_base(physics)
         state = self._state(physics)
-        self._contact_loss_time = 0.0 if state["grasped"] else self._contact_loss_time + dt
-        self._termination = self._termination_reason(physics, state)
-        self._terminated = self._termination is not None
-        self._episode_done = self._terminated or self._steps >= self._episode_steps
+        self._update_grasp_timer(state["grasped"])
+        self._set_termination(self._termination_reason(physics, state))
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action)
         self._metrics = self._tracking_metrics(state)
+        self._end_step(physics, random_state, state["qvel"])
+
+    # The parts of after_step that stay per env in the batched step too.
+    def _update_grasp_timer(self, grasped: bool) -> None:
+        """How long the handle has been out of the jaws (s)."""
+        self._contact_loss_time = 0.0 if grasped else self._contact_loss_time + self.control_timestep
+
+    def _set_termination(self, reason: str | None) -> None:
+        """Records this step's failure (or None) and whether the episode is over (failure or time-out)."""
+        self._termination = reason
+        self._terminated = reason is not None
+        self._episode_done = self._terminated or self._steps >= self._episode_steps
+
+    def _end_step(self, physics: mjcf.Physics, random_state: np.random.RandomState, qvel: np.ndarray) -> None:
+        """Episode statistics, the previous action and joint velocities, then the next step's command."""
         self._lin_vel_error_sum += self._metrics["lin_vel_error"]
-        self._previous_qvel = state["qvel"]
+        self._previous_qvel = qvel
         super().after_step(physics, random_state)
         if not self._episode_done:
             self._update_command(physics, random_state)
+
+    @staticmethod
+    def _advance_heading_targets(tasks: Sequence["CartPushingTask"], cart_yaw: np.ndarray) -> None:
+        """The heading targets follow the commanded yaw rates, lagging the carts by at most max_heading_lag."""
+        commands = [task._command for task in tasks]
+        heading = np.array([c.heading for c in commands], dtype=np.float64)
+        yaw_rate = np.array([c.yaw_rate for c in commands], dtype=np.float64)
+        dt = np.array([task.control_timestep for task in tasks])
+        max_lag = np.array([task._config.commands.max_heading_lag for task in tasks])
+        lag = wrap_angle(heading + yaw_rate * dt - cart_yaw)
+        for command, value in zip(commands, wrap_angle(cart_yaw + np.clip(lag, -max_lag, max_lag)).tolist()):
+            command.heading = value
 
     def get_reward(self, physics: mjcf.Physics) -> float:
         """dt * weighted sum of the reward terms."""
@@ -1060,34 +1143,39 @@ class CartPushingTask(RobotTask):
         return 0.0 if self._terminated else 1.0
 
     # -- state, rewards, metrics ----------------------------------------------------------------------
+    # As in stage 1, every per-step quantity is computed by a ``*_batch`` function over N envs and
+    # the single-env methods call it with N = 1, so the per-env and batched steps agree bit for bit.
     def _state(self, physics: mjcf.Physics) -> dict[str, Any]:
         """The quantities the reward, the metrics and the terminations read."""
-        robot = self._robot
-        rotation = robot.base_rotation(physics)
-        qvel = robot.joint_velocities(physics)
-        ee_pos, ee_quat = robot.ee_pose_in_base(physics)
-        cart_state = self._cart_kinematics(physics)
-        foot_speeds = np.linalg.norm(physics.data.sensordata[self._ids["foot_linvel"]][:, :2], axis=1)
-        foot_forces = robot.foot_contact_forces(physics)
+        batch = self._state_batch([self], [physics])
+        return {name: batch[name][0].item() if batch[name].ndim == 1 else batch[name][0] for name in _STATE_KEYS}
+
+    @staticmethod
+    def _state_batch(
+        tasks: Sequence["CartPushingTask"],
+        physics: Sequence[mjcf.Physics],
+        cart: _CartKinematics | None = None,
+        commands: _CartCommandBatch | None = None,
+    ) -> dict[str, Any]:
+        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` and ``"cart"`` states)."""
+        robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
+        cart = cart if cart is not None else _CartKinematics.read(tasks, physics)
+        heading = commands.heading if commands is not None else np.array([task._command.heading for task in tasks])
+        foot_velocity = np.stack([
+            env_physics.data.ptr.sensordata[task._ids["foot_linvel"]] for task, env_physics in zip(tasks, physics)
+        ])
         return {
-            "cart_velocity": np.array([cart_state.speed, cart_state.skid]),
-            "cart_yaw_rate": cart_state.yaw_rate,
-            "heading_error": float(wrap_angle(self._command.heading - cart_state.yaw)),
-            "handle_height": cart_state.handle_height,
-            "cart_tilt": cart_state.tilt,
-            "grasped": self._holds_handle(physics),
-            "base_lin_vel": robot.base_linear_velocity(physics),
-            "projected_gravity": -rotation[2, :],
-            "base_height": float(robot.base_position(physics)[2]),  # flat floor at z = 0
-            "qpos": robot.joint_positions(physics),
-            "qvel": qvel,
-            "qacc": (qvel - self._previous_qvel) / self.control_timestep,
-            "torque": np.array(physics.bind(robot.actuators).force),
-            "actuated_qvel": qvel[list(layout.ACTUATED_INDICES)],
-            "foot_forces": foot_forces,
-            "foot_speeds": foot_speeds,
-            "ee_pos": ee_pos,
-            "ee_quat": ee_quat,
+            **robot_state_batch(tasks, robot),
+            "cart_velocity": np.stack([cart.speed, cart.skid], axis=-1),
+            "cart_yaw_rate": cart.yaw_rate,
+            "heading_error": wrap_angle(heading - cart.yaw),
+            "handle_height": cart.handle_height,
+            "cart_tilt": cart.tilt,
+            "grasped": CartPushingTask._holds_handle_batch(tasks, physics),
+            "base_height": robot.base_position[:, 2],  # flat floor at z = 0
+            "foot_speeds": np.linalg.norm(foot_velocity[..., :2], axis=-1),
+            "robot": robot,
+            "cart": cart,
         }
 
     def _jaw_handle_distance(self, physics: mjcf.Physics, max_distance: float) -> float:
@@ -1096,134 +1184,252 @@ class CartPushingTask(RobotTask):
         fingers = self._ids["fingers"]
         return min(mujoco.mj_geomDistance(model, data, int(g), handle, max_distance, None) for g in fingers)
 
+    def _jaw_touches_handle(self, physics: mjcf.Physics) -> bool:
+        """Whether a finger collision geom is within :data:`GRASP_CONTACT_DISTANCE` of the handle bar."""
+        model, data, handle = physics.model.ptr, physics.data.ptr, self._ids["handle"]
+        return any(
+            mujoco.mj_geomDistance(model, data, int(g), handle, GRASP_CONTACT_DISTANCE, None) < GRASP_CONTACT_DISTANCE
+            for g in self._ids["fingers"]
+        )
+
     def _holds_handle(self, physics: mjcf.Physics) -> bool:
-        """Whether a jaw touches the handle with the bar between the jaws (a grasp, not a finger resting on it).
+        """Whether a jaw touches the handle with the bar between the jaws (a grasp, not a finger resting on it)."""
+        return bool(self._holds_handle_batch([self], [physics])[0])
+
+    @staticmethod
+    def _holds_handle_batch(tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray:
+        """:meth:`_holds_handle` of several envs, (N,) bool.
 
         Only one jaw need touch (within :data:`GRASP_CONTACT_DISTANCE`): the two carriages are
         coupled by a soft equality constraint in Menagerie's model, so a clamped bar can sit a few
         millimetres off centre, against one jaw only.
         """
-        if self._jaw_handle_distance(physics, GRASP_CONTACT_DISTANCE) >= GRASP_CONTACT_DISTANCE:
-            return False
-        ids, data = self._ids, physics.data
-        tip, gripper = data.site_xpos[ids["ee_site"]], data.site_xmat[ids["ee_site"]].reshape(3, 3)
-        bar_centre = data.site_xpos[ids["handle_site"]]
-        bar_axis = data.site_xmat[ids["handle_site"]].reshape(3, 3)[:, 1]
-        # The point of the bar axis level with the jaws' centre, in the gripper frame.
-        along_bar = float((tip - GRASP_DEPTH * gripper[:, 0] - bar_centre) @ bar_axis)
-        if abs(along_bar) > HANDLE_HALF_LENGTH:
-            return False
-        in_gripper = gripper.T @ (bar_centre + along_bar * bar_axis - tip)
+        count = len(tasks)
+        touching = np.empty(count, dtype=bool)
+        tip, gripper = np.empty((count, 3)), np.empty((count, 9))
+        bar_centre, bar_frame = np.empty((count, 3)), np.empty((count, 9))
+        fingers_q = np.empty((count, 2))
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            ids, data = task._ids, env_physics.data.ptr
+            touching[k] = task._jaw_touches_handle(env_physics)
+            tip[k], gripper[k] = data.site_xpos[ids["ee_site"]], data.site_xmat[ids["ee_site"]]
+            bar_centre[k], bar_frame[k] = data.site_xpos[ids["handle_site"]], data.site_xmat[ids["handle_site"]]
+            fingers_q[k] = data.qpos[ids["finger_qadr"]]
+        gripper = gripper.reshape(count, 3, 3)
+        bar_axis = bar_frame.reshape(count, 3, 3)[:, :, 1]
+        # The point of the bar axis level with the jaws' centre, in the gripper frame (R^T v as a sum
+        # over rows: the same bits for a row whatever N).
+        along_bar = np.sum((tip - GRASP_DEPTH * gripper[:, :, 0] - bar_centre) * bar_axis, axis=-1)
+        in_gripper = np.sum(gripper * (bar_centre + along_bar[:, None] * bar_axis - tip)[:, :, None], axis=1)
         # The jaws close along the gripper's y axis: the left carriage on +y, the right one on -y.
-        q_left, q_right = data.qpos[ids["finger_qadr"]]
-        between = -(JAW_FACE_OFFSET + q_right) <= in_gripper[1] <= JAW_FACE_OFFSET + q_left
-        return bool(between and JAW_REGION[0] <= in_gripper[0] <= JAW_REGION[1])
+        q_left, q_right = fingers_q[:, 0], fingers_q[:, 1]
+        between = (-(JAW_FACE_OFFSET + q_right) <= in_gripper[:, 1]) & (in_gripper[:, 1] <= JAW_FACE_OFFSET + q_left)
+        in_jaws = (JAW_REGION[0] <= in_gripper[:, 0]) & (in_gripper[:, 0] <= JAW_REGION[1])
+        return touching & (np.abs(along_bar) <= HANDLE_HALF_LENGTH) & between & in_jaws
 
     def _reward_terms(
         self, state: Mapping[str, Any], action: np.ndarray, previous_action: np.ndarray
     ) -> dict[str, float]:
         """Every stage-2 reward term (unweighted)."""
-        cmd = self._command
+        terms = self._reward_terms_batch(
+            [self], _batch_of_one(state), np.asarray(action)[None], np.asarray(previous_action)[None],
+            np.array([self._terminated]), _CartCommandBatch.of([self]),
+        )
+        return {name: float(value[0]) for name, value in terms.items()}
+
+    @staticmethod
+    def _reward_terms_batch(
+        tasks: Sequence["CartPushingTask"],
+        state: Mapping[str, Any],
+        action: np.ndarray,
+        previous_action: np.ndarray,
+        terminated: np.ndarray,
+        commands: _CartCommandBatch,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`_reward_terms` of several envs sharing one config: term name -> (N,) values."""
+        first = tasks[0]
         qpos, qvel = state["qpos"], state["qvel"]
-        ee_pos_cmd, ee_quat_cmd = self._ee_target
-        lower, upper = self._soft_limits
-        terms = {
-            "track_lin_vel": rewards.track_lin_vel(np.array([cmd.speed, 0.0]), state["cart_velocity"]),
-            "track_yaw_rate": rewards.track_yaw_rate(cmd.yaw_rate, state["cart_yaw_rate"]),
-            "track_heading": rewards.track_heading(state["heading_error"]),
-            "track_ee_pos": rewards.track_ee_pos(ee_pos_cmd, state["ee_pos"]),
-            "track_ee_ori": rewards.track_ee_ori(ee_quat_cmd, state["ee_quat"]),
-            "termination": float(self._terminated),
-            "action_rate": rewards.action_rate(action, previous_action),
-            "torque": rewards.squared_norm(state["torque"]),
-            "joint_acc": rewards.squared_norm(state["qacc"]),
-            "vertical_velocity": rewards.vertical_velocity(state["base_lin_vel"][2]),
-            "hip_deviation": rewards.squared_norm(qpos[list(layout.HIP_INDICES)]),
-            "joint_limit": rewards.joint_limit(qpos, lower, upper),
-            "joint_vel": rewards.squared_norm(qvel),
-            "flat_orientation": rewards.flat_orientation(state["projected_gravity"]),
-            "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS)[list(layout.LEG_INDICES)], cmd.speed),
+        lower = np.stack([task._soft_limits[0] for task in tasks])
+        upper = np.stack([task._soft_limits[1] for task in tasks])
+        return {
+            **tracking_terms(CartPushingTask._tracking_batch(state, commands)),
+            **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
+            "vertical_velocity": rewards.vertical_velocity(state["base_lin_vel"][:, 2]),
             "feet_slide": rewards.feet_slide(state["foot_speeds"], state["foot_forces"] > FOOT_CONTACT_THRESHOLD),
-            "arm_joint_vel": rewards.squared_norm(qvel[list(layout.ARM_INDICES)]),
+            "arm_joint_vel": rewards.squared_norm(qvel[:, _ARM]),
             "cart_height": rewards.cart_height_violation(
-                state["handle_height"], self._cart.nominal_handle_height, self._config.cart_height_tolerance
+                state["handle_height"], first._cart.nominal_handle_height, first._config.cart_height_tolerance
             ),
-            "foot_contact_force": rewards.foot_contact_force(state["foot_forces"]),
-            "mechanical_power": rewards.mechanical_power(state["torque"], state["actuated_qvel"]),
-            "gripper_closure": rewards.gripper_closure(qpos[layout.GRIPPER_INDEX]),
+            "gripper_closure": rewards.gripper_closure(qpos[:, layout.GRIPPER_INDEX]),
         }
-        return {name: float(value) for name, value in terms.items()}
+
+    @staticmethod
+    def _tracking_batch(state: Mapping[str, Any], commands: _CartCommandBatch) -> TrackingBatch:
+        """What the stage-2 tracking terms and metrics compare: the cart and the gripper against the commands."""
+        return TrackingBatch(
+            lin_vel_cmd=commands.lin_vel,
+            lin_vel=state["cart_velocity"],
+            yaw_rate_cmd=commands.yaw_rate,
+            yaw_rate=state["cart_yaw_rate"],
+            heading_error=state["heading_error"],
+            ee_pos_cmd=commands.ee_pos,
+            ee_pos=state["ee_pos"],
+            ee_quat_cmd=commands.ee_quat,
+            ee_quat=state["ee_quat"],
+        )
 
     def _tracking_metrics(self, state: Mapping[str, Any]) -> dict[str, float]:
         """The paper's evaluation errors (for the cart), the grasp and survival of this step."""
-        cmd = self._command
-        ee_pos_cmd, ee_quat_cmd = self._ee_target
+        metrics = self._tracking_metrics_batch(_batch_of_one(state), np.array([self._terminated]),
+                                               _CartCommandBatch.of([self]))
+        return {name: float(value[0]) for name, value in metrics.items()}
+
+    @staticmethod
+    def _tracking_metrics_batch(
+        state: Mapping[str, Any], terminated: np.ndarray, commands: _CartCommandBatch
+    ) -> dict[str, np.ndarray]:
+        """:meth:`_tracking_metrics` of several envs: metric name -> (N,) values."""
         return {
-            "lin_vel_error": float(np.linalg.norm(np.array([cmd.speed, 0.0]) - state["cart_velocity"])),
-            "ang_vel_error": float(abs(cmd.yaw_rate - state["cart_yaw_rate"])),
-            "heading_error": float(abs(state["heading_error"])),
-            "ee_pos_error": float(np.linalg.norm(ee_pos_cmd - state["ee_pos"])),
-            "ee_ori_error": float(quat_distance(ee_quat_cmd, state["ee_quat"])),
-            "gripper_handle_contact": float(state["grasped"]),
-            "survival": 0.0 if self._terminated else 1.0,
+            **tracking_metrics(CartPushingTask._tracking_batch(state, commands)),
+            "gripper_handle_contact": np.asarray(state["grasped"], dtype=np.float64),
+            "survival": np.where(terminated, 0.0, 1.0),
         }
 
     def _termination_reason(self, physics: mjcf.Physics, state: Mapping[str, Any]) -> str | None:
         """Which failure ended the episode at this step (one of :data:`TERMINATION_REASONS`), or None."""
-        cfg = self._config.termination
-        tilt = np.arccos(np.clip(-state["projected_gravity"][2], -1.0, 1.0))
-        if state["base_height"] < cfg.robot.min_base_height or tilt > cfg.robot.max_tilt:
-            return "robot_fall"
-        if self._trunk_touches_ground(physics):
-            return "robot_fall"
-        if self._contact_loss_time > cfg.max_contact_loss_time:
-            return "grasp_lost"
-        height_error = abs(state["handle_height"] - self._cart.nominal_handle_height)
-        if height_error > cfg.max_handle_height_deviation or state["cart_tilt"] > cfg.max_cart_tilt:
-            return "cart_tipped"
-        return None
+        return self._termination_batch([self], [physics], _batch_of_one(state))[0]
+
+    @staticmethod
+    def _termination_batch(
+        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], state: Mapping[str, Any]
+    ) -> list[str | None]:
+        """:meth:`_termination_reason` of several envs sharing one config (after their grasp timers' update)."""
+        first = tasks[0]
+        cfg = first._config.termination
+        tilt = np.arccos(np.clip(-state["projected_gravity"][:, 2], -1.0, 1.0))
+        fallen = (state["base_height"] < cfg.robot.min_base_height) | (tilt > cfg.robot.max_tilt)
+        grasp_lost = np.array([task._contact_loss_time for task in tasks]) > cfg.max_contact_loss_time
+        height_error = np.abs(state["handle_height"] - first._cart.nominal_handle_height)
+        tipped = (height_error > cfg.max_handle_height_deviation) | (state["cart_tilt"] > cfg.max_cart_tilt)
+        reasons: list[str | None] = []
+        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
+            if fallen[k] or task._trunk_touches_ground(env_physics):
+                reasons.append("robot_fall")
+            elif grasp_lost[k]:
+                reasons.append("grasp_lost")
+            elif tipped[k]:
+                reasons.append("cart_tipped")
+            else:
+                reasons.append(None)
+        return reasons
 
     def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
-        contact = physics.data.contact
-        if len(contact) == 0:
-            return False
-        g1, g2 = np.asarray(contact.geom1), np.asarray(contact.geom2)
-        trunk, ground = self._ids["is_trunk"], self._ids["is_ground"]
-        return bool(((trunk[g1] & ground[g2]) | (trunk[g2] & ground[g1])).any())
+        return contact_between(physics.data.ptr, self._ids["is_trunk"], self._ids["is_ground"])
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
         """Noise-free components of the 83-d observation, by layout name."""
-        robot = self._robot
-        rotation = robot.base_rotation(physics)
-        robot_yaw = math.atan2(rotation[1, 0], rotation[0, 0])
-        cart = self._cart_kinematics(physics)
-        heading_error = float(wrap_angle(self._command.heading - cart.yaw))
-        offset = np.array([cart.x, cart.y]) - robot.base_position(physics)[:2]
-        c, s = math.cos(robot_yaw), math.sin(robot_yaw)
+        parts = self._policy_observation_parts_batch(
+            [self], LeggedManipulator.read_batch([self._robot], [physics]), _CartKinematics.read([self], [physics]),
+            _CartCommandBatch.of([self]),
+        )
+        return {name: value[0] for name, value in parts.items()}
+
+    @staticmethod
+    def _policy_observation_parts_batch(
+        tasks: Sequence["CartPushingTask"], robot: RobotStateBatch, cart: _CartKinematics, commands: _CartCommandBatch
+    ) -> dict[str, np.ndarray]:
+        """:meth:`policy_observation_parts` of several envs, stacked."""
+        robot_yaw = yaw_from_rotation(robot.rotation)
+        heading_error = wrap_angle(commands.heading - cart.yaw)
+        offset_x, offset_y = cart.x - robot.base_position[:, 0], cart.y - robot.base_position[:, 1]
+        cos, sin = np.cos(robot_yaw), np.sin(robot_yaw)
         relative_yaw = cart.yaw - robot_yaw
         return {
-            "joint_pos": robot.joint_positions(physics) - layout.DEFAULT_JOINT_POS,
-            "joint_vel": robot.joint_velocities(physics),
-            "projected_gravity": -rotation[2, :],
-            "base_ang_vel": robot.base_angular_velocity(physics),
-            "lin_vel_cmd": np.array([self._command.speed, 0.0]),
-            "yaw_rate_cmd": np.array([self._command.yaw_rate]),
-            "heading_cmd": np.array([math.sin(heading_error), math.cos(heading_error)]),
-            "ee_pos_cmd": self._ee_target[0],
-            "ee_quat_cmd": self._ee_target[1],
-            "prev_action": self._previous_action,
-            "cart_pos": np.array([c * offset[0] + s * offset[1], -s * offset[0] + c * offset[1]]),
-            "cart_yaw": np.array([math.sin(relative_yaw), math.cos(relative_yaw)]),
-            "cart_vel": np.array([cart.speed, cart.yaw_rate]),
+            **proprioception_parts(tasks, robot),
+            "lin_vel_cmd": commands.lin_vel,
+            "yaw_rate_cmd": commands.yaw_rate[:, None],
+            "heading_cmd": np.stack([np.sin(heading_error), np.cos(heading_error)], axis=-1),
+            "ee_pos_cmd": commands.ee_pos,
+            "ee_quat_cmd": commands.ee_quat,
+            # The cart's offset from the trunk in the robot's heading frame.
+            "cart_pos": np.stack([cos * offset_x + sin * offset_y, -sin * offset_x + cos * offset_y], axis=-1),
+            "cart_yaw": np.stack([np.sin(relative_yaw), np.cos(relative_yaw)], axis=-1),
+            "cart_vel": np.stack([cart.speed, cart.yaw_rate], axis=-1),
         }
 
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
-        parts = self.policy_observation_parts(physics)
-        if self._config.observation_noise:
-            # The heading command is noised as an angle, before its sine/cosine encoding (as stage 1).
-            angle = np.arctan2(*parts["heading_cmd"]) + self._random.uniform(-1, 1) * self._heading_noise
-            parts["heading_cmd"] = np.array([np.sin(angle), np.cos(angle)])
-            vector = self.observation_layout.assemble(parts)
-            return vector + self._random.uniform(-1.0, 1.0, size=vector.shape) * self._noise_scale
-        return self.observation_layout.assemble(parts)
+        parts = self._policy_observation_parts_batch(
+            [self], LeggedManipulator.read_batch([self._robot], [physics]), _CartKinematics.read([self], [physics]),
+            _CartCommandBatch.of([self]),
+        )
+        return noisy_policy_observations([self], parts)[0]
+
+    # -- batched step ---------------------------------------------------------------------------------
+    @classmethod
+    def batched_after_step(
+        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], observation_names: Sequence[str]
+    ) -> BatchedStepOutput | None:
+        """The stage-2 step of N envs in one pass (see ``RobotTask.batched_after_step``), bit-identical to
+        env-by-env hooks and observables; None unless ``RobotTask._can_batch_after_step`` holds.
+
+        The next commands (sampled, or from each env's command source) are still drawn env by env.
+        """
+        if not cls._can_batch_after_step(tasks, CartPushingTask, observation_names):
+            return None
+        first = tasks[0]
+        for task in tasks:
+            task._steps += 1
+        cart = _CartKinematics.read(tasks, physics)
+        cls._advance_heading_targets(tasks, cart.yaw)
+        ee_pos, ee_quat = cls._grasp_targets_in_base_batch(tasks, physics)
+        for task, position, quat in zip(tasks, ee_pos, ee_quat):
+            task._ee_target = (position, quat)
+        commands = _CartCommandBatch.of(tasks)  # this step's commands
+        state = cls._state_batch(tasks, physics, cart, commands)
+        for task, grasped in zip(tasks, state["grasped"].tolist()):
+            task._update_grasp_timer(grasped)
+        reasons = cls._termination_batch(tasks, physics, state)
+        for task, reason in zip(tasks, reasons):
+            task._set_termination(reason)
+        terminated = np.array([reason is not None for reason in reasons])
+        action = np.stack([task._last_action for task in tasks])
+        previous_action = np.stack([task._previous_action for task in tasks])
+        terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
+        metrics = cls._tracking_metrics_batch(state, terminated, commands)
+        cls._record_terms_batch(tasks, terms, metrics)
+        for task, env_physics, qvel in zip(tasks, physics, state["qvel"]):
+            task._end_step(env_physics, task._random, qvel)
+
+        commands = _CartCommandBatch.of(tasks)  # the observables see the next step's commands
+        observations = {
+            "observation": noisy_policy_observations(
+                tasks, cls._policy_observation_parts_batch(tasks, state["robot"], cart, commands)
+            ),
+            "commands/lin_vel": commands.lin_vel,
+            "commands/yaw_rate": commands.yaw_rate[:, None],
+            "commands/heading": commands.heading[:, None],
+            "commands/ee_pos": commands.ee_pos,
+            "commands/ee_quat": commands.ee_quat,
+            "commands/num_clipped": np.array([[float(task._num_clipped_commands)] for task in tasks]),
+            "cart_pose": np.stack([cart.x, cart.y, cart.yaw, cart.speed], axis=-1),
+            "curriculum_stage": np.array([[float(task._curriculum.stage_index)] for task in tasks]),
+        }
+        total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
+        return cls._batched_output(tasks, observation_names, state["robot"], observations, terms, metrics, total,
+                                   terminated, [task._episode_done for task in tasks])
+
+
+#: The robot observables the stage-2 task enables besides the proprioception.
+_ROBOT_OBSERVABLES = ("ee_pos", "ee_quat", "base_lin_vel", "base_height")
+#: The keys of :meth:`CartPushingTask._state`.
+_STATE_KEYS = ("cart_velocity", "cart_yaw_rate", "heading_error", "handle_height", "cart_tilt", "grasped",
+               "base_lin_vel", "projected_gravity", "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel",
+               "foot_forces", "foot_speeds", "ee_pos", "ee_quat")
+_ARM = np.array(layout.ARM_INDICES)
+_X_AXIS = [0, 3, 6]  # the first column of a row-major 3x3 rotation (xmat)
+
+
+def _batch_of_one(state: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """A single-env state (:meth:`CartPushingTask._state`) as a batch of one env."""
+    return {name: np.asarray(value)[None] for name, value in state.items() if name in _STATE_KEYS}

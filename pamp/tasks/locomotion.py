@@ -13,14 +13,13 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from dm_control import composer, mjcf
-from dm_control.composer.observation import observable
 
 from pamp import physics as pamp_physics
 from pamp.arenas import TerrainArena, TerrainConfig, TerrainCurriculum
 from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, set_ground_collision
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, contact_between, set_ground_collision
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout
@@ -162,30 +161,19 @@ class LocomotionTask(RobotTask):
 
     # -- observables ------------------------------------------------------------------------------
     def _build_observables(self) -> None:
-        robot_obs = self._robot.observables
-        for obs in (robot_obs.ee_pos, robot_obs.ee_quat, robot_obs.base_lin_vel, robot_obs.base_height,
-                    robot_obs.foot_contact_force):
-            obs.enabled = True
-        self._task_observables = {"observation": observable.Generic(self._policy_observation)}
-        for name in LOCOMOTION_REWARD_WEIGHTS:
-            self._task_observables[f"reward_terms/{name}"] = observable.Generic(
-                lambda physics, name=name: np.array([self._terms[name]])
-            )
-        for name in TRACKING_METRICS:
-            self._task_observables[f"metrics/{name}"] = observable.Generic(
-                lambda physics, name=name: np.array([self._metrics[name]])
-            )
-        self._task_observables["commands/lin_vel"] = observable.Generic(lambda physics: self._command.lin_vel.copy())
-        self._task_observables["commands/yaw_rate"] = observable.Generic(
-            lambda physics: np.array([self._yaw_rate_command(physics)])
+        self._task_observables = self._build_task_observables(
+            self._policy_observation,
+            reward_terms=LOCOMOTION_REWARD_WEIGHTS,
+            metrics=TRACKING_METRICS,
+            commands={
+                "lin_vel": lambda physics: self._command.lin_vel.copy(),
+                "yaw_rate": lambda physics: np.array([self._yaw_rate_command(physics)]),
+                "ee_pos": lambda physics: self._command.ee_pos.copy(),
+                "ee_quat": lambda physics: self._command.ee_quat.copy(),
+            },
+            extras={"terrain_level": lambda physics: np.array([float(self._curriculum.levels[self._env_index])])},
+            robot_observables=("ee_pos", "ee_quat", "base_lin_vel", "base_height", "foot_contact_force"),
         )
-        self._task_observables["commands/ee_pos"] = observable.Generic(lambda physics: self._command.ee_pos.copy())
-        self._task_observables["commands/ee_quat"] = observable.Generic(lambda physics: self._command.ee_quat.copy())
-        self._task_observables["terrain_level"] = observable.Generic(
-            lambda physics: np.array([float(self._curriculum.levels[self._env_index])])
-        )
-        for obs in self._task_observables.values():
-            obs.enabled = True
 
     @property
     def task_observables(self) -> dict:
@@ -336,27 +324,15 @@ class LocomotionTask(RobotTask):
         headings = (commands or _CommandBatch.of(tasks)).heading
         yaw = yaw_from_rotation(robot.rotation)
         ground = _ground_heights(tasks, robot.base_position[:, 0], robot.base_position[:, 1])
-        dt = np.array([task.control_timestep for task in tasks])[:, None]
-        previous_qvel = np.stack([task._previous_qvel for task in tasks])
         return {
+            **robot_state_batch(tasks, robot),
             "yaw": yaw,
             "heading_error": wrap_angle(headings - yaw),
             "yaw_rate_cmd": np.array([
                 heading_yaw_rate(task._config.commands, heading, yaw_k)
                 for task, heading, yaw_k in zip(tasks, headings.tolist(), yaw.tolist())
             ]),
-            "base_lin_vel": robot.velocimeter,
-            "base_ang_vel": robot.gyro,
-            "projected_gravity": -robot.rotation[:, 2, :],
             "base_height": robot.base_position[:, 2] - ground,
-            "qpos": robot.qpos,
-            "qvel": robot.qvel,
-            "qacc": (robot.qvel - previous_qvel) / dt,
-            "torque": robot.torque,
-            "actuated_qvel": robot.qvel[:, _ACTUATED],
-            "foot_forces": robot.foot_touch,
-            "ee_pos": robot.ee_pos,
-            "ee_quat": robot.ee_quat,
             "robot": robot,
         }
 
@@ -383,34 +359,30 @@ class LocomotionTask(RobotTask):
         cfg = tasks[0]._config
         commands = commands or _CommandBatch.of(tasks)
         qpos = state["qpos"]
-
-        def sharp(term: str) -> float:
-            return cfg.tracking_sharpness.get(term, rewards.PAPER_TRACKING_SHARPNESS[term])
-
         limits = [task._soft_joint_limits() for task in tasks]
         lower, upper = np.stack([low for low, _ in limits]), np.stack([high for _, high in limits])
         return {
-            "track_lin_vel": rewards.track_lin_vel(commands.lin_vel, state["base_lin_vel"][:, :2], k=sharp("track_lin_vel")),
-            "track_yaw_rate": rewards.track_yaw_rate(state["yaw_rate_cmd"], state["base_ang_vel"][:, 2],
-                                                     k=sharp("track_yaw_rate")),
-            "track_heading": rewards.track_heading(state["heading_error"], k=sharp("track_heading")),
-            "track_ee_pos": rewards.track_ee_pos(commands.ee_pos, state["ee_pos"], k=sharp("track_ee_pos")),
-            "track_ee_ori": rewards.track_ee_ori(commands.ee_quat, state["ee_quat"]),
-            "action_rate": rewards.action_rate(action, previous_action),
-            "torque": rewards.squared_norm(state["torque"]),
-            "joint_acc": rewards.squared_norm(state["qacc"]),
-            "joint_vel": rewards.squared_norm(state["qvel"]),
-            "mechanical_power": rewards.mechanical_power(state["torque"], state["actuated_qvel"]),
-            "joint_limit": rewards.joint_limit(qpos, lower, upper),
-            "hip_deviation": rewards.squared_norm(qpos[:, _HIP]),
-            "flat_orientation": rewards.flat_orientation(state["projected_gravity"]),
+            **tracking_terms(LocomotionTask._tracking_batch(state, commands), cfg.tracking_sharpness),
+            **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
             "thigh_posture": rewards.posture_deadband(qpos[:, _THIGH], *cfg.thigh_posture),
             "calf_posture": rewards.posture_deadband(qpos[:, _CALF], *cfg.calf_posture),
-            "foot_contact_force": rewards.foot_contact_force(state["foot_forces"]),
-            "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS)[:, _LEG], commands.speed),
-            "termination": np.asarray(terminated, dtype=np.float64),
         }
+
+    @staticmethod
+    def _tracking_batch(state: Mapping[str, np.ndarray], commands: "_CommandBatch") -> "TrackingBatch":
+        """What the stage-1 tracking terms and metrics compare: the base against the commands."""
+        return TrackingBatch(
+            lin_vel_cmd=commands.lin_vel,
+            lin_vel=state["base_lin_vel"][:, :2],
+            yaw_rate_cmd=state["yaw_rate_cmd"],
+            yaw_rate=state["base_ang_vel"][:, 2],
+            heading_error=state["heading_error"],
+            ee_pos_cmd=commands.ee_pos,
+            ee_pos=state["ee_pos"],
+            ee_quat_cmd=commands.ee_quat,
+            ee_quat=state["ee_quat"],
+        )
 
     def _soft_joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         if not hasattr(self, "_joint_limits"):
@@ -430,16 +402,7 @@ class LocomotionTask(RobotTask):
         tasks: Sequence["LocomotionTask"], state: Mapping[str, np.ndarray], commands: "_CommandBatch | None" = None
     ) -> dict[str, np.ndarray]:
         """:meth:`_tracking_metrics` of several envs: metric name -> (N,) values."""
-        commands = commands or _CommandBatch.of(tasks)
-        lin_vel_error = commands.lin_vel - state["base_lin_vel"][:, :2]
-        ee_pos_error = commands.ee_pos - state["ee_pos"]
-        return {
-            "lin_vel_error": np.array([np.linalg.norm(error) for error in lin_vel_error]),
-            "ang_vel_error": np.abs(state["yaw_rate_cmd"] - state["base_ang_vel"][:, 2]),
-            "heading_error": np.abs(state["heading_error"]),
-            "ee_pos_error": np.array([np.linalg.norm(error) for error in ee_pos_error]),
-            "ee_ori_error": quat_distance(commands.ee_quat, state["ee_quat"]),
-        }
+        return tracking_metrics(LocomotionTask._tracking_batch(state, commands or _CommandBatch.of(tasks)))
 
     def _check_termination(self, physics: mjcf.Physics, state: Mapping[str, np.ndarray]) -> bool:
         batch = {name: np.asarray(state[name])[None] for name in ("base_height", "projected_gravity")}
@@ -468,12 +431,7 @@ class LocomotionTask(RobotTask):
             self._is_ground = np.zeros(model.ngeom, dtype=bool)
             self._is_ground[np.array(physics.bind(self._terrain.ground_geoms).element_id)] = True
             self._contact_lookup_model = model
-        contact = physics.data.ptr.contact
-        if len(contact) == 0:
-            return False
-        g1, g2 = contact.geom1, contact.geom2
-        is_trunk, is_ground = self._is_trunk, self._is_ground
-        return bool(((is_trunk[g1] & is_ground[g2]) | (is_trunk[g2] & is_ground[g1])).any())
+        return contact_between(physics.data.ptr, self._is_trunk, self._is_ground)
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
@@ -498,40 +456,17 @@ class LocomotionTask(RobotTask):
                 for task, heading, yaw_k in zip(tasks, commands.heading.tolist(), yaw.tolist())
             ])
         return {
-            "joint_pos": robot.qpos - layout.DEFAULT_JOINT_POS,
-            "joint_vel": robot.qvel,
-            "projected_gravity": -robot.rotation[:, 2, :],
-            "base_ang_vel": robot.gyro,
+            **proprioception_parts(tasks, robot),
             "lin_vel_cmd": commands.lin_vel,
             "yaw_rate_cmd": yaw_rate_cmd[:, None],
             "heading_cmd": np.stack([np.sin(heading_error), np.cos(heading_error)], axis=-1),
             "ee_pos_cmd": commands.ee_pos,
             "ee_quat_cmd": commands.ee_quat,
-            "prev_action": np.stack([task._previous_action for task in tasks]),
         }
 
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
         robot = LeggedManipulator.read_batch([self._robot], [physics])
-        return self._policy_observation_batch([self], self._policy_observation_parts_batch([self], robot))[0]
-
-    @staticmethod
-    def _policy_observation_batch(tasks: Sequence["LocomotionTask"], parts: dict[str, np.ndarray]) -> np.ndarray:
-        """The (noisy) 77-d observations of several envs sharing one config, (N, 77)."""
-        first = tasks[0]
-        layout_ = first.observation_layout
-        if not first._config.observation_noise:
-            return layout_.assemble(parts)
-        # Each env draws from its own random state, in the single-env order: heading, then the vector.
-        heading_draws = np.empty(len(tasks))
-        vector_draws = np.empty((len(tasks), layout_.size))
-        for k, task in enumerate(tasks):
-            heading_draws[k] = task._random.uniform(-1, 1)
-            vector_draws[k] = task._random.uniform(-1.0, 1.0, size=layout_.size)
-        # The heading command is noised as an angle, before its sine/cosine encoding.
-        heading = parts["heading_cmd"]
-        angle = np.arctan2(heading[:, 0], heading[:, 1]) + heading_draws * first._heading_noise
-        parts = {**parts, "heading_cmd": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
-        return layout_.assemble(parts) + vector_draws * first._noise_scale
+        return noisy_policy_observations([self], self._policy_observation_parts_batch([self], robot))[0]
 
     # -- batched step ---------------------------------------------------------------------------------
     @classmethod
@@ -546,13 +481,9 @@ class LocomotionTask(RobotTask):
         Bit-identical to calling them env by env; None (nothing done) unless every task is a plain
         ``LocomotionTask`` of one shared config and every name in ``observation_names`` is covered.
         """
+        if not cls._can_batch_after_step(tasks, LocomotionTask, observation_names):
+            return None
         first = tasks[0]
-        if not all(type(task) is LocomotionTask and task._config is first._config for task in tasks):
-            return None
-        robot_prefix = first._robot.mjcf_model.model + "/"
-        robot_names = {robot_prefix + name for name in _ROBOT_OBSERVABLES}
-        if not set(observation_names) <= set(first._task_observables) | robot_names:
-            return None
         commands = _CommandBatch.of(tasks)  # before_step has run: the commands of this step
         for task, speed in zip(tasks, commands.speed.tolist()):
             dt = task.control_timestep
@@ -564,13 +495,10 @@ class LocomotionTask(RobotTask):
         previous_action = np.stack([task._previous_action for task in tasks])
         terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
         metrics = cls._tracking_metrics_batch(tasks, state, commands)
-        term_values = {name: values.tolist() for name, values in terms.items()}
-        metric_values = {name: values.tolist() for name, values in metrics.items()}
+        cls._record_terms_batch(tasks, terms, metrics)
         base_xy = state["robot"].base_position[:, :2]
         for k, (task, env_physics) in enumerate(zip(tasks, physics)):
             task._terminated = bool(terminated[k])
-            task._terms = {name: values[k] for name, values in term_values.items()}
-            task._metrics = {name: values[k] for name, values in metric_values.items()}
             task._previous_qvel = state["qvel"][k]
             task._steps_in_episode += 1
             task._last_base_xy = base_xy[k].copy()
@@ -578,31 +506,21 @@ class LocomotionTask(RobotTask):
 
         robot = state["robot"]
         parts = cls._policy_observation_parts_batch(tasks, robot, yaw_rate_cmd=state["yaw_rate_cmd"], commands=commands)
-        observations = {robot_prefix + name: value for name, value in robot.observations().items()}
-        observations.update({
-            "observation": cls._policy_observation_batch(tasks, parts),
+        observations = {
+            "observation": noisy_policy_observations(tasks, parts),
             "commands/lin_vel": commands.lin_vel,
             "commands/yaw_rate": state["yaw_rate_cmd"][:, None],
             "commands/ee_pos": commands.ee_pos,
             "commands/ee_quat": commands.ee_quat,
             "terrain_level": np.array([[float(task._curriculum.levels[task._env_index])] for task in tasks]),
-        })
-        observations.update({f"reward_terms/{name}": values[:, None] for name, values in terms.items()})
-        observations.update({f"metrics/{name}": values[:, None] for name, values in metrics.items()})
+        }
         total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
         if first._config.only_positive_rewards:
             total = [max(value, 0.0) for value in total]
-        return BatchedStepOutput(
-            observations={name: observations[name] for name in observation_names},
-            reward=total,
-            discount=[0.0 if value else 1.0 for value in terminated.tolist()],
-            terminate=terminated.tolist(),
-        )
+        return cls._batched_output(tasks, observation_names, robot, observations, terms, metrics, total,
+                                   terminated, terminated.tolist())
 
 
-#: Robot observables the batched step computes (``RobotStateBatch.observations``).
-_ROBOT_OBSERVABLES = ("joint_pos", "joint_vel", "base_ang_vel", "projected_gravity", "base_lin_vel", "base_height",
-                      "foot_contact_force", "ee_pos", "ee_quat")
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
                "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
@@ -673,3 +591,138 @@ class _CommandBatch:
             ee_quat=np.stack([c.ee_quat for c in commands]),
             speed=np.array([c.speed for c in commands]),
         )
+
+
+# ---------------------------------------------------------------------- shared with stage 2 (cart pushing)
+# The reward terms, metrics and observation parts both stages compute the same way, over N envs
+# (leading axis); :mod:`pamp.tasks.cart_pushing` tracks the cart where stage 1 tracks the base.
+
+
+@dataclass(frozen=True)
+class TrackingBatch:
+    """What the tracking reward terms and metrics compare, for N envs: commands and measured values."""
+
+    lin_vel_cmd: np.ndarray  # (N, 2)
+    lin_vel: np.ndarray  # (N, 2)
+    yaw_rate_cmd: np.ndarray  # (N,)
+    yaw_rate: np.ndarray  # (N,)
+    heading_error: np.ndarray  # (N,) wrapped, target - measured
+    ee_pos_cmd: np.ndarray  # (N, 3)
+    ee_pos: np.ndarray  # (N, 3)
+    ee_quat_cmd: np.ndarray  # (N, 4)
+    ee_quat: np.ndarray  # (N, 4)
+
+
+def tracking_terms(
+    tracking: TrackingBatch, sharpness: Mapping[str, float] = rewards.PAPER_TRACKING_SHARPNESS
+) -> dict[str, np.ndarray]:
+    """The five tracking reward terms, (N,) each; kernels missing from ``sharpness`` keep the paper's k."""
+
+    def sharp(term: str) -> float:
+        return sharpness.get(term, rewards.PAPER_TRACKING_SHARPNESS[term])
+
+    return {
+        "track_lin_vel": rewards.track_lin_vel(tracking.lin_vel_cmd, tracking.lin_vel, k=sharp("track_lin_vel")),
+        "track_yaw_rate": rewards.track_yaw_rate(tracking.yaw_rate_cmd, tracking.yaw_rate, k=sharp("track_yaw_rate")),
+        "track_heading": rewards.track_heading(tracking.heading_error, k=sharp("track_heading")),
+        "track_ee_pos": rewards.track_ee_pos(tracking.ee_pos_cmd, tracking.ee_pos, k=sharp("track_ee_pos")),
+        "track_ee_ori": rewards.track_ee_ori(tracking.ee_quat_cmd, tracking.ee_quat),
+    }
+
+
+def tracking_metrics(tracking: TrackingBatch) -> dict[str, np.ndarray]:
+    """The paper's evaluation errors (:data:`TRACKING_METRICS`), (N,) each."""
+    # Norms per env: np.linalg.norm of one vector rounds differently from a batched sum of squares.
+    return {
+        "lin_vel_error": np.array([np.linalg.norm(error) for error in tracking.lin_vel_cmd - tracking.lin_vel]),
+        "ang_vel_error": np.abs(tracking.yaw_rate_cmd - tracking.yaw_rate),
+        "heading_error": np.abs(tracking.heading_error),
+        "ee_pos_error": np.array([np.linalg.norm(error) for error in tracking.ee_pos_cmd - tracking.ee_pos]),
+        "ee_ori_error": quat_distance(tracking.ee_quat_cmd, tracking.ee_quat),
+    }
+
+
+def shared_regularization_terms(
+    state: Mapping[str, np.ndarray],
+    action: np.ndarray,
+    previous_action: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    command_speed: np.ndarray,
+    terminated: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The non-tracking terms of both stages' rewards, (N,) each.
+
+    ``state`` holds (N, ...) ``qpos``, ``qvel``, ``qacc``, ``torque``, ``actuated_qvel``,
+    ``projected_gravity`` and ``foot_forces``; ``lower``/``upper`` are the soft joint limits (N, 20).
+    """
+    qpos = state["qpos"]
+    return {
+        "action_rate": rewards.action_rate(action, previous_action),
+        "torque": rewards.squared_norm(state["torque"]),
+        "joint_acc": rewards.squared_norm(state["qacc"]),
+        "joint_vel": rewards.squared_norm(state["qvel"]),
+        "mechanical_power": rewards.mechanical_power(state["torque"], state["actuated_qvel"]),
+        "joint_limit": rewards.joint_limit(qpos, lower, upper),
+        "hip_deviation": rewards.squared_norm(qpos[:, _HIP]),
+        "flat_orientation": rewards.flat_orientation(state["projected_gravity"]),
+        "foot_contact_force": rewards.foot_contact_force(state["foot_forces"]),
+        "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS)[:, _LEG], command_speed),
+        "termination": np.asarray(terminated, dtype=np.float64),
+    }
+
+
+def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dict[str, np.ndarray]:
+    """The robot quantities both stages' rewards, metrics and terminations read, stacked over envs.
+
+    The joint accelerations difference the joint velocities with each task's ``_previous_qvel``.
+    """
+    dt = np.array([task.control_timestep for task in tasks])[:, None]
+    previous_qvel = np.stack([task._previous_qvel for task in tasks])
+    return {
+        "base_lin_vel": robot.velocimeter,
+        "base_ang_vel": robot.gyro,
+        "projected_gravity": -robot.rotation[:, 2, :],
+        "qpos": robot.qpos,
+        "qvel": robot.qvel,
+        "qacc": (robot.qvel - previous_qvel) / dt,
+        "torque": robot.torque,
+        "actuated_qvel": robot.qvel[:, _ACTUATED],
+        "foot_forces": robot.foot_touch,
+        "ee_pos": robot.ee_pos,
+        "ee_quat": robot.ee_quat,
+    }
+
+
+def proprioception_parts(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dict[str, np.ndarray]:
+    """The robot-state components of the policy observation (both stages' layouts), stacked over envs."""
+    return {
+        "joint_pos": robot.qpos - layout.DEFAULT_JOINT_POS,
+        "joint_vel": robot.qvel,
+        "projected_gravity": -robot.rotation[:, 2, :],
+        "base_ang_vel": robot.gyro,
+        "prev_action": np.stack([task.previous_action for task in tasks]),
+    }
+
+
+def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The (noisy) policy observations of several envs sharing one config, (N, layout size).
+
+    Each task has an ``observation_layout``, ``_config.observation_noise``, ``_random`` (its episode's
+    random state), ``_heading_noise`` and ``_noise_scale`` (the layout's noise, heading entries zeroed).
+    """
+    first = tasks[0]
+    layout_ = first.observation_layout
+    if not first._config.observation_noise:
+        return layout_.assemble(parts)
+    # Each env draws from its own random state, in the single-env order: heading, then the vector.
+    heading_draws = np.empty(len(tasks))
+    vector_draws = np.empty((len(tasks), layout_.size))
+    for k, task in enumerate(tasks):
+        heading_draws[k] = task._random.uniform(-1, 1)
+        vector_draws[k] = task._random.uniform(-1.0, 1.0, size=layout_.size)
+    # The heading command is noised as an angle, before its sine/cosine encoding.
+    heading = parts["heading_cmd"]
+    angle = np.arctan2(heading[:, 0], heading[:, 1]) + heading_draws * first._heading_noise
+    parts = {**parts, "heading_cmd": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
+    return layout_.assemble(parts) + vector_draws * first._noise_scale
