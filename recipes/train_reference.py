@@ -162,14 +162,38 @@ class LossSection:
 class OptimSection:
     """Adam over actor and critic."""
 
-    lr: float
+    lr: float  # the initial learning rate under the adaptive schedule
+    lr_schedule: str  # "fixed" or "adaptive" (rsl_rl's KL-driven schedule, see adapt_learning_rate)
+    desired_kl: float  # target KL of the adaptive schedule
     adam_eps: float
     max_grad_norm: float
 
     def __post_init__(self) -> None:
-        if not (self.lr > 0 and self.adam_eps > 0 and self.max_grad_norm > 0):
-            raise ValueError(f"optim.lr={self.lr}, adam_eps={self.adam_eps}, max_grad_norm={self.max_grad_norm} "
-                             "must be positive")
+        if not (self.lr > 0 and self.adam_eps > 0 and self.max_grad_norm > 0 and self.desired_kl > 0):
+            raise ValueError(f"optim.lr={self.lr}, adam_eps={self.adam_eps}, max_grad_norm={self.max_grad_norm}, "
+                             f"desired_kl={self.desired_kl} must be positive")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"optim.lr_schedule={self.lr_schedule!r}; valid: {list(LR_SCHEDULES)}")
+
+
+LR_SCHEDULES = ("fixed", "adaptive")
+#: Bounds of the adaptive learning rate (rsl_rl's PPO).
+ADAPTIVE_LR_BOUNDS = (1.0e-5, 1.0e-2)
+
+
+def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float) -> float:
+    """rsl_rl's schedule: lr / 1.5 when the KL exceeds 2x its target, x 1.5 below half of it; returns the lr.
+
+    The lr lives in the optimizer's param groups, so checkpoints (and resumes) carry it.
+    """
+    lr = optimizer.param_groups[0]["lr"]
+    if kl > 2.0 * desired_kl:
+        lr = max(lr / 1.5, ADAPTIVE_LR_BOUNDS[0])
+    elif 0.0 <= kl < 0.5 * desired_kl:
+        lr = min(lr * 1.5, ADAPTIVE_LR_BOUNDS[1])
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
 
 
 @dataclass(frozen=True)
@@ -523,6 +547,8 @@ def ppo_update(
             total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
             optimizer.step()
+            if config.optim.lr_schedule == "adaptive":
+                adapt_learning_rate(optimizer, losses["kl_approx"].item(), config.optim.desired_kl)
             for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
                         "explained_variance"):
                 if key in losses.keys():

@@ -150,6 +150,19 @@ def test_load_policy_acts_deterministically_with_the_frozen_normalizer(smoke_run
         frozen.update(observation)
 
 
+def test_adaptive_learning_rate_follows_the_kl():
+    optimizer = torch.optim.Adam([torch.nn.Parameter(torch.zeros(2))], lr=1e-4)
+    assert train_reference.adapt_learning_rate(optimizer, kl=0.05, desired_kl=0.01) == pytest.approx(1e-4 / 1.5)
+    assert train_reference.adapt_learning_rate(optimizer, kl=0.01, desired_kl=0.01) == pytest.approx(1e-4 / 1.5)
+    assert train_reference.adapt_learning_rate(optimizer, kl=0.001, desired_kl=0.01) == pytest.approx(1e-4)
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    for _ in range(50):
+        train_reference.adapt_learning_rate(optimizer, kl=1.0, desired_kl=0.01)
+    assert optimizer.param_groups[0]["lr"] == train_reference.ADAPTIVE_LR_BOUNDS[0]
+    with pytest.raises(ValueError, match="lr_schedule='cosine'"):
+        train_reference.OptimSection(lr=1e-4, lr_schedule="cosine", desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0)
+
+
 def test_running_mean_std_merges_batches_exactly():
     normalizer = RunningMeanStd(3, clip=10.0)
     generator = torch.Generator().manual_seed(0)
