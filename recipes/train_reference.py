@@ -44,6 +44,7 @@ import numpy as np
 import torch
 import tqdm
 from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
 from torchrl.objectives import ClipPPOLoss
@@ -179,6 +180,22 @@ class OptimSection:
 LR_SCHEDULES = ("fixed", "adaptive")
 #: Bounds of the adaptive learning rate (rsl_rl's PPO).
 ADAPTIVE_LR_BOUNDS = (1.0e-5, 1.0e-2)
+
+
+def gaussian_kl(minibatch: TensorDictBase, actor: ProbabilisticTensorDictSequential) -> float:
+    """Mean analytic KL(collecting || current) of the pre-tanh Gaussians over ``minibatch``.
+
+    The batch holds the collecting policy's ``loc`` and ``scale``. tanh is a bijection, so this is
+    also the KL of the ``TanhNormal``s. The sample estimate ``kl_approx`` of ``ClipPPOLoss`` is too
+    noisy to drive the schedule: +-0.015 per 192-step minibatch when the true KL was 0.002.
+    """
+    with torch.no_grad():
+        current = actor.get_dist_params(minibatch.select(*actor.in_keys).clone())
+        loc_old, scale_old = minibatch["loc"], minibatch["scale"]
+        loc_new, scale_new = current["loc"], current["scale"]
+        kl = (torch.log(scale_new / scale_old)
+              + (scale_old.square() + (loc_old - loc_new).square()) / (2.0 * scale_new.square()) - 0.5)
+        return kl.sum(-1).mean().item()
 
 
 def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float) -> float:
@@ -541,14 +558,18 @@ def ppo_update(
     records: dict[str, list[float]] = {}
     for _ in range(config.loss.ppo_epochs):
         for indices in torch.randperm(flat.numel(), device=flat.device).split(minibatch_size):
-            losses = loss_module(flat[indices])
+            minibatch = flat[indices]
+            if config.optim.lr_schedule == "adaptive":
+                # rsl_rl's order: the KL of the current policy from the collecting one sets this step's lr.
+                kl = gaussian_kl(minibatch, loss_module.actor_network)
+                adapt_learning_rate(optimizer, kl, config.optim.desired_kl)
+                records.setdefault("optim/kl_gaussian", []).append(kl)
+            losses = loss_module(minibatch)
             total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
             optimizer.step()
-            if config.optim.lr_schedule == "adaptive":
-                adapt_learning_rate(optimizer, losses["kl_approx"].item(), config.optim.desired_kl)
             for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
                         "explained_variance"):
                 if key in losses.keys():

@@ -163,6 +163,21 @@ def test_adaptive_learning_rate_follows_the_kl():
         train_reference.OptimSection(lr=1e-4, lr_schedule="cosine", desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0)
 
 
+def test_gaussian_kl_matches_torch_distributions():
+    config = load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig)
+    action_spec = _common.bounded_action_spec([-1.0] * layout.NUM_ACTIONS, [1.0] * layout.NUM_ACTIONS)
+    models = _common.make_ppo_models(config.model, 77, action_spec)
+    batch = TensorDict({"observation": torch.randn(6, 77), "loc": torch.randn(6, layout.NUM_ACTIONS),
+                        "scale": torch.rand(6, layout.NUM_ACTIONS) + 0.1}, [6])
+    current = models.actor.get_dist_params(batch.select("observation").clone())
+    expected = torch.distributions.kl_divergence(
+        torch.distributions.Normal(batch["loc"], batch["scale"]), torch.distributions.Normal(current["loc"], current["scale"])
+    ).sum(-1).mean().item()
+    assert train_reference.gaussian_kl(batch, models.actor) == pytest.approx(expected, rel=1e-5)
+    same = batch.update({"loc": current["loc"], "scale": current["scale"]})
+    assert train_reference.gaussian_kl(same, models.actor) == pytest.approx(0.0, abs=1e-6)
+
+
 def test_running_mean_std_merges_batches_exactly():
     normalizer = RunningMeanStd(3, clip=10.0)
     generator = torch.Generator().manual_seed(0)
