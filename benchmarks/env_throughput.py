@@ -28,10 +28,8 @@ time divided by the workers) are differences.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
-import json
 import multiprocessing
 import statistics
 import sys
@@ -44,6 +42,7 @@ import numpy as np
 import torch
 from torchrl.envs import DoubleToFloat, EnvBase, SerialEnv, TransformedEnv
 
+from benchmarks._report import benchmark_parser, comma_list, run_benchmark
 from pamp.envs import BatchedComposerEnv, make_locomotion_env, wrap_composer_task
 from pamp.robots import layout as robot_layout
 
@@ -86,6 +85,15 @@ class RawPhysics:
             ids.append(np.array(env.physics.bind(env.task.robot.actuators).element_id))
         substeps = batched.composer_envs[0].task.physics_steps_per_control_step
         return cls(models, datas, states, ids, substeps)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence["RawPhysics"]) -> "RawPhysics":
+        """The envs of several snapshots, in order, as one (same substeps required)."""
+        substeps = {part.substeps for part in parts}
+        if len(substeps) != 1:
+            raise ValueError(f"cannot concatenate raw physics with different substeps {sorted(substeps)}")
+        return cls(*(sum((getattr(part, name) for part in parts), []) for name in
+                     ("models", "datas", "initial_states", "actuator_ids")), substeps.pop())
 
     def restore(self) -> None:
         """Puts every raw env back into its snapshot state."""
@@ -224,6 +232,48 @@ def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics
     raise ValueError(f"stage={stage!r}; valid: 'locomotion', 'cart'")
 
 
+@dataclasses.dataclass
+class ReferenceEnv:
+    """An in-process env of a stage, reset, and raw physics copies of its envs.
+
+    The serial and threads layouts run this env itself; the others are built with the same seed,
+    which gives them the same tasks, terrain and randomization as the raw copies.
+    """
+
+    stage: str
+    num_envs: int
+    terrain: str
+    physics: str
+    seed: int
+    env: EnvBase
+    raw: RawPhysics
+
+    @classmethod
+    def build(cls, stage: str, num_envs: int, terrain: str, physics: str, seed: int) -> "ReferenceEnv":
+        """Builds and resets the serial env, then snapshots its physics."""
+        env = make_stage_env(stage, num_envs, "serial", terrain, physics, seed)
+        env.reset()
+        return cls(stage, num_envs, terrain, physics, seed, env, RawPhysics.from_env(base_batched_env(env)))
+
+    @property
+    def base(self) -> BatchedComposerEnv:
+        """The batched env under the transforms."""
+        return base_batched_env(self.env)
+
+    def env_for(self, layout: str, out=sys.stdout) -> EnvBase:
+        """This env with the layout's physics threads, or a new env of ``layout`` (close it after use)."""
+        if layout in ("serial", "threads"):
+            self.base.physics_threads = LAYOUTS[layout][1]
+            return self.env
+        print(f"[{self.stage}] building the {layout!r} env ...", file=out, flush=True)
+        return make_stage_env(self.stage, self.num_envs, layout, self.terrain, self.physics, self.seed)
+
+    def release(self, env: EnvBase) -> None:
+        """Closes ``env`` unless it is this one (worker processes must not outlive a run)."""
+        if env is not self.env:
+            env.close()
+
+
 # ---------------------------------------------------------------------------------------------- driver
 
 
@@ -270,10 +320,8 @@ def run(
         # The in-process env provides the raw models (and the cost split); the same seed gives
         # every layout the same tasks.
         print(f"[{stage}] building {num_envs} envs ...", file=out, flush=True)
-        reference = make_stage_env(stage, num_envs, "serial", terrain, physics, seed)
-        reference_base = base_batched_env(reference)
-        reference.reset()
-        raw = RawPhysics.from_env(reference_base)
+        reference = ReferenceEnv.build(stage, num_envs, terrain, physics, seed)
+        reference_base, raw = reference.base, reference.raw
         action_seq = make_actions(steps, num_envs, actions, seed)
         targets = robot_layout.action_to_joint_targets(np.clip(action_seq.double().numpy(), -1.0, 1.0))
         serial_time = None
@@ -283,12 +331,7 @@ def run(
                       flush=True)
                 continue
             processes, threads = LAYOUTS[layout]
-            if layout in ("serial", "threads"):
-                env = reference
-                reference_base.physics_threads = threads
-            else:
-                print(f"[{stage}] building the {layout!r} env ...", file=out, flush=True)
-                env = make_stage_env(stage, num_envs, layout, terrain, physics, seed)
+            env = reference.env_for(layout, out)
             env_rates, raw_rates, ratios, phase_runs = [], [], [], []
             try:
                 for _ in range(repeats):
@@ -301,8 +344,7 @@ def run(
                     raw_rates.append(raw_rate)
                     ratios.append(env_rate / raw_rate)
             finally:
-                if env is not reference:
-                    env.close()  # worker processes must not outlive an error
+                reference.release(env)  # worker processes must not outlive an error
             result = LayoutResult(stage, layout, statistics.median(env_rates), statistics.median(raw_rates),
                                   statistics.median(ratios))
             report["results"].append(dataclasses.asdict(result))
@@ -332,17 +374,15 @@ def run(
             print(f"[{stage}] cost split, serial layout, us per env step (total {serial_time * 1e6:.0f}):", file=out, flush=True)
             for name, value in split.items():
                 print(f"    {name:55s} {value * 1e6:8.1f}  ({value / serial_time:5.1%})", file=out, flush=True)
-        reference.close()
+        reference.env.close()
     return report
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="2 envs, a few steps, flat terrain, serial and threads layouts (for tests)")
-    parser.add_argument("--stages", default="locomotion,cart")
-    parser.add_argument("--layouts", default="serial,threads,processes")
+    parser = benchmark_parser(__doc__, "2 envs, a few steps, flat terrain, serial and threads layouts (for tests)")
+    parser.add_argument("--stages", type=comma_list, default="locomotion,cart")
+    parser.add_argument("--layouts", type=comma_list, default="serial,threads,processes")
     parser.add_argument("--num-envs", type=int, default=32)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--warmup", type=int, default=20)
@@ -350,19 +390,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--actions", choices=("random", "default"), default="random")
     parser.add_argument("--terrain", choices=("rough", "flat"), default="rough")
     parser.add_argument("--physics", default="training")
-    parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args(argv)
-    options = dict(stages=args.stages.split(","), layouts=args.layouts.split(","), num_envs=args.num_envs,
-                   steps=args.steps, warmup=args.warmup, repeats=args.repeats, actions=args.actions,
-                   terrain=args.terrain, physics=args.physics)
-    if args.quick:
-        # A ParallelEnv start (worker spawn) alone takes tens of seconds: processes are left out.
-        options.update(num_envs=2, steps=8, warmup=2, repeats=1, terrain="flat", layouts=["serial", "threads"])
-    report = run(**options)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=2)
-    return report
+    options = dict(stages=args.stages, layouts=args.layouts, num_envs=args.num_envs, steps=args.steps,
+                   warmup=args.warmup, repeats=args.repeats, actions=args.actions, terrain=args.terrain,
+                   physics=args.physics)
+    # A ParallelEnv start (worker spawn) alone takes tens of seconds: processes are left out.
+    quick = dict(num_envs=2, steps=8, warmup=2, repeats=1, terrain="flat", layouts=["serial", "threads"])
+    return run_benchmark(run, args, options, quick)
 
 
 if __name__ == "__main__":

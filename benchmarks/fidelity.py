@@ -23,9 +23,7 @@ through the robot, ``mj_step`` 4 times per control step, no task logic and no ea
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import sys
 import time
 from typing import Sequence
@@ -33,6 +31,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from benchmarks._report import benchmark_parser, comma_list, run_benchmark
 from pamp import physics as pamp_physics
 from pamp.envs import make_composer_environment
 from pamp.robots import layout as robot_layout
@@ -187,26 +186,18 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> dict:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="1 s, one sequence, 60 stability steps (for tests)")
-    parser.add_argument("--variants", default="training,evaluation",
+    parser = benchmark_parser(__doc__, "1 s, one sequence, 60 stability steps (for tests)")
+    parser.add_argument("--variants", type=comma_list, default="training,evaluation",
                         help=f"comma-separated physics variants; all: {','.join(VARIANTS)}")
     parser.add_argument("--duration", type=float, default=5.0)
-    parser.add_argument("--sequences", default="stand,sway,random")
+    parser.add_argument("--sequences", type=comma_list, default="stand,sway,random")
     parser.add_argument("--stability-steps", type=int, default=300)
     parser.add_argument("--terrain", choices=("flat", "rough"), default="flat")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args(argv)
-    options = dict(variants=args.variants.split(","), sequences=args.sequences.split(","), duration=args.duration, stability_steps=args.stability_steps,
-                   terrain_flat=args.terrain == "flat", seed=args.seed)
-    if args.quick:
-        options.update(sequences=["sway"], duration=1.0, stability_steps=60)
-    report = run(**options)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=2, default=str)
-    return report
+    options = dict(variants=args.variants, sequences=args.sequences, duration=args.duration,
+                   stability_steps=args.stability_steps, terrain_flat=args.terrain == "flat", seed=args.seed)
+    return run_benchmark(run, args, options, dict(sequences=["sway"], duration=1.0, stability_steps=60))
 
 
 if __name__ == "__main__":

@@ -42,9 +42,23 @@ def test_env_throughput_quick(tmp_path):
 
 def test_train_throughput_quick(tmp_path):
     out, report = _run_quick("train_throughput", tmp_path)
-    assert re.search(rf"\[train\] serial .*: +{NUMBER} env steps/s, update +{NUMBER}% of the time", out), out
-    (result,) = report["results"]
-    assert result["env_steps_per_s"] > 0 and 0 < result["update_share"] < 1 and result["raw_steps_per_s"] > 0
+    for loop in ("sync", "thread", "async", "multisync"):
+        line = re.search(rf"\[train\] {loop} .*: +({NUMBER}) env steps/s, update +({NUMBER})% of the time.*"
+                         rf"\| raw physics +({NUMBER}) \(1 thread\) +({NUMBER}) \(2 threads\) steps/s "
+                         rf"\| ratio ({NUMBER}) \(1 thread\)", out)
+        assert line, out
+        rate, _, raw_1, raw_2, ratio_1 = map(float, line.groups())
+        assert rate > 0 and raw_1 > 0 and raw_2 > 0 and ratio_1 == pytest.approx(rate / raw_1, rel=0.5, abs=0.01)
+    results = {r["loop"]: r for r in report["results"]}
+    assert set(results) == {"sync", "thread", "async", "multisync"}
+    for result in results.values():
+        assert result["env_steps_per_s"] > 0 and 0 < result["update_share"] < 1
+        assert result["raw_1_thread_steps_per_s"] > 0 and result["raw_2_threads_steps_per_s"] > 0
+        assert result["collection_cpu_s"] > 0 and result["update_cpu_s"] > 0 and 0 < result["cpu_ratio"] < 1
+        assert result["two_core_bound_steps_per_s"] > 0
+    split = report["collection_split_ms"]["serial"]
+    assert split["env step"] > 0 and split["policy (TensorDict, no_grad)"] > 0 and split["policy (bare tensors)"] > 0
+    assert len(report["load_average"]["before"]) == 3
 
 
 def test_fidelity_quick(tmp_path):
