@@ -16,6 +16,11 @@ physics in 2 threads), ``processes`` (a ``ParallelEnv`` of 2 workers, each a
 ``BatchedComposerEnv`` of N/2 envs), ``legacy`` (the former ``SerialEnv`` of ``ComposerWrapper``,
 one thread: the "before" figure).
 
+``--acc-refresh on,off`` measures both modes of ``BatchedComposerEnv(acc_refresh=...)`` in the
+same run (``on``: composer-identical, the acceleration-stage refresh after every step; ``off``: the
+acceleration-stage quantities of the last substep), each repeat stepping the env in every mode
+and the raw physics after each; the ``legacy`` layout exists in ``on`` only.
+
 The cost split (serial layout, microseconds per env step) comes from the batched env's phase
 timer (``BatchedComposerEnv.enable_phase_timing``) during the timed loop: the physics is the raw
 figure, "acc-stage refresh + step glue" the env's physics phase minus it, TorchRL (step wrapper,
@@ -203,9 +208,16 @@ def make_legacy_env(make_task: Callable[[int], object], num_envs: int, time_limi
     return env
 
 
-def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics: str, seed: int) -> EnvBase:
+#: ``--acc-refresh`` values -> ``BatchedComposerEnv(acc_refresh=...)``.
+ACC_REFRESH_MODES: dict[str, bool] = {"on": True, "off": False}
+
+
+def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics: str, seed: int,
+                   acc_refresh: bool = True) -> EnvBase:
     """The stage-1 (``locomotion``) or stage-2 (``cart``) env in one of the LAYOUTS."""
     processes, threads = LAYOUTS[layout]
+    if layout == "legacy" and not acc_refresh:
+        raise ValueError("the legacy layout (composer's own step) has no acc_refresh=False mode")
     if stage == "locomotion":
         if layout == "legacy":
             from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask
@@ -220,13 +232,13 @@ def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics
                 num_envs, config.episode_length, seed)
         return make_locomotion_env(num_envs, terrain=terrain, physics=physics, seed=seed,
                                    parallel=processes > 1, num_workers=processes if processes > 1 else None,
-                                   physics_threads=threads)
+                                   physics_threads=threads, acc_refresh=acc_refresh)
     if stage == "cart":
         if layout in ("processes", "legacy"):
             raise ValueError(f"layout {layout!r} is not measured for the cart env")
         from pamp.envs import make_cart_env
 
-        env = make_cart_env(num_envs, physics=physics, seed=seed)
+        env = make_cart_env(num_envs, physics=physics, seed=seed, acc_refresh=acc_refresh)
         base_batched_env(env).physics_threads = threads
         return env
     raise ValueError(f"stage={stage!r}; valid: 'locomotion', 'cart'")
@@ -260,13 +272,15 @@ class ReferenceEnv:
         """The batched env under the transforms."""
         return base_batched_env(self.env)
 
-    def env_for(self, layout: str, out=sys.stdout) -> EnvBase:
-        """This env with the layout's physics threads, or a new env of ``layout`` (close it after use)."""
+    def env_for(self, layout: str, out=sys.stdout, *, acc_refresh: bool = True) -> EnvBase:
+        """This env with the layout's physics threads and ``acc_refresh``, or a new env of ``layout``
+        (close it after use)."""
         if layout in ("serial", "threads"):
             self.base.physics_threads = LAYOUTS[layout][1]
+            self.base.acc_refresh = acc_refresh
             return self.env
-        print(f"[{self.stage}] building the {layout!r} env ...", file=out, flush=True)
-        return make_stage_env(self.stage, self.num_envs, layout, self.terrain, self.physics, self.seed)
+        print(f"[{self.stage}] building the {layout!r} env (acc_refresh={acc_refresh}) ...", file=out, flush=True)
+        return make_stage_env(self.stage, self.num_envs, layout, self.terrain, self.physics, self.seed, acc_refresh)
 
     def release(self, env: EnvBase) -> None:
         """Closes ``env`` unless it is this one (worker processes must not outlive a run)."""
@@ -275,6 +289,11 @@ class ReferenceEnv:
 
 
 # ---------------------------------------------------------------------------------------------- driver
+
+
+def _split_name(stage: str, mode: str) -> str:
+    """Key of a stage's cost split in the report: the stage, with the mode unless acc refresh is on."""
+    return stage if mode == "on" else f"{stage} (acc refresh off)"
 
 
 @dataclasses.dataclass
@@ -286,6 +305,8 @@ class LayoutResult:
     env_steps_per_s: float
     raw_steps_per_s: float
     ratio: float  # median over repeats of env / raw measured back to back
+    acc_refresh: bool = True
+    speedup_vs_refresh: float | None = None  # median over repeats of env rate / the acc_refresh=True env rate
 
 
 def run(
@@ -300,14 +321,19 @@ def run(
     terrain: str = "rough",
     physics: str = "training",
     seed: int = 0,
+    acc_refresh: Sequence[str] = ("on",),
     out=sys.stdout,
 ) -> dict:
     """Runs the benchmark and prints a report; returns the figures as a dict."""
     unknown = sorted(set(layouts) - set(LAYOUTS))
     if unknown:
         raise ValueError(f"unknown layouts {unknown}; valid: {sorted(LAYOUTS)}")
+    bad_modes = sorted(set(acc_refresh) - set(ACC_REFRESH_MODES))
+    if bad_modes or not acc_refresh or len(set(acc_refresh)) != len(acc_refresh):
+        raise ValueError(f"acc_refresh={list(acc_refresh)!r}; valid: distinct values of {sorted(ACC_REFRESH_MODES)}")
     report: dict = {"num_envs": num_envs, "steps": steps, "repeats": repeats, "actions": actions,
-                    "terrain": terrain, "physics": physics, "results": [], "cost_split_us": {}}
+                    "terrain": terrain, "physics": physics, "acc_refresh": list(acc_refresh), "results": [],
+                    "cost_split_us": {}}
     print(f"# env throughput: {num_envs} envs, {steps} steps x {repeats} repeats, {actions} actions, "
           f"{terrain} terrain, '{physics}' physics, torch threads {torch.get_num_threads()}", file=out, flush=True)
     for stage in stages:
@@ -324,56 +350,78 @@ def run(
         reference_base, raw = reference.base, reference.raw
         action_seq = make_actions(steps, num_envs, actions, seed)
         targets = robot_layout.action_to_joint_targets(np.clip(action_seq.double().numpy(), -1.0, 1.0))
-        serial_time = None
+        serial = {}  # mode -> (env time per step, raw time per step, phases) of the serial layout
         for layout in layouts:
             if stage == "cart" and layout in ("processes", "legacy"):
                 print(f"[cart] layout {layout!r} skipped (make_cart_env has no parallel or legacy variant)", file=out,
                       flush=True)
                 continue
+            modes = [mode for mode in acc_refresh if layout != "legacy" or mode == "on"]
             processes, threads = LAYOUTS[layout]
-            env = reference.env_for(layout, out)
-            env_rates, raw_rates, ratios, phase_runs = [], [], [], []
+            envs = {}
+            rates = {mode: {"env": [], "raw": [], "ratio": [], "phases": []} for mode in modes}
+            speedups = []
             try:
+                for mode in modes:
+                    envs[mode] = reference.env_for(layout, out, acc_refresh=ACC_REFRESH_MODES[mode])
                 for _ in range(repeats):
-                    timed = reference_base if layout == "serial" else None
-                    env_rate, resets, phases = measure_env(env, action_seq, warmup, timed)
-                    if phases is not None:
-                        phase_runs.append(phases)
-                    raw_rate = measure_raw(raw, targets, resets, processes, threads)
-                    env_rates.append(env_rate)
-                    raw_rates.append(raw_rate)
-                    ratios.append(env_rate / raw_rate)
+                    for mode in modes:  # modes interleaved within a repeat, raw physics after each
+                        env = envs[mode]
+                        if env is reference.env:
+                            reference.base.acc_refresh = ACC_REFRESH_MODES[mode]
+                        timed = reference_base if layout == "serial" else None
+                        env_rate, resets, phases = measure_env(env, action_seq, warmup, timed)
+                        raw_rate = measure_raw(raw, targets, resets, processes, threads)
+                        record = rates[mode]
+                        record["env"].append(env_rate)
+                        record["raw"].append(raw_rate)
+                        record["ratio"].append(env_rate / raw_rate)
+                        if phases is not None:
+                            record["phases"].append(phases)
+                    if "on" in rates and "off" in rates:
+                        speedups.append(rates["off"]["env"][-1] / rates["on"]["env"][-1])
             finally:
-                reference.release(env)  # worker processes must not outlive an error
-            result = LayoutResult(stage, layout, statistics.median(env_rates), statistics.median(raw_rates),
-                                  statistics.median(ratios))
-            report["results"].append(dataclasses.asdict(result))
-            if layout == "serial":
-                serial_time = 1.0 / result.env_steps_per_s
-                serial_raw_time = 1.0 / result.raw_steps_per_s
-                serial_phases = {name: statistics.median(run[name] for run in phase_runs) for name in phase_runs[0]}
-            print(f"[{stage}] {layout:9s} (processes {processes}, threads {threads}): env {result.env_steps_per_s:8.1f} "
-                  f"steps/s | raw physics {result.raw_steps_per_s:8.1f} steps/s | ratio {result.ratio:.2f}", file=out, flush=True)
-            if layout == "processes" and serial_time is not None:
-                transfer = 1.0 / result.env_steps_per_s - serial_time / processes
-                report.setdefault("transfer_us", {})[stage] = transfer * 1e6
+                for env in envs.values():
+                    reference.release(env)  # worker processes must not outlive an error
+                reference.base.acc_refresh = True
+            for mode in modes:
+                record = rates[mode]
+                result = LayoutResult(stage, layout, statistics.median(record["env"]), statistics.median(record["raw"]),
+                                      statistics.median(record["ratio"]), ACC_REFRESH_MODES[mode],
+                                      statistics.median(speedups) if mode == "off" and speedups else None)
+                report["results"].append(dataclasses.asdict(result))
+                if layout == "serial":
+                    serial[mode] = (1.0 / result.env_steps_per_s, 1.0 / result.raw_steps_per_s,
+                                    {name: statistics.median(run[name] for run in record["phases"])
+                                     for name in record["phases"][0]})
+                speedup = "" if result.speedup_vs_refresh is None else \
+                    f" | {result.speedup_vs_refresh:.3f}x the acc-refresh-on env"
+                print(f"[{stage}] {layout:9s} (processes {processes}, threads {threads}, acc refresh {mode:3s}): "
+                      f"env {result.env_steps_per_s:8.1f} steps/s | raw physics {result.raw_steps_per_s:8.1f} steps/s "
+                      f"| ratio {result.ratio:.2f}{speedup}", file=out, flush=True)
+                if layout == "processes" and mode in serial:
+                    transfer = 1.0 / result.env_steps_per_s - serial[mode][0] / processes
+                    report.setdefault("transfer_us", {})[_split_name(stage, mode)] = transfer * 1e6
         reference_base.physics_threads = 1
-        if serial_time is not None:
+        for mode, (serial_time, serial_raw_time, serial_phases) in serial.items():
+            name = _split_name(stage, mode)
+            refresh = "acc-stage refresh + step glue" if mode == "on" else "step glue, capture (no refresh)"
             split = {
                 "physics (raw mj_step x4)": serial_raw_time,
-                "acc-stage refresh + step glue (physics phase - raw)": serial_phases["physics"] - serial_raw_time,
+                f"{refresh} (physics phase - raw)": serial_phases["physics"] - serial_raw_time,
                 "before_step (commands, PD targets)": serial_phases["before_step_and_resets"],
                 "task: after_step, observations, reward": serial_phases["task"],
                 "output TensorDict": serial_phases["tensordict"],
                 "env resets (step_and_maybe_reset)": serial_phases["resets"],
             }
             split["TorchRL step/transforms/step_mdp (difference)"] = serial_time - sum(split.values())
-            if stage in report.get("transfer_us", {}):
-                split["inter-process transfer (difference, processes layout)"] = report["transfer_us"][stage] / 1e6
-            report["cost_split_us"][stage] = {name: value * 1e6 for name, value in split.items()}
-            print(f"[{stage}] cost split, serial layout, us per env step (total {serial_time * 1e6:.0f}):", file=out, flush=True)
-            for name, value in split.items():
-                print(f"    {name:55s} {value * 1e6:8.1f}  ({value / serial_time:5.1%})", file=out, flush=True)
+            if name in report.get("transfer_us", {}):
+                split["inter-process transfer (difference, processes layout)"] = report["transfer_us"][name] / 1e6
+            report["cost_split_us"][name] = {part: value * 1e6 for part, value in split.items()}
+            print(f"[{stage}] cost split, serial layout, acc refresh {mode}, us per env step "
+                  f"(total {serial_time * 1e6:.0f}):", file=out, flush=True)
+            for part, value in split.items():
+                print(f"    {part:55s} {value * 1e6:8.1f}  ({value / serial_time:5.1%})", file=out, flush=True)
         reference.env.close()
     return report
 
@@ -390,10 +438,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--actions", choices=("random", "default"), default="random")
     parser.add_argument("--terrain", choices=("rough", "flat"), default="rough")
     parser.add_argument("--physics", default="training")
+    parser.add_argument("--acc-refresh", type=comma_list, default="on",
+                        help="comma-separated BatchedComposerEnv acc_refresh modes to measure: on, off")
     args = parser.parse_args(argv)
     options = dict(stages=args.stages, layouts=args.layouts, num_envs=args.num_envs, steps=args.steps,
                    warmup=args.warmup, repeats=args.repeats, actions=args.actions, terrain=args.terrain,
-                   physics=args.physics)
+                   physics=args.physics, acc_refresh=args.acc_refresh)
     # A ParallelEnv start (worker spawn) alone takes tens of seconds: processes are left out.
     quick = dict(num_envs=2, steps=8, warmup=2, repeats=1, terrain="flat", layouts=["serial", "threads"])
     return run_benchmark(run, args, options, quick)

@@ -11,6 +11,9 @@
   MuJoCo's Newton solver capped at 10/50 iterations exceeding it once the robot collapses).
 
 * **Cost**: CPU time of the physics (``mj_step`` x 4) per control step in the stability rollout.
+* **acc_refresh** (``--acc-refresh``): the same open-loop sequences through the batched stage-1 env
+  with ``acc_refresh=True`` and ``False``; base position/orientation difference after 1, 2, 5 s and
+  the difference of the summed foot contact forces (the acceleration-stage quantity the mode changes).
 
 Besides pamp's two configurations, ``--variants`` names candidate training settings
 (:data:`VARIANTS`: no arm-ground contacts, fewer line-search iterations, a looser solver
@@ -184,6 +187,51 @@ def run(
     return report
 
 
+def acc_refresh_rollout(actions: np.ndarray, acc_refresh: bool, *, terrain_flat: bool, seed: int) -> dict:
+    """Base positions (T, 3), quaternions (T, 4) and summed foot forces (T,) of env 0 of a 2-env batched
+    stage-1 env driven open loop by ``actions`` (T, 19) (resets, if any, as the env makes them)."""
+    import torch
+
+    from pamp.envs import make_locomotion_env
+
+    env = make_locomotion_env(2, terrain="flat" if terrain_flat else "rough", seed=seed, acc_refresh=acc_refresh)
+    physics, robot = env.base_env.composer_envs[0].physics, env.tasks[0].robot
+    td, positions, quaternions, forces = env.reset(), [], [], []
+    for action in torch.as_tensor(actions, dtype=torch.float32):
+        stepped, td = env.step_and_maybe_reset(td.set("action", action.expand(2, -1).clone()))
+        positions.append(robot.base_position(physics))
+        quaternions.append(np.array(physics.bind(robot.base_body).xquat))
+        forces.append(float(stepped["next", "robot", "foot_contact_force"][0].sum()))
+    env.close()
+    return {"position": np.array(positions), "quaternion": np.array(quaternions), "foot_force": np.array(forces)}
+
+
+def compare_acc_refresh(sequences: Sequence[str], duration: float, *, terrain_flat: bool, seed: int,
+                        out=sys.stdout) -> dict:
+    """acc_refresh=False against the default mode, per sequence: drift after 1, 2, 5 s, foot-force difference."""
+    num_steps = int(round(duration / pamp_physics.CONTROL_TIMESTEP))
+    times = [t for t in REPORT_TIMES if t <= duration + 1e-9] or [duration]
+    report = {}
+    for kind in sequences:
+        actions = action_sequence(kind, num_steps, seed)
+        on, off = (acc_refresh_rollout(actions, mode, terrain_flat=terrain_flat, seed=seed) for mode in (True, False))
+        rows = {}
+        for t in times:
+            i = int(round(t / pamp_physics.CONTROL_TIMESTEP)) - 1
+            rows[t] = {"position_m": float(np.linalg.norm(off["position"][i] - on["position"][i])),
+                       "orientation_rad": float(quat_distance(off["quaternion"][i], on["quaternion"][i]))}
+        force = np.abs(off["foot_force"] - on["foot_force"])
+        report[kind] = {"drift": rows, "foot_force_diff_median_n": float(np.median(force)),
+                        "foot_force_diff_max_n": float(force.max()),
+                        "foot_force_median_n": float(np.median(on["foot_force"]))}
+        cells = "  ".join(f"{t:.0f} s: {r['position_m'] * 100:6.2f} cm {np.degrees(r['orientation_rad']):6.2f} deg"
+                          for t, r in rows.items())
+        print(f"[{kind:6s}] acc_refresh off vs on: {cells} | summed foot force |diff| median "
+              f"{np.median(force):.2f} N, max {force.max():.1f} N (median force {np.median(on['foot_force']):.1f} N)",
+              file=out, flush=True)
+    return report
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     """Command-line entry point."""
     parser = benchmark_parser(__doc__, "1 s, one sequence, 60 stability steps (for tests)")
@@ -194,7 +242,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--stability-steps", type=int, default=300)
     parser.add_argument("--terrain", choices=("flat", "rough"), default="flat")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--acc-refresh", action="store_true",
+                        help="instead: compare the batched env's acc_refresh=False mode with the default")
     args = parser.parse_args(argv)
+    if args.acc_refresh:
+        options = dict(sequences=args.sequences, duration=args.duration, terrain_flat=args.terrain == "flat",
+                       seed=args.seed)
+        return run_benchmark(lambda **kw: {"acc_refresh": compare_acc_refresh(**kw)}, args, options,
+                             dict(sequences=["sway"], duration=1.0))
     options = dict(variants=args.variants, sequences=args.sequences, duration=args.duration,
                    stability_steps=args.stability_steps, terrain_flat=args.terrain == "flat", seed=args.seed)
     return run_benchmark(run, args, options, dict(sequences=["sway"], duration=1.0, stability_steps=60))

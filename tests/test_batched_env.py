@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -265,4 +266,138 @@ def test_parallel_env_matches_in_process_env():
     assert env.batch_size == torch.Size([4])
     _assert_identical(reference, _rollout(env, actions))
     check_env_specs(env)
+    env.close()
+
+
+# -- acc_refresh=False: acceleration-stage quantities of the last substep -------------------------------------
+
+#: Output keys computed from acceleration-stage quantities (touch sensors, actuator forces): the only
+#: ones that may differ between the two acc_refresh modes.
+ACC_STAGE_KEYS = {
+    ("robot", "foot_contact_force"), ("reward_terms", "torque"), ("reward_terms", "mechanical_power"),
+    ("reward_terms", "foot_contact_force"), ("reward_terms", "feet_slide"), "reward",
+}
+_INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _acc_stage(model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
+    """The acceleration-stage arrays the tasks read: touch sensors, actuator forces, qacc."""
+    touch = np.flatnonzero(model.sensor_type == mujoco.mjtSensor.mjSENS_TOUCH)
+    return {"touch": np.array(data.sensordata[model.sensor_adr[touch]]),
+            "actuator_force": np.array(data.actuator_force), "qacc": np.array(data.qacc)}
+
+
+def _replay(model: mujoco.MjModel, state: np.ndarray, ctrl: np.ndarray | None, substeps: int) -> mujoco.MjData | None:
+    """A fresh MjData at ``state`` with ``ctrl``, stepped by raw ``mj_step`` ``substeps`` times (None without ctrl)."""
+    if ctrl is None:
+        return None
+    data = mujoco.MjData(model)
+    mujoco.mj_setState(model, data, state, _INTEGRATION_STATE)
+    data.ctrl[:] = ctrl
+    mujoco.mj_step(model, data, substeps)
+    return data
+
+
+def test_without_acc_refresh_acc_stage_is_the_last_solver_pass():
+    """acc_refresh=False: every step, resets between them included, gives the raw ``mj_step`` x4 positions,
+    and the touch sensors, actuator forces and qacc of its 4th substep's solve (not of the final state)."""
+    env = make_locomotion_env(2, config=CONFIG, seed=SEED, acc_refresh=False)
+    assert env.base_env.acc_refresh is False
+    composer_env = env.base_env.composer_envs[0]
+    physics = composer_env.physics
+    model, data = physics.model.ptr, physics.data.ptr
+    substeps = composer_env.task.physics_steps_per_control_step
+    state = np.empty(mujoco.mj_stateSize(model, _INTEGRATION_STATE))
+    td, resets, after_reset = env.reset(), 0, True
+    for t, action in enumerate(_actions(120, 2)):
+        mujoco.mj_getState(model, data, state, _INTEGRATION_STATE)  # after the previous step
+        stepped, td = env.step_and_maybe_reset(td.set("action", action))
+        done = bool(stepped["next", "done"][0])
+        replay = _replay(model, state, None if done or after_reset else np.array(data.ctrl), substeps)
+        # A reset leaves derived arrays of its last mj_forward (composer's reset, in both modes), which a
+        # replay from the integration state cannot rebuild: the step after a reset is not replayed.
+        after_reset = done
+        if replay is None:
+            resets += done  # env 0 was reset after its step: its data now holds the new episode
+            continue
+        assert not physics.is_dirty  # the task's readers must not recompute the acceleration stage
+        np.testing.assert_array_equal(data.qpos, replay.qpos, err_msg=f"step {t}")
+        np.testing.assert_array_equal(data.qvel, replay.qvel, err_msg=f"step {t}")
+        for name, value in _acc_stage(model, replay).items():
+            np.testing.assert_array_equal(_acc_stage(model, data)[name], value, err_msg=f"step {t}: {name}")
+        torch.testing.assert_close(stepped["next", "robot", "foot_contact_force"][0],
+                                   torch.from_numpy(_acc_stage(model, replay)["touch"]).float(), rtol=0, atol=0)
+        # The default mode's values are the final state's: another solve, so other numbers.
+        mujoco.mj_forward(model, replay)
+        assert not np.array_equal(_acc_stage(model, replay)["actuator_force"], data.actuator_force), t
+    assert resets > 0, "env 0 should end an episode (and step on from a reset) within the rollout"
+    env.close()
+
+
+@pytest.mark.parametrize("stage", ["locomotion", "cart"])
+def test_without_acc_refresh_only_acc_stage_outputs_differ(stage):
+    """Same seed and actions, resets included: every output but the acceleration-stage ones is bit-identical."""
+    actions = _actions(150 if stage == "locomotion" else 100, NUM_ENVS)
+    records = {}
+    for acc_refresh in (True, False):
+        if stage == "locomotion":
+            env = make_locomotion_env(NUM_ENVS, config=CONFIG, seed=SEED, acc_refresh=acc_refresh)
+        else:
+            env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_STAGES), seed=SEED,
+                                acc_refresh=acc_refresh)
+        records[acc_refresh] = _rollout(env, actions)
+        env.close()
+    default, fast = records[True], records[False]
+    assert torch.stack([r["done"] for r in default[1::2]]).any()
+    differing = set()
+    for index, (a, b) in enumerate(zip(default, fast)):
+        assert set(a.keys(True, True)) == set(b.keys(True, True)), index
+        for key in a.keys(True, True):
+            if not torch.equal(a[key], b[key]):
+                differing.add(key)
+    assert differing <= ACC_STAGE_KEYS, differing - ACC_STAGE_KEYS
+    assert {("reward_terms", "foot_contact_force"), ("reward_terms", "torque")} <= differing
+
+
+def test_without_acc_refresh_standing_feet_carry_the_weight_and_lag_one_substep():
+    """A standing robot: the feet carry m g within 5 % (tests/test_robot.py's check), and the actuator
+    forces trail the default mode's by about one substep (a quarter of their change per control step)."""
+    config = dataclasses.replace(CONFIG, episode_length=20.0, terrain=dataclasses.replace(CONFIG.terrain, flat=True))
+    action = torch.as_tensor(layout.default_action(), dtype=torch.float32).expand(2, -1)
+    torques, outputs = {}, {}
+    for acc_refresh in (True, False):
+        env = make_locomotion_env(2, config=config, seed=SEED, acc_refresh=acc_refresh)
+        robots, physics = [task.robot for task in env.tasks], [e.physics for e in env.base_env.composer_envs]
+        td, history = env.reset(), []
+        for _ in range(120):  # 0.5 s
+            stepped, td = env.step_and_maybe_reset(td.set("action", action.clone()))
+            history.append(np.stack([r.actuator_forces(p) for r, p in zip(robots, physics)]))
+        assert not stepped["next", "done"].any()
+        torques[acc_refresh], outputs[acc_refresh] = np.array(history), stepped["next"]
+        if not acc_refresh:
+            for k, (robot, env_physics) in enumerate(zip(robots, physics)):
+                mass = float(np.sum(env_physics.bind(robot.mjcf_model.find_all("body")).mass))
+                weight = mass * float(np.linalg.norm(env_physics.model.opt.gravity))
+                np.testing.assert_allclose(stepped["next", "robot", "foot_contact_force"][k].sum().item(), weight,
+                                           rtol=0.05, err_msg=f"env {k}")
+        env.close()
+    torch.testing.assert_close(outputs[True]["observation"], outputs[False]["observation"], rtol=0, atol=0)
+    lag = np.abs(torques[False] - torques[True])[40:]  # once standing (the first steps settle the robot)
+    per_control_step = np.abs(np.diff(torques[True], axis=0))[39:]
+    assert lag.max() > 0
+    assert np.median(lag) < 0.5 * np.median(per_control_step), (np.median(lag), np.median(per_control_step))
+
+
+def test_bad_acc_refresh_is_named():
+    with pytest.raises(ValueError, match="acc_refresh='off'"):
+        BatchedComposerEnv(lambda i: RobotTask(), [0], 1.0, acc_refresh="off")
+    with pytest.raises(ValueError, match="acc_refresh=0"):
+        make_locomotion_env(2, acc_refresh=0)
+    with pytest.raises(ValueError, match="acc_refresh=False needs a BatchedComposerEnv"):
+        make_locomotion_env(1, acc_refresh=False)
+    with pytest.raises(ValueError, match="acc_refresh=False is a MuJoCo option"):
+        make_cart_env(1, engine="genesis", acc_refresh=False)
+    env = make_composer_environment(RobotTask(), 1.0, environment_class=FastComposerEnvironment)
+    with pytest.raises(ValueError, match="acc_refresh=None"):
+        env.acc_refresh = None
     env.close()

@@ -23,6 +23,15 @@ The physics of a step can run in a thread pool (``physics_threads``): MuJoCo's P
 release the GIL inside ``mj_step1``/``mj_step2``, so two threads advance two models at once.
 Outputs are float64 as composer emits them, or float32 (``dtype``), cast while building the one
 output TensorDict instead of in a ``DoubleToFloat`` pass.
+
+``acc_refresh=False`` (opt-in, not composer-identical) skips the acceleration-stage recompute at
+the end of each control step (a full constraint solve, about a fifth of the physics cost). The
+acceleration-stage quantities the tasks read -- touch sensors (foot contact forces), actuator
+forces, ``qacc`` -- are then those of the last substep's solver pass, captured right after its
+``mj_step2``, as IsaacGym/legged_gym report the forces of the last physics step; positions,
+velocities and kinematics still come from after the last ``mj_step1``, so the trajectory is the
+default mode's. ``data.efc_force`` (and ``mj_contactForce``) then no longer lines up with the contact
+list, which ``mj_step1`` rebuilt for the new positions: read contact forces from touch sensors.
 """
 
 from __future__ import annotations
@@ -48,10 +57,20 @@ from torchrl.envs import EnvBase, Transform
 
 from pamp.envs.composer_wrapper import ComposerWrapper
 
-__all__ = ["BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "cast_float64_specs", "observation_packing"]
+__all__ = [
+    "BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "cast_float64_specs", "check_acc_refresh",
+    "observation_packing",
+]
 
 _LOG = logging.getLogger(__name__)
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
+
+
+def check_acc_refresh(acc_refresh: object) -> None:
+    """Raises a ValueError naming ``acc_refresh`` unless it is a bool."""
+    if not isinstance(acc_refresh, bool):
+        raise ValueError(f"acc_refresh={acc_refresh!r} must be a bool (True: composer-identical refresh, "
+                         "False: acceleration-stage quantities of the last substep)")
 
 
 class FastComposerEnvironment(composer.Environment):
@@ -83,6 +102,19 @@ class FastComposerEnvironment(composer.Environment):
         self._fast = False
         self._divergent = False
         self._observations_stale = False
+        self._acc_refresh = True
+        self._acc_capture: _AccStageCapture | None = None
+
+    @property
+    def acc_refresh(self) -> bool:
+        """Whether a step ends with composer's acceleration-stage refresh (else: last solver pass; settable)."""
+        return self._acc_refresh
+
+    @acc_refresh.setter
+    def acc_refresh(self, refresh: bool) -> None:
+        check_acc_refresh(refresh)
+        self._acc_refresh = refresh
+        self._acc_capture = None if refresh else _AccStageCapture.of(self._physics)
 
     # -- episode -----------------------------------------------------------------------------------
     @property
@@ -128,6 +160,8 @@ class FastComposerEnvironment(composer.Environment):
         self._data = physics.data.ptr
         self._warnings = physics.data.warning.number
         self._warnings_before = np.empty_like(self._warnings)
+        # Rebound each episode: a recompile would give a new MjData.
+        self._acc_capture = None if self._acc_refresh else _AccStageCapture.of(physics)
 
     # -- step ------------------------------------------------------------------------------------------
     def begin_step(self, action: np.ndarray) -> None:
@@ -145,6 +179,10 @@ class FastComposerEnvironment(composer.Environment):
         position and velocity stages are current, so the recompute that the first ``physics.bind``
         read would trigger (``mj_forward``, since the task's ctrl write marked the physics dirty)
         reduces to its acceleration stage: bit-identical, a third of the cost.
+
+        With :attr:`acc_refresh` off there is no refresh: the acceleration-stage quantities of the
+        last ``mj_step2`` are captured before the last ``mj_step1`` and kept (module docstring).
+        Envs on composer's own step (not :attr:`_fast`) keep composer's semantics in either mode.
         """
         self._divergent = False
         self._observations_stale = False
@@ -152,10 +190,14 @@ class FastComposerEnvironment(composer.Environment):
             self._simulate_with_composer(action)
             return
         model, data, warnings, before = self._model, self._data, self._warnings, self._warnings_before
+        capture = self._acc_capture
+        last = self._n_sub_steps - 1
         try:
             for substep in range(self._n_sub_steps):
                 np.copyto(before, warnings)
                 mujoco.mj_step2(model, data)
+                if capture is not None and substep == last:
+                    capture.capture()
                 mujoco.mj_step1(model, data)
                 if (warnings > before).any():
                     raise control.PhysicsError(_warning_message(warnings, before))
@@ -166,10 +208,14 @@ class FastComposerEnvironment(composer.Environment):
             self._divergent = True
             # composer's observation schedule then misses its update unless this was the last
             # substep: the observables are not evaluated and the previous observation is returned.
-            self._observations_stale = substep < self._n_sub_steps - 1
+            # (The physics stays dirty: readers recompute it, in either mode.)
+            self._observations_stale = substep < last
             return
         physics = self._physics
-        if physics.is_dirty:
+        if capture is not None:
+            capture.restore()
+            physics._dirty = False  # the state is final: binding reads must not recompute it
+        elif physics.is_dirty:
             np.copyto(before, warnings)
             mujoco.mj_forwardSkip(model, data, mujoco.mjtStage.mjSTAGE_VEL, 0)
             mujoco.mj_checkAcc(model, data)  # the rest of mj_forward (its pos/vel checks ran in mj_step1)
@@ -262,6 +308,45 @@ class FastComposerEnvironment(composer.Environment):
         hooks._episode_step_count += 1
         if hooks._episode_step_count % composer_environment._STEPS_LOGGING_INTERVAL == 0:
             _LOG.info("The current episode has been running for %d steps.", hooks._episode_step_count)
+
+
+@dataclasses.dataclass
+class _AccStageCapture:
+    """The acceleration-stage arrays the tasks read, copied out after an ``mj_step2`` and put back later.
+
+    Touch sensors (and any other sensor of the acceleration stage), ``actuator_force`` and ``qacc``.
+    MuJoCo 4's ``mj_step1`` recomputes none of them, so putting them back changes nothing there;
+    the copy keeps this mode's meaning (last solver pass) independent of what ``mj_step1`` writes.
+    """
+
+    data: mujoco.MjData
+    sensor_ids: np.ndarray  # sensordata entries of acceleration-stage sensors
+    sensors: np.ndarray
+    actuator_force: np.ndarray
+    qacc: np.ndarray
+
+    @classmethod
+    def of(cls, physics) -> "_AccStageCapture":
+        """Buffers for ``physics``' compiled model."""
+        model, data = physics.model.ptr, physics.data.ptr
+        acc = np.flatnonzero(model.sensor_needstage == mujoco.mjtStage.mjSTAGE_ACC)
+        ids = np.concatenate([np.arange(model.sensor_adr[i], model.sensor_adr[i] + model.sensor_dim[i]) for i in acc]
+                             ) if len(acc) else np.zeros(0, dtype=np.intp)
+        return cls(data, ids, np.empty(len(ids)), np.empty(model.nu), np.empty(model.nv))
+
+    def capture(self) -> None:
+        """Copies the arrays out of ``data`` (call right after ``mj_step2``)."""
+        data = self.data
+        np.take(data.sensordata, self.sensor_ids, out=self.sensors)
+        np.copyto(self.actuator_force, data.actuator_force)
+        np.copyto(self.qacc, data.qacc)
+
+    def restore(self) -> None:
+        """Writes the captured arrays back into ``data``."""
+        data = self.data
+        data.sensordata[self.sensor_ids] = self.sensors
+        np.copyto(data.actuator_force, self.actuator_force)
+        np.copyto(data.qacc, self.qacc)
 
 
 def _nested_tensordict(group: dict, batch_size: torch.Size) -> TensorDict:
@@ -365,6 +450,9 @@ class BatchedComposerEnv(EnvBase):
     Partial resets (a ``"_reset"`` mask) reset only the masked envs.
 
     ``physics_threads > 1`` runs the physics substeps of the envs in that many threads.
+    ``acc_refresh=False`` skips the acceleration-stage refresh at the end of each step (faster; the
+    touch sensors, actuator forces and ``qacc`` are then the last substep's, see the module
+    docstring); the default ``True`` is bit-identical to composer.
     ``packed=True`` emits every observation in one ``"packed_observation"`` tensor (N, D), the
     transport format of ``ParallelEnv`` workers (:class:`UnpackObservations` restores the keys).
     """
@@ -378,12 +466,14 @@ class BatchedComposerEnv(EnvBase):
         physics_threads: int = 1,
         dtype: torch.dtype = torch.float64,
         packed: bool = False,
+        acc_refresh: bool = True,
         device: str | torch.device = "cpu",
     ) -> None:
         from pamp.envs.factory import make_composer_environment  # factory imports this module
 
         if dtype not in (torch.float64, torch.float32):
             raise ValueError(f"dtype={dtype!r}; valid: torch.float64 (as composer emits), torch.float32")
+        check_acc_refresh(acc_refresh)  # before building the envs
 
         env_indices = list(env_indices)
         if not env_indices or not all(isinstance(i, int) and i >= 0 for i in env_indices):
@@ -424,6 +514,7 @@ class BatchedComposerEnv(EnvBase):
         self._truncated = np.zeros((num_envs, 1), dtype=bool)
         self._pool: ThreadPoolExecutor | None = None
         self.physics_threads = physics_threads
+        self.acc_refresh = acc_refresh
         self._phase_timer: dict[str, float] | None = None
         self.is_closed = False  # EnvBase starts "closed" unless a subclass says otherwise
 
@@ -437,6 +528,16 @@ class BatchedComposerEnv(EnvBase):
     def composer_envs(self) -> list[FastComposerEnvironment]:
         """The composer environments, in batch order (for rendering and inspection)."""
         return list(self._envs)
+
+    @property
+    def acc_refresh(self) -> bool:
+        """Whether steps end with composer's acceleration-stage refresh (the ``acc_refresh`` argument; settable)."""
+        return self._envs[0].acc_refresh
+
+    @acc_refresh.setter
+    def acc_refresh(self, refresh: bool) -> None:
+        for env in self._envs:  # the first env's setter refuses a bad value before any env changes
+            env.acc_refresh = refresh
 
     @property
     def physics_threads(self) -> int:
@@ -541,9 +642,9 @@ class BatchedComposerEnv(EnvBase):
         """Starts accumulating wall time per step phase (seconds) into the returned dict (for benchmarks).
 
         Phases: ``before_step_and_resets`` (action copy, before_step hooks, auto-resets), ``physics``
-        (substeps and the acceleration-stage refresh), ``task`` (after_step, observables, reward),
-        ``tensordict`` (building the output), ``resets`` (``reset`` calls, e.g. from
-        ``step_and_maybe_reset``); ``env_steps`` counts env steps.
+        (substeps and, unless ``acc_refresh=False``, the acceleration-stage refresh), ``task``
+        (after_step, observables, reward), ``tensordict`` (building the output), ``resets``
+        (``reset`` calls, e.g. from ``step_and_maybe_reset``); ``env_steps`` counts env steps.
         """
         self._phase_timer = dict.fromkeys(("before_step_and_resets", "physics", "task", "tensordict", "resets"), 0.0)
         self._phase_timer["env_steps"] = 0

@@ -37,13 +37,15 @@ def _per_env_sources(
 ENGINES: tuple[str, ...] = ("mujoco", "genesis")
 
 
-def _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads, device,
-                           command_source) -> EnvBase:
+def _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads, acc_refresh,
+                           device, command_source) -> EnvBase:
     """``make_cart_env(engine="genesis")``: the Genesis env, refusing the MuJoCo-only arguments."""
     if overrides is not None:
         raise ValueError("overrides are not supported with engine='genesis' (robustness sweeps run in MuJoCo)")
     if physics_threads != 1:
         raise ValueError(f"physics_threads={physics_threads!r} is a MuJoCo option; engine='genesis' needs 1")
+    if acc_refresh is not True:
+        raise ValueError(f"acc_refresh={acc_refresh!r} is a MuJoCo option; engine='genesis' needs True")
     from pamp.sim2sim import make_genesis_cart_env  # imports no Genesis until a scene is built
 
     return make_genesis_cart_env(
@@ -61,6 +63,7 @@ def make_cart_env(
     overrides: CartOverrides | None = None,
     seed: int | None = 0,
     physics_threads: int = 1,
+    acc_refresh: bool = True,
     device: str | torch.device = "cpu",
     command_source: CommandCallable | Sequence[CommandCallable] | None = None,
     engine: str = "mujoco",
@@ -76,8 +79,9 @@ def make_cart_env(
     ``curriculum`` is shared by all envs (one is made when None): keep a handle on it to save
     ``curriculum.state_dict()`` with checkpoints. The envs therefore run in this process
     (:func:`~pamp.envs.make_batched_env` without ``parallel``: worker processes would each advance a
-    copy); ``physics_threads`` threads step their physics. ``overrides`` fix the robustness-sweep
-    parameters. ``command_source`` replaces sampled commands: a callable ``CartPose -> (v, w)`` for one
+    copy); ``physics_threads`` threads step their physics; ``acc_refresh=False`` skips the per-step
+    acceleration-stage refresh (see :func:`~pamp.envs.make_batched_env`). ``overrides`` fix the
+    robustness-sweep parameters. ``command_source`` replaces sampled commands: a callable ``CartPose -> (v, w)`` for one
     env, or a sequence of one per env (a :class:`pamp.control.StanleyController` is one). The tasks
     are ``env.base_env.tasks`` (``env.base_env.task`` for one env).
 
@@ -87,8 +91,8 @@ def make_cart_env(
     if engine not in ENGINES:
         raise ValueError(f"engine={engine!r}; valid: {ENGINES}")
     if engine == "genesis":
-        return _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads, device,
-                                      command_source)
+        return _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads,
+                                      acc_refresh, device, command_source)
     config = config if config is not None else CartPushingConfig()
     curriculum = curriculum if curriculum is not None else CartCurriculum()
     if not isinstance(curriculum, CartCurriculum):
@@ -108,5 +112,6 @@ def make_cart_env(
         num_envs=num_envs,
         seed=seed,
         physics_threads=physics_threads,
+        acc_refresh=acc_refresh,
         device=device,
     )

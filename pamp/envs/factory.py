@@ -11,7 +11,13 @@ import torch
 from dm_control import composer
 from torchrl.envs import BatchSizeTransform, Compose, DoubleToFloat, EnvBase, ParallelEnv, TransformedEnv
 
-from pamp.envs.batched import BatchedComposerEnv, UnpackObservations, cast_float64_specs, observation_packing
+from pamp.envs.batched import (
+    BatchedComposerEnv,
+    UnpackObservations,
+    cast_float64_specs,
+    check_acc_refresh,
+    observation_packing,
+)
 from pamp.envs.composer_wrapper import ComposerWrapper
 from pamp.physics import SIM_TIMESTEP
 
@@ -114,6 +120,7 @@ def make_batched_env(
     parallel: bool = False,
     num_workers: int | None = None,
     physics_threads: int = 1,
+    acc_refresh: bool = True,
     device: str | torch.device = "cpu",
 ) -> EnvBase:
     """``num_envs`` copies of a task (``make_task(i)``), batched, cast to float32 once.
@@ -125,20 +132,27 @@ def make_batched_env(
     of ``num_envs / num_workers`` envs, in a :class:`SleepingParallelEnv` flattened back to batch
     ``[num_envs]``; workers send one packed observation tensor per step (:class:`FlattenWorkers`,
     :class:`~pamp.envs.batched.UnpackObservations`). Both give bit-identical rollouts for a seed.
+    ``acc_refresh=False`` (batched envs only) skips the acceleration-stage refresh of every step: touch
+    sensors, actuator forces and ``qacc`` are the last substep's (:class:`~pamp.envs.BatchedComposerEnv`).
     """
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs={num_envs!r} must be a positive int")
     if num_workers is not None and not parallel:
         raise ValueError(f"num_workers={num_workers!r} needs parallel=True")
+    check_acc_refresh(acc_refresh)
+    single = not parallel and num_envs == 1 and physics_threads == 1
+    if single and not acc_refresh:
+        raise ValueError("acc_refresh=False needs a BatchedComposerEnv: num_envs=1 with physics_threads=1 gives "
+                         "composer's own step (use num_envs > 1, physics_threads > 1 or parallel=True)")
     if not parallel:
-        if num_envs == 1 and physics_threads == 1:
+        if single:
             batched = wrap_composer_task(make_task(0), time_limit, device)
             env = TransformedEnv(batched, DoubleToFloat())
         else:
             # float32 straight from the one TensorDict built per step (a DoubleToFloat pass would cast
             # every key again); the empty TransformedEnv keeps append_transform working in place.
             batched = BatchedComposerEnv(make_task, range(num_envs), time_limit, physics_threads=physics_threads,
-                                         dtype=torch.float32, device=device)
+                                         dtype=torch.float32, acc_refresh=acc_refresh, device=device)
             env = TransformedEnv(batched)
     else:
         num_workers = min(num_envs, os.cpu_count() or 1) if num_workers is None else num_workers
@@ -148,7 +162,8 @@ def make_batched_env(
         factories = [
             functools.partial(
                 BatchedComposerEnv, make_task, range(w * per_worker, (w + 1) * per_worker), time_limit,
-                physics_threads=physics_threads, dtype=torch.float32, packed=True, device=device,
+                physics_threads=physics_threads, dtype=torch.float32, packed=True, acc_refresh=acc_refresh,
+                device=device,
             )
             for w in range(num_workers)
         ]

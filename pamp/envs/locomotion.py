@@ -22,10 +22,11 @@ def make_locomotion_env(
     parallel: bool = False,
     num_workers: int | None = None,
     physics_threads: int = 1,
+    acc_refresh: bool = True,
     device: str | torch.device = "cpu",
 ) -> EnvBase:
-    """Batched stage-1 env (see :func:`~pamp.envs.make_batched_env` for ``parallel``, ``num_workers``
-    and ``physics_threads``; ``env.tasks`` lists the composer tasks of an in-process env).
+    """Batched stage-1 env (see :func:`~pamp.envs.make_batched_env` for ``parallel``, ``num_workers``,
+    ``physics_threads`` and ``acc_refresh``; ``env.tasks`` lists the composer tasks of an in-process env).
 
     Output keys: ``"observation"`` (77-d policy input), ``("robot", ...)`` ground-truth state for the
     AMP projection (``base_ang_vel``, ``joint_pos``, ``joint_vel``, ``projected_gravity``, ``ee_pos``,
@@ -47,5 +48,6 @@ def make_locomotion_env(
         parallel=parallel,
         num_workers=num_workers,
         physics_threads=physics_threads,
+        acc_refresh=acc_refresh,
         device=device,
     )
