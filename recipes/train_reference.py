@@ -277,6 +277,24 @@ RESUMABLE_CHANGES = ("device", "torch_num_threads", "output_dir", "collector.tot
                      "logger.backend", "logger.exp_name", "logger.progress_bar")
 
 
+#: What checkpoints written before a setting existed ran with (session 1: the paper's tracking kernels,
+#: a fixed learning rate); ``recipes/config_reference_session1.toml`` spells these out for resuming.
+LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0},
+    "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
+}
+
+
+def with_legacy_defaults(saved: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config with the settings it predates filled in as it actually ran."""
+    filled = {key: dict(value) if isinstance(value, dict) else value for key, value in saved.items()}
+    for section, defaults in LEGACY_DEFAULTS.items():
+        filled.setdefault(section, {})
+        for key, value in defaults.items():
+            filled[section].setdefault(key, value)
+    return filled
+
+
 def check_resume_config(saved: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, source: str) -> None:
     """Raises ValueError naming the checkpoint, the config source and every differing setting."""
     saved_flat, requested_flat = flatten_config(saved), flatten_config(requested)
@@ -386,7 +404,8 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
     if resume is not None:
         resume = Path(resume)
         checkpoint = load_checkpoint(resume)
-        check_resume_config(checkpoint["meta"]["config"], config_to_dict(config), checkpoint=resume, source=config_source)
+        saved_config = with_legacy_defaults(checkpoint["meta"]["config"])
+        check_resume_config(saved_config, config_to_dict(config), checkpoint=resume, source=config_source)
     previous_threads = torch.get_num_threads()
     if config.torch_num_threads:
         torch.set_num_threads(config.torch_num_threads)

@@ -46,8 +46,18 @@ def merge_evaluations(reports: Sequence[dict[str, Any]], checkpoint: Path) -> di
     return merged
 
 
-def package(checkpoint: Path, evaluations: Sequence[Path], log_dir: Path, out: Path, description: str) -> dict[str, Any]:
-    """Writes ``out``/{policy.pt, policy.json, evaluation.json, training_curves.png, logs/}; returns policy.json."""
+def package(
+    checkpoint: Path,
+    evaluations: Sequence[Path],
+    log_dir: Path,
+    out: Path,
+    description: str,
+    resume_config: str | None = None,
+) -> dict[str, Any]:
+    """Writes ``out``/{policy.pt, policy.json, evaluation.json, training_curves.png, logs/}; returns policy.json.
+
+    ``resume_config`` is the config file the resume command names (default: the run's own).
+    """
     meta = load_checkpoint(checkpoint)["meta"]
     if not meta.get("segment_boundary"):
         raise ValueError(f"{checkpoint} is not an interval checkpoint (meta.segment_boundary is not set): "
@@ -75,7 +85,7 @@ def package(checkpoint: Path, evaluations: Sequence[Path], log_dir: Path, out: P
         "env_steps": meta["env_steps"],
         "wall_time_s": round(meta["wall_time"], 1),
         "saved_at": meta["saved_at"],
-        "resume": (f"python recipes/train_reference.py --config {meta['config_source']} "
+        "resume": (f"python recipes/train_reference.py --config {resume_config or meta['config_source']} "
                    f"--output-dir {meta['config']['output_dir']} --resume {shipped}"),
         "evaluation": {"commands": [report.get("command") for report in reports], "settings": evaluation["settings"],
                        "results_mean_ci95": evaluation["results"]},
@@ -92,8 +102,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--log-dir", type=Path, required=True, help="the run's CSVLogger experiment dir")
     parser.add_argument("--out", type=Path, default=Path("checkpoints/reference"))
     parser.add_argument("--description", required=True)
+    parser.add_argument("--resume-config", default=None, help="config file for the resume command (default: the run's)")
     args = parser.parse_args(argv)
-    card = package(args.checkpoint, args.evaluations, args.log_dir, args.out, args.description)
+    card = package(args.checkpoint, args.evaluations, args.log_dir, args.out, args.description, args.resume_config)
     print(f"packaged iteration {card['iterations']} ({card['env_steps']} env steps) into {args.out}")
 
 

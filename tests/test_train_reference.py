@@ -163,6 +163,17 @@ def test_adaptive_learning_rate_follows_the_kl():
         train_reference.OptimSection(lr=1e-4, lr_schedule="cosine", desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0)
 
 
+def test_shipped_session1_checkpoint_resumes_only_with_its_own_config():
+    shipped = RECIPES.parent / "checkpoints" / "reference" / "policy.pt"
+    saved = train_reference.with_legacy_defaults(load_checkpoint(shipped)["meta"]["config"])
+    assert saved["task"]["lin_vel_tracking_sharpness"] == 16.0 and saved["optim"]["lr_schedule"] == "fixed"
+    session1 = load_config(RECIPES / "config_reference_session1.toml", train_reference.ReferenceTrainConfig)
+    train_reference.check_resume_config(saved, _common.config_to_dict(session1), checkpoint=shipped, source="session1")
+    current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
+    with pytest.raises(ValueError, match=r"policy.pt.*task.lin_vel_tracking_sharpness: checkpoint 16.0 vs 4.0"):
+        train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source="current")
+
+
 def test_gaussian_kl_matches_torch_distributions():
     config = load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig)
     action_spec = _common.bounded_action_spec([-1.0] * layout.NUM_ACTIONS, [1.0] * layout.NUM_ACTIONS)
