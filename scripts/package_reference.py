@@ -53,28 +53,38 @@ def package(
     out: Path,
     description: str,
     resume_config: str | None = None,
+    additional_evaluations: Sequence[Path] = (),
 ) -> dict[str, Any]:
     """Writes ``out``/{policy.pt, policy.json, evaluation.json, training_curves.png, logs/}; returns policy.json.
 
     ``resume_config`` is the config file the resume command names (default: the run's own).
+    ``additional_evaluations`` (other settings, e.g. the evaluation physics or fewer episodes) are
+    merged among themselves into ``evaluation_additional.json`` and listed in policy.json.
     """
     meta = load_checkpoint(checkpoint)["meta"]
     if not meta.get("segment_boundary"):
         raise ValueError(f"{checkpoint} is not an interval checkpoint (meta.segment_boundary is not set): "
                          "only those resume exactly; pick one from checkpoints/iteration_*.pt")
     reports = [json.loads(Path(path).read_text()) for path in evaluations]
-    for path, report in zip(evaluations, reports):
+    extra_reports = [json.loads(Path(path).read_text()) for path in additional_evaluations]
+    for path, report in zip([*evaluations, *additional_evaluations], [*reports, *extra_reports]):
         if report["checkpoint_meta"]["iterations"] != meta["iterations"]:
             raise ValueError(f"{path} evaluates iteration {report['checkpoint_meta']['iterations']}, "
                              f"but {checkpoint} is iteration {meta['iterations']}")
     out.mkdir(parents=True, exist_ok=True)
     shipped = out / "policy.pt"
-    shutil.copyfile(checkpoint, shipped)
+    if not (shipped.exists() and shipped.samefile(checkpoint)):  # re-packaging with new evaluations
+        shutil.copyfile(checkpoint, shipped)
     evaluation = merge_evaluations(reports, shipped)
     (out / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
-    if (out / "logs").exists():
-        shutil.rmtree(out / "logs")
-    shutil.copytree(log_dir / "scalars", out / "logs" / "scalars")
+    extra = merge_evaluations(extra_reports, shipped) if extra_reports else None
+    if extra is not None:
+        (out / "evaluation_additional.json").write_text(json.dumps(extra, indent=2))
+    shipped_logs = out / "logs"
+    if not (shipped_logs.exists() and shipped_logs.samefile(log_dir)):
+        if shipped_logs.exists():
+            shutil.rmtree(shipped_logs)
+        shutil.copytree(log_dir / "scalars", shipped_logs / "scalars")
     plot_training_curves(log_dir, out / "training_curves.png")
     card = {
         "description": description,
@@ -90,6 +100,9 @@ def package(
         "evaluation": {"commands": [report.get("command") for report in reports], "settings": evaluation["settings"],
                        "results_mean_ci95": evaluation["results"]},
     }
+    if extra is not None:
+        card["additional_evaluation"] = {"commands": [report.get("command") for report in extra_reports],
+                                         "settings": extra["settings"], "results_mean_ci95": extra["results"]}
     (out / "policy.json").write_text(json.dumps(card, indent=2))
     return card
 
@@ -103,8 +116,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("checkpoints/reference"))
     parser.add_argument("--description", required=True)
     parser.add_argument("--resume-config", default=None, help="config file for the resume command (default: the run's)")
+    parser.add_argument("--additional-evaluations", type=Path, nargs="*", default=(),
+                        help="reports with other settings (e.g. the evaluation physics)")
     args = parser.parse_args(argv)
-    card = package(args.checkpoint, args.evaluations, args.log_dir, args.out, args.description, args.resume_config)
+    card = package(args.checkpoint, args.evaluations, args.log_dir, args.out, args.description, args.resume_config,
+                   args.additional_evaluations)
     print(f"packaged iteration {card['iterations']} ({card['env_steps']} env steps) into {args.out}")
 
 
