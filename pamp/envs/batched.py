@@ -58,8 +58,8 @@ from torchrl.envs import EnvBase, Transform
 from pamp.envs.composer_wrapper import ComposerWrapper
 
 __all__ = [
-    "BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "cast_float64_specs", "check_acc_refresh",
-    "observation_packing",
+    "BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "allocate_step_buffers", "cast_float64_specs",
+    "check_acc_refresh", "observation_packing", "set_batched_specs",
 ]
 
 _LOG = logging.getLogger(__name__)
@@ -370,6 +370,28 @@ def cast_float64_specs(spec, dtype: torch.dtype):
     return spec
 
 
+def set_batched_specs(env: EnvBase, spec_source: ComposerWrapper, num_envs: int,
+                      dtype: torch.dtype = torch.float64) -> None:
+    """Gives ``env`` the specs of one composer env (``spec_source``) for ``num_envs``, float64 leaves in ``dtype``."""
+    env.observation_spec = cast_float64_specs(spec_source.observation_spec, dtype).expand(num_envs)
+    action_spec = cast_float64_specs(spec_source.action_spec, dtype)
+    env.action_spec = action_spec.expand(num_envs, *action_spec.shape)
+    reward_spec = cast_float64_specs(spec_source.reward_spec, dtype)
+    env.reward_spec = reward_spec.expand(num_envs, *reward_spec.shape)
+    env.full_done_spec = spec_source.full_done_spec.expand(num_envs)
+
+
+def allocate_step_buffers(
+    flat_spec: Mapping[str, specs.Array], num_envs: int, reward_shape: Sequence[int]
+) -> tuple[list[np.ndarray], list[list[np.ndarray]], np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step outputs of ``num_envs`` composer envs: observation arrays (one per ``flat_spec`` entry),
+    their per-env row views (env k writes its values straight into the batch), reward, terminated, truncated."""
+    observations = [np.zeros((num_envs, *spec.shape), dtype=spec.dtype) for spec in flat_spec.values()]
+    rows = [[array[k] for array in observations] for k in range(num_envs)]
+    reward = np.zeros((num_envs, *reward_shape), dtype=np.float64)
+    return observations, rows, reward, np.zeros((num_envs, 1), dtype=bool), np.zeros((num_envs, 1), dtype=bool)
+
+
 #: The one observation key of a ``packed`` BatchedComposerEnv.
 PACKED_OBSERVATION_KEY = "packed_observation"
 
@@ -486,14 +508,8 @@ class BatchedComposerEnv(EnvBase):
         ]
         # One wrapper reads the specs; it owns env 0 (closing it closes that env).
         self._spec_wrapper = ComposerWrapper(self._envs[0], device=device)
-        spec_source = self._spec_wrapper
         self._dtype = dtype
-        self.observation_spec = cast_float64_specs(spec_source.observation_spec, dtype).expand(num_envs)
-        action_spec = cast_float64_specs(spec_source.action_spec, dtype)
-        self.action_spec = action_spec.expand(num_envs, *action_spec.shape)
-        reward_spec = cast_float64_specs(spec_source.reward_spec, dtype)
-        self.reward_spec = reward_spec.expand(num_envs, *reward_spec.shape)
-        self.full_done_spec = spec_source.full_done_spec.expand(num_envs)
+        set_batched_specs(self, self._spec_wrapper, num_envs, dtype)
 
         flat_spec = self._envs[0].observation_spec()
         self._packing = observation_packing(flat_spec) if packed else None
@@ -504,14 +520,8 @@ class BatchedComposerEnv(EnvBase):
                 shape=(num_envs,),
             )
         self._observation_keys = [tuple(name.split("/")) for name in flat_spec]
-        self._observations = [
-            np.zeros((num_envs, *spec.shape), dtype=spec.dtype) for spec in flat_spec.values()
-        ]
-        # Row views: env k writes its observation values straight into the batch arrays.
-        self._rows = [[array[k] for array in self._observations] for k in range(num_envs)]
-        self._reward = np.zeros((num_envs, *self.reward_spec.shape[1:]), dtype=np.float64)
-        self._terminated = np.zeros((num_envs, 1), dtype=bool)
-        self._truncated = np.zeros((num_envs, 1), dtype=bool)
+        self._observations, self._rows, self._reward, self._terminated, self._truncated = allocate_step_buffers(
+            flat_spec, num_envs, self.reward_spec.shape[1:])
         self._pool: ThreadPoolExecutor | None = None
         self.physics_threads = physics_threads
         self.acc_refresh = acc_refresh

@@ -41,7 +41,7 @@ from torchrl._utils import seed_generator
 from torchrl.envs import DoubleToFloat, EnvBase, TransformedEnv
 
 from pamp import physics as pamp_physics
-from pamp.envs.batched import FastComposerEnvironment
+from pamp.envs.batched import FastComposerEnvironment, allocate_step_buffers, set_batched_specs
 from pamp.envs.cart import _per_env_sources
 from pamp.envs.composer_wrapper import ComposerWrapper, nest_by_separator
 from pamp.envs.factory import make_composer_environment
@@ -106,20 +106,13 @@ class GenesisMirrorEnv(EnvBase):
         with_cart = getattr(tasks[0], "cart", None) is not None
         self._genesis = GenesisScene(n_envs, physics=config, with_cart=with_cart, precision=precision)
 
-        spec_source = ComposerWrapper(self._twins[0], device=device)
-        self._spec_wrapper = spec_source  # owns twin 0 (closing it closes that twin)
-        self.observation_spec = spec_source.observation_spec.expand(n_envs)
-        self.action_spec = spec_source.action_spec.expand(n_envs, *spec_source.action_spec.shape)
-        self.reward_spec = spec_source.reward_spec.expand(n_envs, *spec_source.reward_spec.shape)
-        self.full_done_spec = spec_source.full_done_spec.expand(n_envs)
+        self._spec_wrapper = ComposerWrapper(self._twins[0], device=device)  # owns twin 0 (closing it closes that twin)
+        set_batched_specs(self, self._spec_wrapper, n_envs)
 
         flat_spec = self._twins[0].observation_spec()
         self._observation_names = tuple(flat_spec)
-        self._observations = [np.zeros((n_envs, *spec.shape), dtype=spec.dtype) for spec in flat_spec.values()]
-        self._rows = [[array[k] for array in self._observations] for k in range(n_envs)]
-        self._reward = np.zeros((n_envs, *self.reward_spec.shape[1:]), dtype=np.float64)
-        self._terminated = np.zeros((n_envs, 1), dtype=bool)
-        self._truncated = np.zeros((n_envs, 1), dtype=bool)
+        self._observations, self._rows, self._reward, self._terminated, self._truncated = allocate_step_buffers(
+            flat_spec, n_envs, self.reward_spec.shape[1:])
         self._diverged = np.zeros(n_envs, dtype=bool)
         self._state_index = [MujocoStateIndex.of(twin.task, twin.physics) for twin in self._twins]
         self._actuator_ids = [
@@ -306,21 +299,15 @@ def make_genesis_cart_env(
         raise ValueError(f"n_envs={n_envs!r} must be a positive int")
     sources = _per_env_sources(command_source, n_envs)
     physics_config = pamp_physics.get_physics_config(physics)
-    env = GenesisMirrorEnv(
+    return _mirror_env(
         lambda i: CartPushingTask(
             config, physics_config=physics_config, curriculum=curriculum, command_source=sources[i]
         ),
         n_envs,
         # The task ends each episode at its curriculum stage's length; composer's limit is the longest.
         curriculum.config.max_episode_length,
-        physics=physics_config,
-        precision=precision,
-        device=device,
+        physics_config, precision=precision, device=device, seed=seed,
     )
-    env = TransformedEnv(env, DoubleToFloat())
-    if seed is not None:
-        env.set_seed(seed)
-    return env
 
 
 def make_genesis_locomotion_env(
@@ -343,15 +330,27 @@ def make_genesis_locomotion_env(
     if not config.terrain.flat:
         config = dataclasses.replace(config, terrain=dataclasses.replace(config.terrain, flat=True))
     physics_config = pamp_physics.get_physics_config(physics)
-    env = GenesisMirrorEnv(
+    return _mirror_env(
         lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=n_envs),
-        n_envs,
-        config.episode_length,
-        physics=physics_config,
-        precision=precision,
-        device=device,
+        n_envs, config.episode_length, physics_config, precision=precision, device=device, seed=seed,
     )
-    env = TransformedEnv(env, DoubleToFloat())
+
+
+def _mirror_env(
+    make_task: Callable[[int], composer.Task],
+    n_envs: int,
+    time_limit: float,
+    physics_config: pamp_physics.PhysicsConfig,
+    *,
+    precision: str,
+    device: str | torch.device,
+    seed: int | None,
+) -> EnvBase:
+    """A :class:`GenesisMirrorEnv` with observations cast to float32 (as the MuJoCo envs), seeded."""
+    env = TransformedEnv(
+        GenesisMirrorEnv(make_task, n_envs, time_limit, physics=physics_config, precision=precision, device=device),
+        DoubleToFloat(),
+    )
     if seed is not None:
         env.set_seed(seed)
     return env
