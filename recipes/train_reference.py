@@ -115,9 +115,9 @@ class TaskSection:
 
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
         """The ``LocomotionConfig`` these settings describe."""
-        sharpness = dict(LocomotionConfig().tracking_sharpness,
-                         track_lin_vel=self.lin_vel_tracking_sharpness,
-                         track_yaw_rate=self.yaw_rate_tracking_sharpness)
+        # Terms left out keep the paper's sharpness (LocomotionConfig.tracking_sharpness).
+        sharpness = {"track_lin_vel": self.lin_vel_tracking_sharpness,
+                     "track_yaw_rate": self.yaw_rate_tracking_sharpness}
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness)
 
 
