@@ -477,21 +477,50 @@ def get_tasks(env: EnvBase) -> list:
     raise TypeError(f"cannot find composer tasks in a {type(base).__name__}")
 
 
+def _parallel_base(env: EnvBase) -> ParallelEnv | None:
+    """The ``ParallelEnv`` under ``env``'s transforms, if it is one."""
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    return base if isinstance(base, ParallelEnv) else None
+
+
+def _curriculum_state(index: int, task: Any) -> dict[str, Any]:
+    return task.curriculum.state_dict()
+
+
+def _load_curriculum_state(index: int, task: Any, states: Sequence[Mapping[str, Any]]) -> tuple[str, str] | None:
+    # Runs in ParallelEnv workers too, where an exception would kill the worker: the error comes back.
+    try:
+        task.curriculum.load_state_dict(states[index])
+    except (KeyError, ValueError) as err:
+        return type(err).__name__, f"curriculum of env {index}: {err}"
+    return None
+
+
 def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:
-    """``task.curriculum.state_dict()`` of every sub-env."""
+    """``task.curriculum.state_dict()`` of every sub-env (also inside ``ParallelEnv`` workers), in batch order."""
+    parallel = _parallel_base(env)
+    if parallel is not None:
+        return [state for worker in parallel.map_tasks(_curriculum_state) for state in worker]
     return [task.curriculum.state_dict() for task in get_tasks(env)]
 
 
 def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *, source: str) -> None:
     """Restores :func:`curriculum_states`; ``source`` (e.g. the checkpoint file) is named in errors."""
-    tasks = get_tasks(env)
-    if len(states) != len(tasks):
-        raise ValueError(f"{source}: holds the curriculum of {len(states)} envs, this env has {len(tasks)}")
-    for index, (task, state) in enumerate(zip(tasks, states)):
-        try:
-            task.curriculum.load_state_dict(state)
-        except (KeyError, ValueError) as err:
-            raise type(err)(f"{source}: curriculum of env {index}: {err}") from None
+    parallel = _parallel_base(env)
+    num_tasks = parallel.batch_size.numel() if parallel is not None else len(get_tasks(env))
+    if len(states) != num_tasks:
+        raise ValueError(f"{source}: holds the curriculum of {len(states)} envs, this env has {num_tasks}")
+    states = [dict(state) for state in states]
+    if parallel is not None:
+        errors = [error for worker in parallel.map_tasks(_load_curriculum_state, states) for error in worker]
+    else:
+        errors = [_load_curriculum_state(index, task, states) for index, task in enumerate(get_tasks(env))]
+    for error in errors:
+        if error is not None:
+            kind, message = error
+            raise {"KeyError": KeyError, "ValueError": ValueError}[kind](f"{source}: {message}")
 
 
 def amp_state_layout() -> AMPStateLayout:

@@ -51,6 +51,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from pamp.envs import make_locomotion_env
+from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LocomotionConfig
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import (
@@ -87,6 +88,9 @@ class EnvSection:
     """Which stage-1 env to train on."""
 
     num_envs: int
+    #: 1: every env steps in the training process; k > 1: k worker processes of num_envs / k envs
+    #: each (a ParallelEnv of batched envs, bit-identical rollouts), so the physics uses k cores.
+    num_workers: int
     terrain: str  # "rough" (curriculum tile mix) or "flat"
     physics: str  # pamp physics configuration name
     episode_length: float  # s (the paper: 20 s)
@@ -94,6 +98,8 @@ class EnvSection:
     def __post_init__(self) -> None:
         if self.num_envs < 1:
             raise ValueError(f"env.num_envs={self.num_envs} must be >= 1")
+        if self.num_workers < 1 or self.num_envs % self.num_workers:
+            raise ValueError(f"env.num_workers={self.num_workers} must be >= 1 and divide env.num_envs={self.num_envs}")
         if self.terrain not in TERRAINS:
             raise ValueError(f"env.terrain={self.terrain!r}; valid: {list(TERRAINS)}")
         if self.physics not in PHYSICS:
@@ -103,11 +109,30 @@ class EnvSection:
 
 
 @dataclass(frozen=True)
+class CommandSection:
+    """The sampled command ranges (the paper's table is ``CommandConfig``'s default)."""
+
+    lin_vel_x: tuple[float, float]  # m/s (plus the share of zero commands)
+    heading_offset: tuple[float, float]  # rad, the heading target relative to the current yaw
+    ee_pos_x: tuple[float, float]  # m, end-effector target in the trunk frame
+    ee_pos_y: tuple[float, float]
+    ee_pos_z: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        self.command_config()  # CommandConfig's checks, naming the bad range
+
+    def command_config(self) -> CommandConfig:
+        """The ``CommandConfig`` with these ranges (every other setting the paper's)."""
+        return CommandConfig(**{f.name: tuple(getattr(self, f.name)) for f in dataclasses.fields(self)})
+
+
+@dataclass(frozen=True)
 class TaskSection:
     """Stage-1 MDP settings that differ from the paper's defaults (see ``LocomotionConfig``)."""
 
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
+    commands: CommandSection
 
     def __post_init__(self) -> None:
         if not (self.lin_vel_tracking_sharpness > 0 and self.yaw_rate_tracking_sharpness > 0):
@@ -118,7 +143,8 @@ class TaskSection:
         # Terms left out keep the paper's sharpness (LocomotionConfig.tracking_sharpness).
         sharpness = {"track_lin_vel": self.lin_vel_tracking_sharpness,
                      "track_yaw_rate": self.yaw_rate_tracking_sharpness}
-        return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness)
+        return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
+                                commands=self.commands.command_config())
 
 
 @dataclass(frozen=True)
@@ -273,14 +299,18 @@ class ReferenceTrainConfig:
 
 
 #: Settings a resumed run may change; any other difference from the checkpoint's config is an error.
-RESUMABLE_CHANGES = ("device", "torch_num_threads", "output_dir", "collector.total_frames", "checkpoint.interval_iterations",
-                     "logger.backend", "logger.exp_name", "logger.progress_bar")
+RESUMABLE_CHANGES = ("device", "torch_num_threads", "output_dir", "env.num_workers", "collector.total_frames",
+                     "checkpoint.interval_iterations", "logger.backend", "logger.exp_name", "logger.progress_bar")
 
 
 #: What checkpoints written before a setting existed ran with (session 1: the paper's tracking kernels,
-#: a fixed learning rate); ``recipes/config_reference_session1.toml`` spells these out for resuming.
+#: a fixed learning rate; sessions 1-2: one process); ``recipes/config_reference_session1.toml`` spells
+#: these out for resuming.
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
-    "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0},
+    "env": {"num_workers": 1},
+    "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0,
+             "commands": config_to_dict(CommandSection(**{
+                 f.name: getattr(CommandConfig(), f.name) for f in dataclasses.fields(CommandSection)}))},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
 }
 
@@ -356,6 +386,8 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         physics=config.env.physics,
         config=config.task.locomotion_config(config.env.episode_length),
         seed=config.seed,
+        parallel=config.env.num_workers > 1,
+        num_workers=config.env.num_workers if config.env.num_workers > 1 else None,
         device=config.device,
     )
     env.append_transform(Compose(StepCounter(), RewardSum()))

@@ -20,6 +20,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from losses import ReferenceProvenance, ReferenceTransitions
 from pamp.arenas import TerrainConfig, TerrainCurriculum
 from pamp.robots import layout
+from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS
 from recipes import _common, collect_reference, evaluate_reference, train_reference
 from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
@@ -123,6 +124,16 @@ def test_interrupted_run_resumes_exactly(smoke_run, tmp_path, monkeypatch):
     assert resumed.counters.iterations == 3 and not resumed.interrupted
     assert_same_training_state(load_checkpoint(resumed.checkpoint),
                                load_checkpoint(run_dir / "checkpoints" / "iteration_000003.pt"))
+
+
+def test_two_worker_processes_train_exactly_like_one_process(smoke_run, tmp_path):
+    """env.num_workers = 2 (a ParallelEnv; curriculum saved and restored in the workers) repeats the smoke run."""
+    run_dir, _ = smoke_run
+    summary = train_reference.train(smoke_config(tmp_path, **{"env.num_workers": 2}), config_source="two workers")
+    assert summary.counters.iterations == 3
+    parallel, serial = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (tmp_path, run_dir))
+    assert_same_training_state(parallel, serial)
+    assert parallel["meta"]["config"]["env"]["num_workers"] == 2
 
 
 def test_load_policy_acts_deterministically_with_the_frozen_normalizer(smoke_run):
@@ -340,20 +351,36 @@ def test_collect_reference_refuses_existing_or_mismatched_data(tmp_path):
 # -------------------------------------------------------------------------------------- bad input
 
 
-def test_config_errors_name_the_file_and_the_key(tmp_path):
+BAD_CONFIGS = [  # (TOML text, error type, message pattern)
+    (f'base = "{SMOKE_CONFIG}"\n[loss]\nclip_eps = 0.1\n', KeyError, r"bad\.toml.*loss\.clip_eps"),
+    (f'base = "{SMOKE_CONFIG}"\n[env]\nnum_envs = "two"\n', TypeError, r"bad\.toml.*env\.num_envs.*int"),
+    ('seed = 0\n[env]\nnum_envs = 2\n', KeyError, r"bad\.toml.*missing.*device"),
+    (f'base = "{SMOKE_CONFIG}"\n[loss]\nnum_minibatches = 5\n', ValueError,
+     r"bad\.toml.*not divisible by loss\.num_minibatches=5"),
+    (f'base = "{SMOKE_CONFIG}"\n[task.commands]\nee_pos_z = [0.4, 0.15]\n', ValueError, r"bad\.toml.*ee_pos_z"),
+    (f'base = "{SMOKE_CONFIG}"\n[env]\nnum_workers = 3\n', ValueError, r"bad\.toml.*env\.num_workers=3.*num_envs=2"),
+]
+
+
+@pytest.mark.parametrize("text, error, pattern", BAD_CONFIGS)
+def test_config_errors_name_the_file_and_the_key(tmp_path, text, error, pattern):
     config_file = tmp_path / "bad.toml"
-    config_file.write_text(f'base = "{SMOKE_CONFIG}"\n[loss]\nclip_eps = 0.1\n')
-    with pytest.raises(KeyError, match=r"bad\.toml.*loss\.clip_eps"):
+    config_file.write_text(text)
+    with pytest.raises(error, match=pattern):
         load_config(config_file, train_reference.ReferenceTrainConfig)
-    config_file.write_text(f'base = "{SMOKE_CONFIG}"\n[env]\nnum_envs = "two"\n')
-    with pytest.raises(TypeError, match=r"bad\.toml.*env\.num_envs.*int"):
-        load_config(config_file, train_reference.ReferenceTrainConfig)
-    config_file.write_text('seed = 0\n[env]\nnum_envs = 2\n')
-    with pytest.raises(KeyError, match=r"bad\.toml.*missing.*device"):
-        load_config(config_file, train_reference.ReferenceTrainConfig)
-    config_file.write_text(f'base = "{SMOKE_CONFIG}"\n[loss]\nnum_minibatches = 5\n')
-    with pytest.raises(ValueError, match=r"bad\.toml.*not divisible by loss\.num_minibatches=5"):
-        load_config(config_file, train_reference.ReferenceTrainConfig)
+
+
+def test_command_ranges_reach_the_env_and_old_checkpoints_get_the_papers(tmp_path):
+    easy = load_config(RECIPES / "config_reference_easy_commands.toml", train_reference.ReferenceTrainConfig)
+    commands = easy.task.locomotion_config(20.0).commands
+    assert commands.heading_offset == (-0.5, 0.5) and commands.ee_pos_y == (-0.1, 0.1)
+    assert commands.zero_velocity_probability == CommandConfig().zero_velocity_probability
+    current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
+    assert current.task.locomotion_config(20.0).commands == CommandConfig()  # the paper's table
+    saved = _common.config_to_dict(current)
+    del saved["task"]["commands"], saved["env"]["num_workers"]  # as written before session 3
+    filled = train_reference.with_legacy_defaults(saved)
+    assert filled == _common.config_to_dict(current)
 
 
 def test_checkpoint_errors_name_the_file_and_the_mismatch(smoke_run, tmp_path):
@@ -407,3 +434,5 @@ def test_get_tasks_and_curriculum_states_round_trip():
     assert _common.curriculum_states(batched) == saved
     with pytest.raises(ValueError, match="ckpt.pt.*1 envs.*has 2"):
         _common.load_curriculum_states(batched, saved[:1], source="ckpt.pt")
+    with pytest.raises(ValueError, match="ckpt.pt: curriculum of env 1: .*num_levels=3"):
+        _common.load_curriculum_states(batched, [saved[0], {**saved[1], "num_levels": 3}], source="ckpt.pt")

@@ -40,7 +40,7 @@ import dataclasses
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -502,6 +502,7 @@ class BatchedComposerEnv(EnvBase):
             raise ValueError(f"env_indices={env_indices!r} must be a non-empty sequence of ints >= 0")
         num_envs = len(env_indices)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self._env_indices = tuple(env_indices)
         self._envs: list[FastComposerEnvironment] = [
             make_composer_environment(make_task(i), time_limit, environment_class=FastComposerEnvironment)
             for i in env_indices
@@ -533,6 +534,19 @@ class BatchedComposerEnv(EnvBase):
     def tasks(self) -> list[composer.Task]:
         """The composer task of every env, in batch order."""
         return [env.task for env in self._envs]
+
+    @property
+    def env_indices(self) -> tuple[int, ...]:
+        """The ``make_task`` index of every env, in batch order."""
+        return self._env_indices
+
+    def map_tasks(self, fn: Callable[..., Any], *args: Any) -> list[Any]:
+        """``[fn(index, task, *args) for each env]`` with the env's ``make_task`` index.
+
+        Also reaches the tasks of a ``ParallelEnv`` of batched envs: ``parallel_env.map_tasks(fn)``
+        runs in every worker process and returns one list per worker (so ``fn`` must pickle).
+        """
+        return [fn(index, env.task, *args) for index, env in zip(self._env_indices, self._envs)]
 
     @property
     def composer_envs(self) -> list[FastComposerEnvironment]:

@@ -174,7 +174,11 @@ def make_batched_env(
         spec_source = ComposerWrapper(composer_env, device=device)
         unpacked_spec = cast_float64_specs(spec_source.observation_spec, torch.float32)
         spec_source.close()
-        env = TransformedEnv(workers, Compose(FlattenWorkers(), UnpackObservations(slots, unpacked_spec)))
+        unpacked = TransformedEnv(workers, Compose(FlattenWorkers(), UnpackObservations(slots, unpacked_spec)))
+        # Transforms appended later go to an outer layer: FlattenWorkers strips the step input down
+        # to the workers' keys, and transforms of the same Compose would see that stripped input
+        # (StepCounter reads its count from it).
+        env = TransformedEnv(unpacked, auto_unwrap=False)
     if seed is not None:
         env.set_seed(seed)
     return env
