@@ -22,7 +22,7 @@ import sys
 import tomllib
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, TypeVar
 
@@ -485,25 +485,41 @@ def _parallel_base(env: EnvBase) -> ParallelEnv | None:
     return base if isinstance(base, ParallelEnv) else None
 
 
-def _curriculum_state(index: int, task: Any) -> dict[str, Any]:
-    return task.curriculum.state_dict()
+def _curriculum_state_dicts(indices: Sequence[int], tasks: Sequence[Any]) -> list[dict[str, Any]]:
+    return [task.curriculum.state_dict() for task in tasks]
 
 
-def _load_curriculum_state(index: int, task: Any, states: Sequence[Mapping[str, Any]]) -> tuple[str, str] | None:
+def _load_curriculum_state_dicts(indices: Sequence[int], tasks: Sequence[Any],
+                                 states: Sequence[Mapping[str, Any]]) -> tuple[str, str] | None:
     # Runs in ParallelEnv workers too, where an exception would kill the worker: the error comes back.
-    try:
-        task.curriculum.load_state_dict(states[index])
-    except (KeyError, ValueError) as err:
-        return type(err).__name__, f"curriculum of env {index}: {err}"
+    for index, task in zip(indices, tasks):
+        try:
+            task.curriculum.load_state_dict(states[index])
+        except (KeyError, ValueError) as err:
+            return type(err).__name__, f"curriculum of env {index}: {err}"
     return None
+
+
+def call_with_tasks(env: EnvBase, fn: Callable[..., Any], *args: Any) -> list[Any]:
+    """``fn(env_indices, tasks, *args)`` on the tasks of ``env``: one result per worker process (one in all
+    for an in-process env); ``fn`` must pickle for a ``ParallelEnv``."""
+    parallel = _parallel_base(env)
+    if parallel is not None:
+        return parallel.call_with_tasks(fn, *args)
+    tasks = get_tasks(env)
+    return [fn(range(len(tasks)), tasks, *args)]
+
+
+def set_command_config(indices: Sequence[int], tasks: Sequence[Any], commands: Any) -> None:
+    """``call_with_tasks`` function: the stage-1 tasks sample commands from ``commands`` (a ``CommandConfig``)."""
+    from pamp.tasks.locomotion import LocomotionTask  # dm_control; the rest of this module does not need it
+
+    LocomotionTask.set_command_config(tasks, commands)
 
 
 def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:
     """``task.curriculum.state_dict()`` of every sub-env (also inside ``ParallelEnv`` workers), in batch order."""
-    parallel = _parallel_base(env)
-    if parallel is not None:
-        return [state for worker in parallel.map_tasks(_curriculum_state) for state in worker]
-    return [task.curriculum.state_dict() for task in get_tasks(env)]
+    return [state for worker in call_with_tasks(env, _curriculum_state_dicts) for state in worker]
 
 
 def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *, source: str) -> None:
@@ -512,12 +528,7 @@ def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *,
     num_tasks = parallel.batch_size.numel() if parallel is not None else len(get_tasks(env))
     if len(states) != num_tasks:
         raise ValueError(f"{source}: holds the curriculum of {len(states)} envs, this env has {num_tasks}")
-    states = [dict(state) for state in states]
-    if parallel is not None:
-        errors = [error for worker in parallel.map_tasks(_load_curriculum_state, states) for error in worker]
-    else:
-        errors = [_load_curriculum_state(index, task, states) for index, task in enumerate(get_tasks(env))]
-    for error in errors:
+    for error in call_with_tasks(env, _load_curriculum_state_dicts, [dict(state) for state in states]):
         if error is not None:
             kind, message = error
             raise {"KeyError": KeyError, "ValueError": ValueError}[kind](f"{source}: {message}")

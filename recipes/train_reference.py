@@ -59,6 +59,7 @@ from recipes._common import (
     LOGGER_BACKENDS,
     GracefulShutdown,
     ModelConfig,
+    call_with_tasks,
     config_from_dict,
     config_to_dict,
     curriculum_states,
@@ -72,6 +73,7 @@ from recipes._common import (
     restore_rng_states,
     rng_states,
     save_checkpoint,
+    set_command_config,
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "config_reference.toml"
@@ -127,16 +129,51 @@ class CommandSection:
 
 
 @dataclass(frozen=True)
+class CommandCurriculumSection:
+    """Command ranges that widen linearly from ``start`` to ``[task.commands]`` over ``iterations``.
+
+    A function of the PPO iteration alone, so a resumed run continues it exactly; ``iterations =
+    [0, 0]`` switches it off (the ``[task.commands]`` ranges throughout).
+    """
+
+    iterations: tuple[int, int]  # first and last iteration of the widening
+    start: CommandSection
+
+    def __post_init__(self) -> None:
+        first, last = self.iterations
+        if not 0 <= first <= last:
+            raise ValueError(f"task.command_curriculum.iterations={list(self.iterations)} must be 0 <= first <= last")
+
+    def progress(self, iteration: int) -> float:
+        """0 until the first iteration, 1 from the last one on, linear in between."""
+        first, last = self.iterations
+        if iteration >= last:
+            return 1.0
+        return max(0.0, (iteration - first) / (last - first))
+
+
+@dataclass(frozen=True)
 class TaskSection:
     """Stage-1 MDP settings that differ from the paper's defaults (see ``LocomotionConfig``)."""
 
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
-    commands: CommandSection
+    commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
+    command_curriculum: CommandCurriculumSection
 
     def __post_init__(self) -> None:
         if not (self.lin_vel_tracking_sharpness > 0 and self.yaw_rate_tracking_sharpness > 0):
             raise ValueError(f"task tracking sharpness must be positive, got {self}")
+
+    def commands_at(self, iteration: int) -> CommandConfig:
+        """The command ranges of PPO iteration ``iteration`` (the curriculum's interpolation)."""
+        weight = self.command_curriculum.progress(iteration)
+        start, final = self.command_curriculum.start, self.commands
+        ranges = {
+            f.name: tuple((1.0 - weight) * a + weight * b for a, b in zip(getattr(start, f.name), getattr(final, f.name)))
+            for f in dataclasses.fields(CommandSection)
+        }
+        return CommandSection(**ranges).command_config()
 
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
         """The ``LocomotionConfig`` these settings describe."""
@@ -144,7 +181,7 @@ class TaskSection:
         sharpness = {"track_lin_vel": self.lin_vel_tracking_sharpness,
                      "track_yaw_rate": self.yaw_rate_tracking_sharpness}
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
-                                commands=self.commands.command_config())
+                                commands=self.commands_at(0))
 
 
 @dataclass(frozen=True)
@@ -303,14 +340,16 @@ RESUMABLE_CHANGES = ("device", "torch_num_threads", "output_dir", "env.num_worke
                      "checkpoint.interval_iterations", "logger.backend", "logger.exp_name", "logger.progress_bar")
 
 
+_PAPER_COMMANDS = config_to_dict(CommandSection(**{f.name: getattr(CommandConfig(), f.name)
+                                                   for f in dataclasses.fields(CommandSection)}))
+
 #: What checkpoints written before a setting existed ran with (session 1: the paper's tracking kernels,
 #: a fixed learning rate; sessions 1-2: one process); ``recipes/config_reference_session1.toml`` spells
 #: these out for resuming.
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0,
-             "commands": config_to_dict(CommandSection(**{
-                 f.name: getattr(CommandConfig(), f.name) for f in dataclasses.fields(CommandSection)}))},
+             "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
 }
 
@@ -493,6 +532,17 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         collector.update_policy_weights_()
     else:
         curriculum = curriculum_states(env)
+    applied_commands: list[CommandConfig] = []
+
+    def apply_command_ranges(iteration: int) -> None:
+        # Before every collection and segment reset, so that a resumed run samples what the
+        # uninterrupted one did.
+        commands = config.task.commands_at(iteration)
+        if applied_commands != [commands]:
+            call_with_tasks(env, set_command_config, commands)
+            applied_commands[:] = [commands]
+
+    apply_command_ranges(counters.iterations)
     start_segment(env, collector, config.seed, counters.iterations, curriculum)
 
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -544,6 +594,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             iterator = iter(collector)
             while counters.iterations < total_iterations and shutdown.requested is None:
                 collection_start = time.perf_counter()
+                apply_command_ranges(counters.iterations)
                 data = next(iterator)
                 update_start = time.perf_counter()
                 log = batch_statistics(data)
@@ -564,6 +615,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     "throughput/env_steps_per_s": data.numel() / (end - collection_start),
                     "throughput/collection_steps_per_s": data.numel() / collection_time,
                     "progress/iterations": counters.iterations,
+                    "progress/command_curriculum": config.task.command_curriculum.progress(counters.iterations - 1),
                 })
                 for name, value in log.items():
                     logger.log_scalar(name, value, step=counters.env_steps)
@@ -576,6 +628,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                         "final" if counters.iterations == total_iterations else "interval")
                     last_checkpoint = write_checkpoint(reason)
                 if at_boundary and counters.iterations < total_iterations and shutdown.requested is None:
+                    apply_command_ranges(counters.iterations)
                     start_segment(env, collector, config.seed, counters.iterations, curriculum_states(env))
     finally:
         progress.close()
@@ -656,6 +709,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", type=Path, default=None, help="checkpoint to continue from")
     parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
     parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
+    parser.add_argument("--num-workers", type=int, default=None,
+                        help="override env.num_workers (a resumed run may change it: rollouts are bit-identical)")
     parser.add_argument("--device", default=None, help="override device")
     parser.add_argument("--output-dir", default=None, help="override output_dir")
     return parser.parse_args(argv)
@@ -666,12 +721,12 @@ def config_from_args(args: argparse.Namespace) -> tuple[ReferenceTrainConfig, st
     if args.config is not None:
         config, source = load_config(args.config, ReferenceTrainConfig), str(args.config)
     elif args.resume is not None:
-        saved = load_checkpoint(args.resume)["meta"]["config"]
+        saved = with_legacy_defaults(load_checkpoint(args.resume)["meta"]["config"])
         config, source = config_from_dict(saved, ReferenceTrainConfig, source=f"{args.resume} (meta.config)"), str(args.resume)
     else:
         config, source = load_config(DEFAULT_CONFIG, ReferenceTrainConfig), str(DEFAULT_CONFIG)
-    overrides = {"collector.total_frames": args.total_frames, "env.num_envs": args.num_envs, "device": args.device,
-                 "output_dir": args.output_dir}
+    overrides = {"collector.total_frames": args.total_frames, "env.num_envs": args.num_envs,
+                 "env.num_workers": args.num_workers, "device": args.device, "output_dir": args.output_dir}
     return with_overrides(config, **overrides), source
 
 

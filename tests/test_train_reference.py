@@ -136,6 +136,37 @@ def test_two_worker_processes_train_exactly_like_one_process(smoke_run, tmp_path
     assert parallel["meta"]["config"]["env"]["num_workers"] == 2
 
 
+def test_command_curriculum_widens_the_ranges_with_the_iteration(smoke_run):
+    run_dir, _ = smoke_run
+    task = load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig).task
+    assert [task.command_curriculum.progress(i) for i in range(5)] == [0.0, 0.0, 0.5, 1.0, 1.0]
+    assert task.commands_at(0).heading_offset == (-0.2, 0.2)
+    assert task.commands_at(2).heading_offset == pytest.approx(((-0.2 - np.pi) / 2, (0.2 + np.pi) / 2))
+    assert task.commands_at(3) == CommandConfig()  # the smoke config's [task.commands]: the paper's
+    assert [v for _, v in read_scalar(run_dir, "progress/command_curriculum")] == [0.0, 0.0, 0.5]
+    env = train_reference.make_train_env(smoke_config(run_dir))
+    try:
+        _common.call_with_tasks(env, _common.set_command_config, task.commands_at(2))
+        tasks = _common.get_tasks(env)
+        assert all(t.config is tasks[0].config for t in tasks)  # still one shared config (batched hooks)
+        assert tasks[0].config.commands == task.commands_at(2)
+    finally:
+        env.close()
+
+
+def test_cli_resumes_a_checkpoint_written_before_newer_settings(smoke_run, tmp_path):
+    """``--resume`` alone fills the settings an older checkpoint predates with what it ran with."""
+    run_dir, _ = smoke_run
+    old = load_checkpoint(run_dir / "checkpoints" / "iteration_000002.pt")
+    for section, key in (("env", "num_workers"), ("task", "commands"), ("task", "command_curriculum")):
+        del old["meta"]["config"][section][key]
+    path = _common.save_checkpoint(tmp_path / "old.pt", old)
+    resumed = train_reference.main(["--resume", str(path), "--output-dir", str(tmp_path / "resumed")])
+    assert resumed.counters.iterations == 3
+    config = load_checkpoint(resumed.checkpoint)["meta"]["config"]
+    assert config["env"]["num_workers"] == 1 and config["task"]["command_curriculum"]["iterations"] == [0, 0]
+
+
 def test_load_policy_acts_deterministically_with_the_frozen_normalizer(smoke_run):
     run_dir, _ = smoke_run
     path = run_dir / "checkpoints" / "latest.pt"

@@ -540,13 +540,13 @@ class BatchedComposerEnv(EnvBase):
         """The ``make_task`` index of every env, in batch order."""
         return self._env_indices
 
-    def map_tasks(self, fn: Callable[..., Any], *args: Any) -> list[Any]:
-        """``[fn(index, task, *args) for each env]`` with the env's ``make_task`` index.
+    def call_with_tasks(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(env_indices, tasks, *args)``: the ``make_task`` indices and the tasks, in batch order.
 
-        Also reaches the tasks of a ``ParallelEnv`` of batched envs: ``parallel_env.map_tasks(fn)``
-        runs in every worker process and returns one list per worker (so ``fn`` must pickle).
+        Also reaches the tasks of a ``ParallelEnv`` of batched envs: ``parallel_env.call_with_tasks(fn)``
+        runs in every worker process and returns one result per worker (so ``fn`` must pickle).
         """
-        return [fn(index, env.task, *args) for index, env in zip(self._env_indices, self._envs)]
+        return fn(self._env_indices, self.tasks, *args)
 
     @property
     def composer_envs(self) -> list[FastComposerEnvironment]:

@@ -8,6 +8,7 @@ the stage-1 reward below (every term reported separately under ``reward_terms/NA
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -210,6 +211,19 @@ class LocomotionTask(RobotTask):
         """Overrides the sampled command (e.g. a scripted demo); resampling resumes after ``hold_for`` s."""
         self._command = command
         self._next_resample = self._time + hold_for
+
+    @staticmethod
+    def set_command_config(tasks: Sequence["LocomotionTask"], commands: CommandConfig) -> None:
+        """Gives ``tasks`` the command ranges ``commands``, used from each env's next sampled command on.
+
+        Tasks that shared one config share one again afterwards (the batched step hooks need that).
+        """
+        replaced: dict[int, LocomotionConfig] = {}
+        for task in tasks:
+            key = id(task._config)
+            if key not in replaced:
+                replaced[key] = dataclasses.replace(task._config, commands=commands)
+            task._config = replaced[key]
 
     # -- episode ------------------------------------------------------------------------------------
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
