@@ -425,6 +425,7 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         physics=config.env.physics,
         config=config.task.locomotion_config(config.env.episode_length),
         seed=config.seed,
+        render_meshes=False,  # never rendered; same dynamics (tests/test_robot.py), ~35 MB less per env
         parallel=config.env.num_workers > 1,
         num_workers=config.env.num_workers if config.env.num_workers > 1 else None,
         device=config.device,

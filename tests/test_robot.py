@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from dm_control import mjcf
 
 from pamp import physics as pamp_physics
 from pamp.assets import ModelNotFoundError, menagerie_xml
+from pamp.envs import make_locomotion_env
 from pamp.robots import LeggedManipulator, layout
 from pamp.tasks.base import SPAWN_HEIGHT, make_floor
 
@@ -143,3 +145,23 @@ def test_missing_menagerie_model_says_how_to_fix(monkeypatch, tmp_path):
     monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
     with pytest.raises(ModelNotFoundError, match="MENAGERIE_ROOT"):
         menagerie_xml("unitree_go2", "go2")
+
+
+def test_robot_without_render_meshes_moves_identically():
+    """render_meshes=False drops every mesh (and the visual geoms) but not a bit of the dynamics."""
+    full, stripped = (make_locomotion_env(2, terrain="rough", render_meshes=flag, seed=3) for flag in (True, False))
+    try:
+        models = [env.base_env.composer_envs[0].physics.model for env in (full, stripped)]
+        assert models[0].nmeshvert > 100_000 and models[1].nmeshvert == 0
+        assert np.array_equal(models[0].body_mass, models[1].body_mass)
+        actions = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (120, 2, layout.NUM_ACTIONS))).float()
+        rollouts = []
+        for env in (full, stripped):
+            steps = iter(actions)
+            rollouts.append(env.rollout(120, policy=lambda td: td.set("action", next(steps)), break_when_any_done=False))
+        assert set(rollouts[0].keys(True, True)) == set(rollouts[1].keys(True, True))
+        for key in rollouts[0].keys(True, True):
+            assert torch.equal(rollouts[0][key], rollouts[1][key]), key
+        assert rollouts[0]["next", "done"].any()  # random actions topple the robots: resets are covered
+    finally:
+        full.close(), stripped.close()

@@ -23,10 +23,13 @@ def make_locomotion_env(
     num_workers: int | None = None,
     physics_threads: int = 1,
     acc_refresh: bool = True,
+    render_meshes: bool = True,
     device: str | torch.device = "cpu",
 ) -> EnvBase:
     """Batched stage-1 env (see :func:`~pamp.envs.make_batched_env` for ``parallel``, ``num_workers``,
     ``physics_threads`` and ``acc_refresh``; ``env.tasks`` lists the composer tasks of an in-process env).
+    ``render_meshes=False`` leaves the robot's visual meshes out: same dynamics, ~35 MB less per env, no
+    rendering (training envs).
 
     Output keys: ``"observation"`` (77-d policy input), ``("robot", ...)`` ground-truth state for the
     AMP projection (``base_ang_vel``, ``joint_pos``, ``joint_vel``, ``projected_gravity``, ``ee_pos``,
@@ -41,7 +44,8 @@ def make_locomotion_env(
         config = dataclasses.replace(config, terrain=dataclasses.replace(config.terrain, flat=True))
     physics_config = pamp_physics.get_physics_config(physics)
     return make_batched_env(
-        lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=num_envs),
+        lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=num_envs,
+                                 render_meshes=render_meshes),
         time_limit=config.episode_length,
         num_envs=num_envs,
         seed=seed,

@@ -53,7 +53,12 @@ def _strip_for_attachment(model: mjcf.RootElement) -> None:
 class LeggedManipulator(composer.Entity):
     """Unitree Go2 with a Trossen WidowX AI arm, joint-space PD position control (19 actions)."""
 
-    def _build(self, physics_config: str | pamp_physics.PhysicsConfig = "training", name: str = "robot") -> None:
+    def _build(
+        self, physics_config: str | pamp_physics.PhysicsConfig = "training", name: str = "robot", render_meshes: bool = True
+    ) -> None:
+        """``render_meshes=False`` leaves out the visual-only geoms and their meshes (see :meth:`_strip_render_meshes`)."""
+        if not isinstance(render_meshes, bool):
+            raise TypeError(f"render_meshes={render_meshes!r} must be a bool")
         config = pamp_physics.get_physics_config(physics_config)
         self._physics_config = config
         go2 = mjcf.from_path(str(menagerie_xml(*GO2)))
@@ -131,6 +136,22 @@ class LeggedManipulator(composer.Entity):
         self._ee_quat_sensor = sensors.add(
             "framequat", name="ee_quat_base", objtype="site", objname=self._ee_site, reftype="xbody", refname=base
         )
+        if not render_meshes:
+            self._strip_render_meshes()
+
+    def _strip_render_meshes(self) -> None:
+        """Removes the visual-only geoms and the meshes no geom uses any more.
+
+        Every body of both Menagerie models has an explicit inertial and no collision geom is a mesh,
+        so the dynamics do not change (tests/test_robot.py compares trajectories bit for bit), while
+        each compiled model loses its 29 meshes (168 k vertices, ~35 MB): envs that are never
+        rendered (training) need far less memory.
+        """
+        for geom in [g for g in self._mjcf_root.find_all("geom") if _is_visual(g)]:
+            geom.remove()
+        used = {g.mesh.name for g in self._mjcf_root.find_all("geom") if g.mesh is not None}
+        for mesh in [m for m in self._mjcf_root.find_all("mesh") if m.name not in used]:
+            mesh.remove()
 
     # -- building helpers -----------------------------------------------------------------------
     def _find_joint(self, joint_name: str) -> mjcf.Element:

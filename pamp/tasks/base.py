@@ -69,10 +69,11 @@ class RobotTask(composer.Task):
         self,
         arena: composer.Arena | None = None,
         physics_config: str | pamp_physics.PhysicsConfig = "training",
+        render_meshes: bool = True,
     ) -> None:
         self._physics_config = pamp_physics.get_physics_config(physics_config)
         self._arena = arena if arena is not None else make_floor()
-        self._robot = LeggedManipulator(physics_config=self._physics_config)
+        self._robot = LeggedManipulator(physics_config=self._physics_config, render_meshes=render_meshes)
         self._arena.add_free_entity(self._robot)
         pamp_physics.apply_to_mjcf(self._arena.mjcf_model, self._physics_config)
         self.set_timesteps(

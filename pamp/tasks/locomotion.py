@@ -128,15 +128,17 @@ class LocomotionTask(RobotTask):
         terrain_seed: int = 0,
         env_index: int = 0,
         num_envs: int = 1,
+        render_meshes: bool = True,
     ) -> None:
-        """``env_index`` of ``num_envs`` picks this env's terrain column (types in their proportions)."""
+        """``env_index`` of ``num_envs`` picks this env's terrain column (types in their proportions);
+        ``render_meshes=False`` builds the robot without its visual meshes (same dynamics, no rendering)."""
         if not 0 <= env_index < num_envs:
             raise ValueError(f"env_index={env_index} must lie in [0, num_envs={num_envs})")
         self._env_index = env_index
         self._config = config if config is not None else LocomotionConfig()
         arena = TerrainArena(config=self._config.terrain, seed=terrain_seed)
         set_ground_collision(arena.ground_geoms)
-        super().__init__(arena=arena, physics_config=physics_config)
+        super().__init__(arena=arena, physics_config=physics_config, render_meshes=render_meshes)
         self._terrain = arena
         self._curriculum = TerrainCurriculum(
             self._config.terrain, num_envs=num_envs, max_initial_level=self._config.max_initial_terrain_level, seed=terrain_seed
