@@ -228,11 +228,13 @@ def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics
                 config = dataclasses.replace(config, terrain=dataclasses.replace(config.terrain, flat=True))
             physics_config = get_physics_config(physics)
             return make_legacy_env(
-                lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=num_envs),
+                lambda i: LocomotionTask(config, physics_config=physics_config, env_index=i, num_envs=num_envs,
+                                         render_meshes=False),
                 num_envs, config.episode_length, seed)
+        # Without the render meshes, as train_reference.py builds its envs (same dynamics, less memory).
         return make_locomotion_env(num_envs, terrain=terrain, physics=physics, seed=seed,
                                    parallel=processes > 1, num_workers=processes if processes > 1 else None,
-                                   physics_threads=threads, acc_refresh=acc_refresh)
+                                   physics_threads=threads, acc_refresh=acc_refresh, render_meshes=False)
     if stage == "cart":
         if layout in ("processes", "legacy"):
             raise ValueError(f"layout {layout!r} is not measured for the cart env")

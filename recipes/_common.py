@@ -43,6 +43,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from pamp.robots import layout as robot_layout
+from pamp.tasks.commands import CommandConfig
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from transforms import AMPStateLayout
 
@@ -144,7 +145,8 @@ def config_from_dict(data: Mapping[str, Any], schema: type[ConfigT], *, source: 
     try:
         return schema(**values)
     except (TypeError, ValueError) as err:
-        raise type(err)(f"{source}: {err}") from None
+        section = f"[{prefix.rstrip('.')}] " if prefix else ""
+        raise type(err)(f"{source}: {section}{err}") from None
 
 
 def _coerce(value: Any, annotation: Any, *, source: str, key: str) -> Any:
@@ -160,6 +162,8 @@ def _coerce(value: Any, annotation: Any, *, source: str, key: str) -> Any:
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise TypeError(f"{source}: config key {key!r} must be a list, got {value!r}")
+        if Ellipsis not in args and len(value) != len(args):
+            raise TypeError(f"{source}: config key {key!r} must be a list of {len(args)} values, got {value!r}")
         return tuple(_coerce(v, args[0], source=source, key=f"{key}[{i}]") for i, v in enumerate(value))
     if annotation is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
@@ -458,7 +462,8 @@ def get_tasks(env: EnvBase) -> list:
     """The composer task of every sub-env of a (transformed) pamp env, in batch order.
 
     Handles an env exposing ``.tasks`` (a batched env), a ``SerialEnv`` of pamp wrappers, and a
-    single wrapper (``.task``). Tasks of a ``ParallelEnv`` live in worker processes: TypeError.
+    single wrapper (``.task``). Tasks of a ``ParallelEnv`` live in worker processes: TypeError (reach
+    them with :func:`call_with_tasks`).
     """
     base = env
     while isinstance(base, TransformedEnv):
@@ -466,7 +471,8 @@ def get_tasks(env: EnvBase) -> list:
     if hasattr(base, "tasks"):
         return list(base.tasks)
     if isinstance(base, ParallelEnv):
-        raise TypeError("the tasks of a ParallelEnv live in its worker processes; build the env with parallel=False")
+        raise TypeError("the tasks of a ParallelEnv live in its worker processes; reach them with "
+                        "recipes._common.call_with_tasks, or build the env with parallel=False")
     if isinstance(base, SerialEnv):
         if base.is_closed:
             base.start()
@@ -485,35 +491,64 @@ def _parallel_base(env: EnvBase) -> ParallelEnv | None:
     return base if isinstance(base, ParallelEnv) else None
 
 
-def _curriculum_state_dicts(indices: Sequence[int], tasks: Sequence[Any]) -> list[dict[str, Any]]:
-    return [task.curriculum.state_dict() for task in tasks]
+@dataclasses.dataclass(frozen=True)
+class _TaskCallError:
+    """An exception raised by a :func:`call_with_tasks` function in a worker process, sent back."""
+
+    kind: str
+    message: str
 
 
-def _load_curriculum_state_dicts(indices: Sequence[int], tasks: Sequence[Any],
-                                 states: Sequence[Mapping[str, Any]]) -> tuple[str, str] | None:
-    # Runs in ParallelEnv workers too, where an exception would kill the worker: the error comes back.
-    for index, task in zip(indices, tasks):
+#: Exception types a worker's error is raised again as in the parent (others: RuntimeError).
+_WORKER_ERROR_TYPES = {error.__name__: error for error in (KeyError, ValueError, TypeError)}
+
+
+@dataclasses.dataclass(frozen=True)
+class _ReturnErrors:
+    """Wraps a :func:`call_with_tasks` function for ``ParallelEnv`` workers, where an exception would kill
+    the worker (TorchRL re-raises it in the worker loop): the error comes back as a ``_TaskCallError``."""
+
+    fn: Callable[..., Any]
+
+    def __call__(self, indices: Sequence[int], tasks: Sequence[Any], *args: Any) -> Any:
         try:
-            task.curriculum.load_state_dict(states[index])
-        except (KeyError, ValueError) as err:
-            return type(err).__name__, f"curriculum of env {index}: {err}"
-    return None
+            return self.fn(indices, tasks, *args)
+        except Exception as err:  # noqa: BLE001 (re-raised in the parent)
+            return _TaskCallError(type(err).__name__, err.args[0] if len(err.args) == 1 else str(err))
 
 
 def call_with_tasks(env: EnvBase, fn: Callable[..., Any], *args: Any) -> list[Any]:
     """``fn(env_indices, tasks, *args)`` on the tasks of ``env``: one result per worker process (one in all
-    for an in-process env); ``fn`` must pickle for a ``ParallelEnv``."""
+    for an in-process env); ``fn`` must pickle for a ``ParallelEnv``, whose workers' errors are raised here."""
     parallel = _parallel_base(env)
-    if parallel is not None:
-        return parallel.call_with_tasks(fn, *args)
-    tasks = get_tasks(env)
-    return [fn(range(len(tasks)), tasks, *args)]
+    if parallel is None:
+        tasks = get_tasks(env)
+        return [fn(range(len(tasks)), tasks, *args)]
+    results = parallel.call_with_tasks(_ReturnErrors(fn), *args)
+    for result in results:
+        if isinstance(result, _TaskCallError):
+            raise _WORKER_ERROR_TYPES.get(result.kind, RuntimeError)(result.message)
+    return results
 
 
-def set_command_config(indices: Sequence[int], tasks: Sequence[Any], commands: Any) -> None:
-    """``call_with_tasks`` function: the stage-1 tasks sample commands from ``commands`` (a ``CommandConfig``)."""
+def _curriculum_state_dicts(indices: Sequence[int], tasks: Sequence[Any]) -> list[dict[str, Any]]:
+    return [task.curriculum.state_dict() for task in tasks]
+
+
+def _load_curriculum_state_dicts(indices: Sequence[int], tasks: Sequence[Any], states: Sequence[Mapping[str, Any]]) -> None:
+    for index, task in zip(indices, tasks):
+        try:
+            task.curriculum.load_state_dict(states[index])
+        except (KeyError, ValueError) as err:
+            raise type(err)(f"curriculum of env {index}: {err.args[0] if err.args else err}") from None
+
+
+def set_command_config(indices: Sequence[int], tasks: Sequence[Any], commands: CommandConfig) -> None:
+    """``call_with_tasks`` function: the stage-1 tasks sample commands from ``commands``."""
     from pamp.tasks.locomotion import LocomotionTask  # dm_control; the rest of this module does not need it
 
+    if not isinstance(commands, CommandConfig):
+        raise TypeError(f"commands={commands!r} must be a CommandConfig")
     LocomotionTask.set_command_config(tasks, commands)
 
 
@@ -528,10 +563,10 @@ def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *,
     num_tasks = parallel.batch_size.numel() if parallel is not None else len(get_tasks(env))
     if len(states) != num_tasks:
         raise ValueError(f"{source}: holds the curriculum of {len(states)} envs, this env has {num_tasks}")
-    for error in call_with_tasks(env, _load_curriculum_state_dicts, [dict(state) for state in states]):
-        if error is not None:
-            kind, message = error
-            raise {"KeyError": KeyError, "ValueError": ValueError}[kind](f"{source}: {message}")
+    try:
+        call_with_tasks(env, _load_curriculum_state_dicts, [dict(state) for state in states])
+    except (KeyError, ValueError) as err:
+        raise type(err)(f"{source}: {err.args[0] if err.args else err}") from None
 
 
 def amp_state_layout() -> AMPStateLayout:

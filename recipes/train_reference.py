@@ -29,6 +29,7 @@ learning state exactly but starts new episodes there.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import sys
@@ -149,7 +150,9 @@ class CommandCurriculumSection:
         first, last = self.iterations
         if iteration >= last:
             return 1.0
-        return max(0.0, (iteration - first) / (last - first))
+        if iteration <= first:
+            return 0.0
+        return (iteration - first) / (last - first)
 
 
 @dataclass(frozen=True)
@@ -176,7 +179,7 @@ class TaskSection:
         return CommandSection(**ranges).command_config()
 
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
-        """The ``LocomotionConfig`` these settings describe."""
+        """The ``LocomotionConfig`` these settings describe, with the command ranges of iteration 0."""
         # Terms left out keep the paper's sharpness (LocomotionConfig.tracking_sharpness).
         sharpness = {"track_lin_vel": self.lin_vel_tracking_sharpness,
                      "track_yaw_rate": self.yaw_rate_tracking_sharpness}
@@ -356,11 +359,11 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
 
 def with_legacy_defaults(saved: dict[str, Any]) -> dict[str, Any]:
     """A checkpoint's config with the settings it predates filled in as it actually ran."""
-    filled = {key: dict(value) if isinstance(value, dict) else value for key, value in saved.items()}
+    filled = copy.deepcopy(dict(saved))
     for section, defaults in LEGACY_DEFAULTS.items():
         filled.setdefault(section, {})
         for key, value in defaults.items():
-            filled[section].setdefault(key, value)
+            filled[section].setdefault(key, copy.deepcopy(value))
     return filled
 
 
@@ -425,7 +428,7 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         physics=config.env.physics,
         config=config.task.locomotion_config(config.env.episode_length),
         seed=config.seed,
-        render_meshes=False,  # never rendered; same dynamics (tests/test_robot.py), ~35 MB less per env
+        render_meshes=False,  # never rendered; same dynamics (tests/test_robot.py), 16 instead of 85 MB per env
         parallel=config.env.num_workers > 1,
         num_workers=config.env.num_workers if config.env.num_workers > 1 else None,
         device=config.device,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -134,16 +135,38 @@ def test_two_worker_processes_train_exactly_like_one_process(smoke_run, tmp_path
     parallel, serial = (load_checkpoint(d / "checkpoints" / "latest.pt") for d in (tmp_path, run_dir))
     assert_same_training_state(parallel, serial)
     assert parallel["meta"]["config"]["env"]["num_workers"] == 2
+    # Episode statistics come from transforms appended to the parallel env (StepCounter, RewardSum).
+    for name in ("train/episode_length", "train/episode_return"):
+        assert read_scalar(tmp_path, name) == read_scalar(run_dir, name)
+    # A run may resume with another worker count: 2 iterations in one process, the third in two workers.
+    resumed = train_reference.main(["--resume", str(run_dir / "checkpoints" / "iteration_000002.pt"),
+                                    "--num-workers", "2", "--output-dir", str(tmp_path / "resumed")])
+    assert_same_training_state(load_checkpoint(resumed.checkpoint), serial)
+
+
+def test_worker_errors_come_back_and_leave_the_workers_alive():
+    env = train_reference.make_train_env(smoke_config(Path("unused"), **{"env.num_workers": 2}))
+    try:
+        states = _common.curriculum_states(env)
+        with pytest.raises(ValueError, match=r"ckpt\.pt: curriculum of env 1: .*num_levels=3"):
+            _common.load_curriculum_states(env, [states[0], {**states[1], "num_levels": 3}], source="ckpt.pt")
+        with pytest.raises(TypeError, match="commands=.*must be a CommandConfig"):
+            _common.call_with_tasks(env, _common.set_command_config, {"lin_vel_x": (0.0, 1.0)})
+        assert _common.curriculum_states(env) == states  # both workers still answer
+    finally:
+        env.close()
 
 
 def test_command_curriculum_widens_the_ranges_with_the_iteration(smoke_run):
     run_dir, _ = smoke_run
     task = load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig).task
-    assert [task.command_curriculum.progress(i) for i in range(5)] == [0.0, 0.0, 0.5, 1.0, 1.0]
+    assert [task.command_curriculum.progress(i) for i in range(4)] == [0.0, 0.5, 1.0, 1.0]
     assert task.commands_at(0).heading_offset == (-0.2, 0.2)
-    assert task.commands_at(2).heading_offset == pytest.approx(((-0.2 - np.pi) / 2, (0.2 + np.pi) / 2))
-    assert task.commands_at(3) == CommandConfig()  # the smoke config's [task.commands]: the paper's
-    assert [v for _, v in read_scalar(run_dir, "progress/command_curriculum")] == [0.0, 0.0, 0.5]
+    assert task.commands_at(1).heading_offset == pytest.approx(((-0.2 - np.pi) / 2, (0.2 + np.pi) / 2))
+    assert task.commands_at(2) == CommandConfig()  # the smoke config's [task.commands]: the paper's
+    assert [v for _, v in read_scalar(run_dir, "progress/command_curriculum")] == [0.0, 0.5, 1.0]
+    step = dataclasses.replace(task.command_curriculum, iterations=(5, 5))  # a step change at iteration 5
+    assert [step.progress(i) for i in (0, 4, 5, 6)] == [0.0, 0.0, 1.0, 1.0]
     env = train_reference.make_train_env(smoke_config(run_dir))
     try:
         _common.call_with_tasks(env, _common.set_command_config, task.commands_at(2))
@@ -158,13 +181,12 @@ def test_cli_resumes_a_checkpoint_written_before_newer_settings(smoke_run, tmp_p
     """``--resume`` alone fills the settings an older checkpoint predates with what it ran with."""
     run_dir, _ = smoke_run
     old = load_checkpoint(run_dir / "checkpoints" / "iteration_000002.pt")
-    for section, key in (("env", "num_workers"), ("task", "commands"), ("task", "command_curriculum")):
-        del old["meta"]["config"][section][key]
+    del old["meta"]["config"]["env"]["num_workers"]  # the run's value is the legacy one, 1
     path = _common.save_checkpoint(tmp_path / "old.pt", old)
     resumed = train_reference.main(["--resume", str(path), "--output-dir", str(tmp_path / "resumed")])
-    assert resumed.counters.iterations == 3
-    config = load_checkpoint(resumed.checkpoint)["meta"]["config"]
-    assert config["env"]["num_workers"] == 1 and config["task"]["command_curriculum"]["iterations"] == [0, 0]
+    assert_same_training_state(load_checkpoint(resumed.checkpoint),
+                               load_checkpoint(run_dir / "checkpoints" / "iteration_000003.pt"))
+    assert load_checkpoint(resumed.checkpoint)["meta"]["config"]["env"]["num_workers"] == 1
 
 
 def test_load_policy_acts_deterministically_with_the_frozen_normalizer(smoke_run):
@@ -388,7 +410,10 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     ('seed = 0\n[env]\nnum_envs = 2\n', KeyError, r"bad\.toml.*missing.*device"),
     (f'base = "{SMOKE_CONFIG}"\n[loss]\nnum_minibatches = 5\n', ValueError,
      r"bad\.toml.*not divisible by loss\.num_minibatches=5"),
-    (f'base = "{SMOKE_CONFIG}"\n[task.commands]\nee_pos_z = [0.4, 0.15]\n', ValueError, r"bad\.toml.*ee_pos_z"),
+    (f'base = "{SMOKE_CONFIG}"\n[task.command_curriculum.start]\nee_pos_z = [0.4, 0.15]\n', ValueError,
+     r"bad\.toml: \[task\.command_curriculum\.start\] .*ee_pos_z"),
+    (f'base = "{SMOKE_CONFIG}"\n[task.command_curriculum]\niterations = [1, 2, 3]\n', TypeError,
+     r"bad\.toml.*task\.command_curriculum\.iterations.*2 values"),
     (f'base = "{SMOKE_CONFIG}"\n[env]\nnum_workers = 3\n', ValueError, r"bad\.toml.*env\.num_workers=3.*num_envs=2"),
 ]
 

@@ -64,8 +64,8 @@ class SleepingParallelEnv(ParallelEnv):
     @property
     def tasks(self):
         """Not available: the composer tasks live in the worker processes (TypeError)."""
-        raise TypeError("the composer tasks of a ParallelEnv live in its worker processes; "
-                        "build the env with parallel=False to reach them")
+        raise TypeError("the composer tasks of a ParallelEnv live in its worker processes; reach them with "
+                        "call_with_tasks (which runs a function on them there), or build the env with parallel=False")
 
     def _wait_for_workers(self, workers_range) -> None:
         if not self._use_buffers:

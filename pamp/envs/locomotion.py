@@ -28,8 +28,8 @@ def make_locomotion_env(
 ) -> EnvBase:
     """Batched stage-1 env (see :func:`~pamp.envs.make_batched_env` for ``parallel``, ``num_workers``,
     ``physics_threads`` and ``acc_refresh``; ``env.tasks`` lists the composer tasks of an in-process env).
-    ``render_meshes=False`` leaves the robot's visual meshes out: same dynamics, ~35 MB less per env, no
-    rendering (training envs).
+    ``render_meshes=False`` leaves the robot's visual meshes out: same dynamics, ~16 instead of ~85 MB per
+    env (benchmarks/README.md), no rendering (training envs).
 
     Output keys: ``"observation"`` (77-d policy input), ``("robot", ...)`` ground-truth state for the
     AMP projection (``base_ang_vel``, ``joint_pos``, ``joint_vel``, ``projected_gravity``, ``ee_pos``,

@@ -144,13 +144,13 @@ class LeggedManipulator(composer.Entity):
 
         Every body of both Menagerie models has an explicit inertial and no collision geom is a mesh,
         so the dynamics do not change (tests/test_robot.py compares trajectories bit for bit), while
-        each compiled model loses its 29 meshes (168 k vertices, ~35 MB): envs that are never
-        rendered (training) need far less memory.
+        each compiled model loses its 29 meshes (168 k vertices): an env that is never rendered
+        (training) holds ~16 instead of ~85 MB.
         """
         for geom in [g for g in self._mjcf_root.find_all("geom") if _is_visual(g)]:
             geom.remove()
-        used = {g.mesh.name for g in self._mjcf_root.find_all("geom") if g.mesh is not None}
-        for mesh in [m for m in self._mjcf_root.find_all("mesh") if m.name not in used]:
+        used = {id(g.mesh) for g in self._mjcf_root.find_all("geom") if g.mesh is not None}
+        for mesh in [m for m in self._mjcf_root.find_all("mesh") if id(m) not in used]:
             mesh.remove()
 
     # -- building helpers -----------------------------------------------------------------------

@@ -71,6 +71,7 @@ class RobotTask(composer.Task):
         physics_config: str | pamp_physics.PhysicsConfig = "training",
         render_meshes: bool = True,
     ) -> None:
+        """The robot in ``arena`` (a flat floor by default); ``render_meshes=False`` leaves its visual meshes out."""
         self._physics_config = pamp_physics.get_physics_config(physics_config)
         self._arena = arena if arena is not None else make_floor()
         self._robot = LeggedManipulator(physics_config=self._physics_config, render_meshes=render_meshes)
