@@ -465,9 +465,7 @@ def get_tasks(env: EnvBase) -> list:
     single wrapper (``.task``). Tasks of a ``ParallelEnv`` live in worker processes: TypeError (reach
     them with :func:`call_with_tasks`).
     """
-    base = env
-    while isinstance(base, TransformedEnv):
-        base = base.base_env
+    base = _untransformed(env)
     if hasattr(base, "tasks"):
         return list(base.tasks)
     if isinstance(base, ParallelEnv):
@@ -483,11 +481,16 @@ def get_tasks(env: EnvBase) -> list:
     raise TypeError(f"cannot find composer tasks in a {type(base).__name__}")
 
 
+def _untransformed(env: EnvBase) -> EnvBase:
+    """The env under all of ``env``'s ``TransformedEnv`` layers."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env
+
+
 def _parallel_base(env: EnvBase) -> ParallelEnv | None:
     """The ``ParallelEnv`` under ``env``'s transforms, if it is one."""
-    base = env
-    while isinstance(base, TransformedEnv):
-        base = base.base_env
+    base = _untransformed(env)
     return base if isinstance(base, ParallelEnv) else None
 
 

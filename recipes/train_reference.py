@@ -172,11 +172,10 @@ class TaskSection:
         """The command ranges of PPO iteration ``iteration`` (the curriculum's interpolation)."""
         weight = self.command_curriculum.progress(iteration)
         start, final = self.command_curriculum.start, self.commands
-        ranges = {
+        return CommandConfig(**{
             f.name: tuple((1.0 - weight) * a + weight * b for a, b in zip(getattr(start, f.name), getattr(final, f.name)))
             for f in dataclasses.fields(CommandSection)
-        }
-        return CommandSection(**ranges).command_config()
+        })
 
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
         """The ``LocomotionConfig`` these settings describe, with the command ranges of iteration 0."""
@@ -536,15 +535,16 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         collector.update_policy_weights_()
     else:
         curriculum = curriculum_states(env)
-    applied_commands: list[CommandConfig] = []
+    applied_commands: CommandConfig | None = None
 
     def apply_command_ranges(iteration: int) -> None:
         # Before every collection and segment reset, so that a resumed run samples what the
-        # uninterrupted one did.
+        # uninterrupted one did; only changes reach the (worker processes') tasks.
+        nonlocal applied_commands
         commands = config.task.commands_at(iteration)
-        if applied_commands != [commands]:
+        if commands != applied_commands:
             call_with_tasks(env, set_command_config, commands)
-            applied_commands[:] = [commands]
+            applied_commands = commands
 
     apply_command_ranges(counters.iterations)
     start_segment(env, collector, config.seed, counters.iterations, curriculum)
