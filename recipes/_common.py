@@ -52,6 +52,7 @@ __all__ = [
     "DeterministicPolicy",
     "LOGGER_BACKENDS",
     "GracefulShutdown",
+    "MODEL_LEGACY_DEFAULTS",
     "ModelConfig",
     "NORMALIZED_OBSERVATION_KEY",
     "OBSERVATION_KEY",
@@ -208,6 +209,9 @@ class ModelConfig:
     activation: str  # a name of ACTIVATIONS
     init_action_std: float  # initial pre-tanh std of the TanhNormal policy
     observation_clip: float  # normalized observations are clipped to +-this
+    #: The policy's leg actions are bounded to +-this (hip, thigh, calf) inside the env's [-1, 1]
+    #: box, i.e. PD targets within bound x ``layout.ACTION_SCALE`` of the default pose; 1 = the whole box.
+    leg_action_bound: tuple[float, float, float]
 
     def __post_init__(self) -> None:
         for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
@@ -220,6 +224,29 @@ class ModelConfig:
             raise ValueError(f"model.init_action_std={self.init_action_std} must be positive")
         if not self.observation_clip > 0:
             raise ValueError(f"model.observation_clip={self.observation_clip} must be positive")
+        if not all(0 < bound <= 1 for bound in self.leg_action_bound):
+            raise ValueError(f"model.leg_action_bound={list(self.leg_action_bound)} must lie in (0, 1] "
+                             f"(hip, thigh, calf)")
+
+    def policy_action_spec(self, env_action_spec: Bounded) -> Bounded:
+        """The box the policy acts in: the env's, with each leg joint's range shrunk by its bound about the centre."""
+        if env_action_spec.shape[-1] != robot_layout.NUM_ACTIONS:
+            raise ValueError(f"the action spec has {env_action_spec.shape[-1]} entries, "
+                             f"the robot {robot_layout.NUM_ACTIONS}")
+        bound_by_kind = dict(zip(robot_layout.LEG_JOINT_KINDS, self.leg_action_bound))
+        fraction = torch.tensor(
+            [bound_by_kind[name.split("_")[1]] if name in robot_layout.LEG_JOINT_NAMES else 1.0
+             for name in robot_layout.ACTUATED_JOINT_NAMES],
+            dtype=env_action_spec.dtype, device=env_action_spec.device,
+        )
+        low, high = env_action_spec.space.low, env_action_spec.space.high
+        centre, half_width = (high + low) / 2, (high - low) / 2
+        return Bounded(low=centre - fraction * half_width, high=centre + fraction * half_width,
+                       shape=env_action_spec.shape, dtype=env_action_spec.dtype, device=env_action_spec.device)
+
+
+#: ``[model]`` settings that checkpoints written before them predate, as those checkpoints ran.
+MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0]}
 
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -297,13 +324,15 @@ def make_ppo_models(
     *,
     return_log_prob: bool = True,
 ) -> PPOModels:
-    """A ``TanhNormal`` actor over ``action_spec``'s box and a value critic, sharing one normalizer.
+    """A ``TanhNormal`` actor inside the env's ``action_spec`` box and a value critic, sharing one normalizer.
 
-    Actor: normalizer -> MLP -> (loc, state-independent scale) -> ``TanhNormal(low, high)``; its
-    deterministic action is ``tanh(loc)`` mapped into the box. Critic: normalizer -> MLP -> state value.
+    Actor: normalizer -> MLP -> (loc, state-independent scale) -> ``TanhNormal(low, high)`` over
+    ``config.policy_action_spec(action_spec)``; its deterministic action is ``tanh(loc)`` mapped into
+    that box. Critic: normalizer -> MLP -> state value.
     """
     if not isinstance(action_spec, Bounded):
         raise TypeError(f"the policy needs a Bounded action spec, got {type(action_spec).__name__}")
+    action_spec = config.policy_action_spec(action_spec)
     action_size = action_spec.shape[-1]
     activation = ACTIVATIONS[config.activation]
     normalizer = RunningMeanStd(observation_size, clip=config.observation_clip)
@@ -368,7 +397,8 @@ def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu")
     """
     checkpoint = load_checkpoint(checkpoint_path)
     meta = checkpoint["meta"]
-    model_config = config_from_dict(meta["model"], ModelConfig, source=f"{checkpoint_path} (meta.model)")
+    model_config = config_from_dict({**MODEL_LEGACY_DEFAULTS, **meta["model"]}, ModelConfig,
+                                    source=f"{checkpoint_path} (meta.model)")
     action_spec = bounded_action_spec(meta["action_low"], meta["action_high"])
     models = make_ppo_models(model_config, meta["observation_size"], action_spec, return_log_prob=False)
     try:

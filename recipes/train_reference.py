@@ -59,6 +59,7 @@ from recipes._common import (
     CHECKPOINT_FORMAT,
     LOGGER_BACKENDS,
     GracefulShutdown,
+    MODEL_LEGACY_DEFAULTS,
     ModelConfig,
     call_with_tasks,
     config_from_dict,
@@ -352,6 +353,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0,
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
+    "model": MODEL_LEGACY_DEFAULTS,
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
 }
 

@@ -201,12 +201,16 @@ def test_load_policy_acts_deterministically_with_the_frozen_normalizer(smoke_run
     assert torch.equal(first, second) and first.shape == (5, 19)
     assert first.abs().max() < 1.0
 
-    # The mean action of the trained actor: tanh(loc) of its MLP on the normalized observation.
-    normalizer = RunningMeanStd(77, clip=checkpoint["meta"]["model"]["observation_clip"])
+    # The mean action of the trained actor: tanh(loc) of its MLP on the normalized observation, scaled
+    # into the policy's box (the leg joints bounded by meta.model.leg_action_bound, the arm the env's).
+    model = checkpoint["meta"]["model"]
+    normalizer = RunningMeanStd(77, clip=model["observation_clip"])
     normalizer.load_state_dict(checkpoint["normalizer"])
     assert normalizer.count.item() == 96  # every collected observation, once
     loc = policy(TensorDict({"observation": observation}, [5]))["loc"]
-    assert torch.allclose(first, torch.tanh(loc))
+    half_width = torch.tensor(list(model["leg_action_bound"]) * 4 + [1.0] * 7)
+    assert torch.allclose(first, half_width * torch.tanh(loc))
+    assert (first[:, :12].abs() <= half_width[:12]).all()
     normalized = policy(TensorDict({"observation": observation}, [5]))["observation_normalized"]
     assert torch.allclose(normalized, normalizer(observation))
     with pytest.raises(RuntimeError, match="frozen"):
