@@ -240,7 +240,7 @@ def make_stage_env(stage: str, num_envs: int, layout: str, terrain: str, physics
             raise ValueError(f"layout {layout!r} is not measured for the cart env")
         from pamp.envs import make_cart_env
 
-        env = make_cart_env(num_envs, physics=physics, seed=seed, acc_refresh=acc_refresh)
+        env = make_cart_env(num_envs, physics=physics, seed=seed, acc_refresh=acc_refresh, render_meshes=False)
         base_batched_env(env).physics_threads = threads
         return env
     raise ValueError(f"stage={stage!r}; valid: 'locomotion', 'cart'")

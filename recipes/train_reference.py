@@ -98,6 +98,10 @@ class EnvSection:
     terrain: str  # "rough" (curriculum tile mix) or "flat"
     physics: str  # pamp physics configuration name
     episode_length: float  # s (the paper: 20 s)
+    #: False: foot forces and actuator torques are those of the last physics substep's solver pass, as
+    #: IsaacGym reports them, instead of a refresh after it (trajectories bit-identical; see
+    #: ``pamp.envs.make_batched_env`` and benchmarks/README.md).
+    acc_refresh: bool
 
     def __post_init__(self) -> None:
         if self.num_envs < 1:
@@ -350,7 +354,7 @@ _PAPER_COMMANDS = config_to_dict(CommandSection(**{f.name: getattr(CommandConfig
 #: a fixed learning rate; sessions 1-2: one process); ``recipes/config_reference_session1.toml`` spells
 #: these out for resuming.
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
-    "env": {"num_workers": 1},
+    "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0,
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
@@ -430,6 +434,7 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         config=config.task.locomotion_config(config.env.episode_length),
         seed=config.seed,
         render_meshes=False,  # never rendered; same dynamics (tests/test_robot.py), 16 instead of 85 MB per env
+        acc_refresh=config.env.acc_refresh,
         parallel=config.env.num_workers > 1,
         num_workers=config.env.num_workers if config.env.num_workers > 1 else None,
         device=config.device,

@@ -9,7 +9,7 @@ from dm_control import mjcf
 
 from pamp import physics as pamp_physics
 from pamp.assets import ModelNotFoundError, menagerie_xml
-from pamp.envs import make_locomotion_env
+from pamp.envs import make_cart_env, make_locomotion_env
 from pamp.robots import LeggedManipulator, layout
 from pamp.tasks.base import SPAWN_HEIGHT, make_floor
 
@@ -147,9 +147,17 @@ def test_missing_menagerie_model_says_how_to_fix(monkeypatch, tmp_path):
         menagerie_xml("unitree_go2", "go2")
 
 
-def test_robot_without_render_meshes_moves_identically():
+def _make_meshes_env(stage: str, render_meshes: bool):
+    """A 2-env batched env of ``stage`` ("locomotion" on rough terrain, or "cart")."""
+    if stage == "cart":
+        return make_cart_env(2, render_meshes=render_meshes, seed=3)
+    return make_locomotion_env(2, terrain="rough", render_meshes=render_meshes, seed=3)
+
+
+@pytest.mark.parametrize("stage", ["locomotion", "cart"])
+def test_robot_without_render_meshes_moves_identically(stage):
     """render_meshes=False drops every mesh (and the visual geoms) but not a bit of the dynamics."""
-    full, stripped = (make_locomotion_env(2, terrain="rough", render_meshes=flag, seed=3) for flag in (True, False))
+    full, stripped = (_make_meshes_env(stage, flag) for flag in (True, False))
     try:
         models = [env.base_env.composer_envs[0].physics.model for env in (full, stripped)]
         assert models[0].nmeshvert > 100_000 and models[1].nmeshvert == 0

@@ -240,6 +240,25 @@ def test_shipped_session1_checkpoint_resumes_only_with_its_own_config():
     current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
     with pytest.raises(ValueError, match=r"policy.pt.*task.lin_vel_tracking_sharpness: checkpoint 16.0 vs 4.0"):
         train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source="current")
+    # It predates the leg-action bound: it acted over the whole box, and load_policy rebuilds that box.
+    assert saved["model"]["leg_action_bound"] == [1.0, 1.0, 1.0]
+    policy_box = load_policy(shipped).actor.spec["action"].space
+    assert torch.equal(policy_box.low, -torch.ones(layout.NUM_ACTIONS))
+    assert torch.equal(policy_box.high, torch.ones(layout.NUM_ACTIONS))
+
+
+def test_leg_action_bound_shrinks_only_the_leg_joints_of_the_policy_box():
+    config = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig).model
+    config = dataclasses.replace(config, leg_action_bound=(0.25, 0.5, 0.75))
+    env_box = _common.bounded_action_spec([0.0] * layout.NUM_ACTIONS, [2.0] * layout.NUM_ACTIONS)
+    box = config.policy_action_spec(env_box).space
+    for index, name in enumerate(layout.ACTUATED_JOINT_NAMES):
+        fraction = {"hip": 0.25, "thigh": 0.5, "calf": 0.75}.get(name.split("_")[1], 1.0)
+        fraction = fraction if name in layout.LEG_JOINT_NAMES else 1.0
+        assert box.low[index].item() == pytest.approx(1.0 - fraction), name
+        assert box.high[index].item() == pytest.approx(1.0 + fraction), name
+    with pytest.raises(ValueError, match=r"leg_action_bound=\[0.5, 1.5, 0.5\]"):
+        dataclasses.replace(config, leg_action_bound=(0.5, 1.5, 0.5))
 
 
 def test_gaussian_kl_matches_torch_distributions():
@@ -419,6 +438,8 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     (f'base = "{SMOKE_CONFIG}"\n[task.command_curriculum]\niterations = [1, 2, 3]\n', TypeError,
      r"bad\.toml.*task\.command_curriculum\.iterations.*2 values"),
     (f'base = "{SMOKE_CONFIG}"\n[env]\nnum_workers = 3\n', ValueError, r"bad\.toml.*env\.num_workers=3.*num_envs=2"),
+    (f'base = "{SMOKE_CONFIG}"\n[model]\nleg_action_bound = [0.5, 0.0, 0.5]\n', ValueError,
+     r"bad\.toml: \[model\] model\.leg_action_bound=\[0\.5, 0\.0, 0\.5\]"),
 ]
 
 

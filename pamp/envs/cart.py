@@ -38,7 +38,7 @@ ENGINES: tuple[str, ...] = ("mujoco", "genesis")
 
 
 def _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads, acc_refresh,
-                           device, command_source) -> EnvBase:
+                           render_meshes, device, command_source) -> EnvBase:
     """``make_cart_env(engine="genesis")``: the Genesis env, refusing the MuJoCo-only arguments."""
     if overrides is not None:
         raise ValueError("overrides are not supported with engine='genesis' (robustness sweeps run in MuJoCo)")
@@ -46,6 +46,8 @@ def _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, see
         raise ValueError(f"physics_threads={physics_threads!r} is a MuJoCo option; engine='genesis' needs 1")
     if acc_refresh is not True:
         raise ValueError(f"acc_refresh={acc_refresh!r} is a MuJoCo option; engine='genesis' needs True")
+    if render_meshes is not True:
+        raise ValueError(f"render_meshes={render_meshes!r} is a MuJoCo option; engine='genesis' needs True")
     from pamp.sim2sim import make_genesis_cart_env  # imports no Genesis until a scene is built
 
     return make_genesis_cart_env(
@@ -64,6 +66,7 @@ def make_cart_env(
     seed: int | None = 0,
     physics_threads: int = 1,
     acc_refresh: bool = True,
+    render_meshes: bool = True,
     device: str | torch.device = "cpu",
     command_source: CommandCallable | Sequence[CommandCallable] | None = None,
     engine: str = "mujoco",
@@ -80,7 +83,8 @@ def make_cart_env(
     ``curriculum.state_dict()`` with checkpoints. The envs therefore run in this process
     (:func:`~pamp.envs.make_batched_env` without ``parallel``: worker processes would each advance a
     copy); ``physics_threads`` threads step their physics; ``acc_refresh=False`` skips the per-step
-    acceleration-stage refresh (see :func:`~pamp.envs.make_batched_env`). ``overrides`` fix the
+    acceleration-stage refresh (see :func:`~pamp.envs.make_batched_env`); ``render_meshes=False`` leaves
+    the robot's visual meshes out (same dynamics, no rendering: training envs). ``overrides`` fix the
     robustness-sweep parameters. ``command_source`` replaces sampled commands: a callable ``CartPose -> (v, w)`` for one
     env, or a sequence of one per env (a :class:`pamp.control.StanleyController` is one). The tasks
     are ``env.base_env.tasks`` (``env.base_env.task`` for one env).
@@ -92,7 +96,7 @@ def make_cart_env(
         raise ValueError(f"engine={engine!r}; valid: {ENGINES}")
     if engine == "genesis":
         return _make_genesis_cart_env(num_envs, physics, config, curriculum, overrides, seed, physics_threads,
-                                      acc_refresh, device, command_source)
+                                      acc_refresh, render_meshes, device, command_source)
     config = config if config is not None else CartPushingConfig()
     curriculum = curriculum if curriculum is not None else CartCurriculum()
     if not isinstance(curriculum, CartCurriculum):
@@ -105,7 +109,8 @@ def make_cart_env(
     physics_config = pamp_physics.get_physics_config(physics)
     return make_batched_env(
         lambda i: CartPushingTask(
-            config, physics_config=physics_config, curriculum=curriculum, overrides=overrides, command_source=sources[i]
+            config, physics_config=physics_config, curriculum=curriculum, overrides=overrides, command_source=sources[i],
+            render_meshes=render_meshes,
         ),
         # The task ends each episode at its curriculum stage's length; composer's limit is the longest.
         time_limit=curriculum.config.max_episode_length,

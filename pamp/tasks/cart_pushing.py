@@ -609,12 +609,14 @@ class CartPushingTask(RobotTask):
         curriculum: CartCurriculum | None = None,
         overrides: CartOverrides | None = None,
         command_source: CommandCallable | None = None,
+        render_meshes: bool = True,
     ) -> None:
-        """``curriculum`` may be shared between tasks; ``overrides`` and ``command_source`` can be changed later."""
+        """``curriculum`` may be shared between tasks; ``overrides`` and ``command_source`` can be changed later;
+        ``render_meshes=False`` builds the robot without its visual meshes (same dynamics, no rendering)."""
         self._config = config if config is not None else CartPushingConfig()
         if not isinstance(self._config, CartPushingConfig):
             raise TypeError(f"config must be a CartPushingConfig, got {type(self._config).__name__}")
-        super().__init__(arena=make_floor(), physics_config=physics_config)
+        super().__init__(arena=make_floor(), physics_config=physics_config, render_meshes=render_meshes)
         self._cart = ShoppingCart()
         self._arena.add_free_entity(self._cart)
         self._cart.handle.condim = HANDLE_CONDIM
