@@ -401,3 +401,17 @@ def test_bad_acc_refresh_is_named():
     with pytest.raises(ValueError, match="acc_refresh=None"):
         env.acc_refresh = None
     env.close()
+
+
+def test_fast_path_reset_refuses_composers_step_until_composer_resets():
+    """After a fast-path reset composer's observation buffers are stale: its own step() says so."""
+    env = make_locomotion_env(2, terrain="flat", render_meshes=False, seed=SEED)
+    env.reset()
+    env.reset()  # the second reset takes the fast path (the first binds it)
+    composer_env = env.base_env.composer_envs[0]
+    action = layout.default_action()
+    with pytest.raises(RuntimeError, match="fast path"):
+        composer_env.step(action)
+    first = composer_env.reset()
+    assert composer_env.step(action).observation["observation"].shape == first.observation["observation"].shape
+    env.close()

@@ -221,6 +221,29 @@ def test_randomization_changes_model_within_ranges_every_reset():
     assert len({d[0] for d in draws}) == 3 and len({d[1] for d in draws}) == 3 and len({d[2] for d in draws}) == 3
 
 
+def test_one_mass_binding_draws_what_one_binding_per_body_draws():
+    """The randomizer binds every body's mass at once; dm_control's per-body bindings give the same masses."""
+    from dm_control.composer import variation
+    from dm_control.composer.variation import distributions, noises
+
+    masses = []
+    for binding in ("all bodies", "per body"):
+        env = _env(_config(), seed=3)  # not reset: nominal masses
+        task: LocomotionTask = env.task
+        bodies = task.robot.mjcf_model.find_all("body")
+        variator = task._randomizer._mass_variator
+        if binding == "per body":
+            low, high = task.config.randomization.link_mass_scale
+            variator = variation.PhysicsVariator()
+            for body in bodies:
+                variator.bind_attributes(body, mass=noises.Multiplicative(distributions.Uniform(low, high)))
+        nominal = np.array(env.physics.bind(bodies).mass)
+        variator.apply_variations(env.physics, np.random.RandomState(11))
+        masses.append(np.array(env.physics.bind(bodies).mass))
+        assert not np.array_equal(masses[-1][nominal > 0], nominal[nominal > 0])
+    assert np.array_equal(masses[0], masses[1])
+
+
 def test_restitution_mapping():
     assert restitution_to_dampratio(0.0) == pytest.approx(1.0, abs=1e-3)
     zeta = float(restitution_to_dampratio(0.2))

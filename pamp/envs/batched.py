@@ -98,12 +98,14 @@ class FastComposerEnvironment(composer.Environment):
                 or not composer_environment._callable_is_trivial(task.initialize_episode_mjcf)):
             self._mjcf_never_compiled = False
         self._observables: list[Callable[[], np.ndarray]] = []
+        self._sizing_observables: list[Callable[[], np.ndarray]] = []
         self._observation_names: tuple[str, ...] = ()
         self._fast = False
         self._divergent = False
         self._observations_stale = False
         self._acc_refresh = True
         self._acc_capture: _AccStageCapture | None = None
+        self._updater_current = True  # whether composer's observation buffers match the physics
 
     @property
     def acc_refresh(self) -> bool:
@@ -123,16 +125,65 @@ class FastComposerEnvironment(composer.Environment):
         return self._reset_next_step
 
     def reset_into(self, outputs: Sequence[np.ndarray]) -> None:
-        """``reset()``, with the first observation written into ``outputs``."""
+        """``reset()``, with the first observation written into ``outputs``.
+
+        On the fast path (after a first composer reset, no recompile) this is composer's reset
+        without two costs that the fast step does not need: the observation updater's buffers (the
+        observables are called as the updater's reset calls them) and the ``mj_forward`` of the reset
+        state, which the one after ``initialize_episode`` supersedes (a reader in between recomputes
+        it lazily). Bit-identical (tests/test_batched_env.py).
+        """
+        if self._fast and not (self._recompile_mjcf_every_episode or self._mjcf_never_compiled):
+            self._fast_reset()
+            for output, observe in zip(outputs, self._observables):
+                output[...] = observe()
+            return
         timestep = self.reset()
         for output, value in zip(outputs, timestep.observation.values()):
             output[...] = value
         self._bind_fast_path()
 
+    def _fast_reset(self) -> None:
+        """``composer.Environment._reset_attempt`` for the fast path (see :meth:`reset_into`)."""
+        if self._fixed_initial_state:
+            self._random_state.set_state(self._fixed_random_state)
+        physics = self._physics
+        mujoco.mj_resetData(self._model, self._data)
+        # Physics.reset_context runs mj_forward after the reset and after the hooks, both with the
+        # actuation disabled; the first only matters to a reader before the hooks' writes, which
+        # the dirty flag serves with the same recompute.
+        with physics.model.disable("actuation"):
+            physics.mark_as_dirty()
+            self._hooks.initialize_episode(self._physics_proxy, self._random_state)
+            physics.forward()  # reset_context's second forward (whose errors it does not swallow either)
+        # composer's Updater.reset evaluates every observable without an array spec once to size its
+        # buffer, then once more for the first observation: the same calls, in the same order, so that
+        # observables with side effects (noise draws) leave the random state as composer does.
+        with physics.suppress_physics_errors():
+            for observe in self._sizing_observables:
+                observe()
+        self._updater_current = False  # composer's buffers still hold the last episode's observations
+        self._reset_next_step = False
+
+    def reset(self) -> Any:
+        """``composer.Environment.reset`` (rebuilds the observation buffers that ``step`` reads)."""
+        timestep = super().reset()
+        self._updater_current = True
+        return timestep
+
+    def step(self, action):
+        """``composer.Environment.step``; refused after a fast-path reset, whose buffers were not rebuilt."""
+        if not self._updater_current:
+            raise RuntimeError("this environment was reset by BatchedComposerEnv's fast path: step it through "
+                               "begin_step/simulate/finish_step, or reset() it before composer's step()")
+        return super().step(action)
+
     def _bind_fast_path(self) -> None:
         """Caches the observable callables and MuJoCo handles of the current episode."""
         enabled = self._observation_updater._enabled_structure
         self._observables = [item.observation_callable for item in enabled.values()]
+        self._sizing_observables = [item.observation_callable for item in enabled.values()
+                                    if item.observable.array_spec is None]
         self._observation_names = tuple(enabled)
         default_schedule = all(
             item.update_interval == composer_updater.DEFAULT_UPDATE_INTERVAL
