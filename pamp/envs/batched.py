@@ -243,9 +243,11 @@ class FastComposerEnvironment(composer.Environment):
         model, data, warnings, before = self._model, self._data, self._warnings, self._warnings_before
         capture = self._acc_capture
         last = self._n_sub_steps - 1
+        # One snapshot serves every substep's check: the counters only grow, and the loop stops at
+        # the first substep that raised one, as composer's per-substep check does.
+        np.copyto(before, warnings)
         try:
             for substep in range(self._n_sub_steps):
-                np.copyto(before, warnings)
                 mujoco.mj_step2(model, data)
                 if capture is not None and substep == last:
                     capture.capture()

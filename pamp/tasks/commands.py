@@ -56,7 +56,13 @@ class LocomotionCommand:
     @property
     def speed(self) -> float:
         """Commanded planar speed."""
-        return float(np.linalg.norm(self.lin_vel))
+        return float(planar_speed(self.lin_vel))
+
+
+def planar_speed(lin_vel: np.ndarray) -> np.ndarray:
+    """``|v|`` of planar velocities ``(..., 2)``: elementwise, so one env and a batch round alike."""
+    lin_vel = np.asarray(lin_vel, dtype=np.float64)
+    return np.hypot(lin_vel[..., 0], lin_vel[..., 1])
 
 
 def sample_command(config: CommandConfig, yaw: float, rng: np.random.RandomState) -> LocomotionCommand:
@@ -71,7 +77,8 @@ def sample_command(config: CommandConfig, yaw: float, rng: np.random.RandomState
     )
 
 
-def heading_yaw_rate(config: CommandConfig, heading_target: float, yaw: float) -> float:
-    """The yaw-rate command that corrects the heading error."""
-    error = float(wrap_angle(heading_target - yaw))
-    return float(np.clip(config.heading_stiffness * error, -config.max_yaw_rate, config.max_yaw_rate))
+def heading_yaw_rate(config: CommandConfig, heading_target: float | np.ndarray, yaw: float | np.ndarray):
+    """The yaw-rate command that corrects the heading error (a float, or an array for arrays of envs)."""
+    error = wrap_angle(np.asarray(heading_target, dtype=np.float64) - yaw)
+    rate = np.clip(config.heading_stiffness * error, -config.max_yaw_rate, config.max_yaw_rate)
+    return float(rate) if rate.ndim == 0 else rate

@@ -21,7 +21,7 @@ from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
 from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, contact_between, set_ground_collision
-from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, sample_command
+from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout
 from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
@@ -320,8 +320,8 @@ class LocomotionTask(RobotTask):
     # Every per-step quantity is computed by a ``*_batch`` function over N envs (leading axis); the
     # single-env methods call them with N = 1. numpy's elementwise ufuncs and last-axis sums give
     # the same bits for a row whatever the batch size, so both paths agree exactly (checked by
-    # tests/test_batched_env.py); vector norms stay per env (np.linalg.norm of a 1-d vector is a
-    # BLAS dot product, which rounds differently from a batched sum of squares).
+    # tests/test_batched_env.py); vector norms are row sums of squares (``row_norms``), not
+    # np.linalg.norm, whose 1-d BLAS dot product rounds differently.
     def _yaw_rate_command(self, physics: mjcf.Physics) -> float:
         yaw = float(yaw_from_rotation(self._robot.base_rotation(physics)))
         return heading_yaw_rate(self._config.commands, self._command.heading, yaw)
@@ -344,10 +344,8 @@ class LocomotionTask(RobotTask):
             **robot_state_batch(tasks, robot),
             "yaw": yaw,
             "heading_error": wrap_angle(headings - yaw),
-            "yaw_rate_cmd": np.array([
-                heading_yaw_rate(task._config.commands, heading, yaw_k)
-                for task, heading, yaw_k in zip(tasks, headings.tolist(), yaw.tolist())
-            ]),
+            # Batched tasks share one config (batched_after_step checks it).
+            "yaw_rate_cmd": np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, headings, yaw)),
             "base_height": robot.base_position[:, 2] - ground,
             "robot": robot,
         }
@@ -467,10 +465,7 @@ class LocomotionTask(RobotTask):
         yaw = yaw_from_rotation(robot.rotation)
         heading_error = wrap_angle(commands.heading - yaw)
         if yaw_rate_cmd is None:
-            yaw_rate_cmd = np.array([
-                heading_yaw_rate(task._config.commands, heading, yaw_k)
-                for task, heading, yaw_k in zip(tasks, commands.heading.tolist(), yaw.tolist())
-            ])
+            yaw_rate_cmd = np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, commands.heading, yaw))
         return {
             **proprioception_parts(tasks, robot),
             "lin_vel_cmd": commands.lin_vel,
@@ -605,7 +600,7 @@ class _CommandBatch:
             heading=np.array([c.heading for c in commands], dtype=np.float64),
             ee_pos=np.stack([c.ee_pos for c in commands]),
             ee_quat=np.stack([c.ee_quat for c in commands]),
-            speed=np.array([c.speed for c in commands]),
+            speed=planar_speed(np.stack([c.lin_vel for c in commands])),
         )
 
 
@@ -646,14 +641,18 @@ def tracking_terms(
     }
 
 
+def row_norms(vectors: np.ndarray) -> np.ndarray:
+    """Euclidean norm of each row of ``(N, d)``: a sum over each row alone, so any N rounds alike."""
+    return np.sqrt(np.sum(vectors * vectors, axis=-1))
+
+
 def tracking_metrics(tracking: TrackingBatch) -> dict[str, np.ndarray]:
     """The paper's evaluation errors (:data:`TRACKING_METRICS`), (N,) each."""
-    # Norms per env: np.linalg.norm of one vector rounds differently from a batched sum of squares.
     return {
-        "lin_vel_error": np.array([np.linalg.norm(error) for error in tracking.lin_vel_cmd - tracking.lin_vel]),
+        "lin_vel_error": row_norms(tracking.lin_vel_cmd - tracking.lin_vel),
         "ang_vel_error": np.abs(tracking.yaw_rate_cmd - tracking.yaw_rate),
         "heading_error": np.abs(tracking.heading_error),
-        "ee_pos_error": np.array([np.linalg.norm(error) for error in tracking.ee_pos_cmd - tracking.ee_pos]),
+        "ee_pos_error": row_norms(tracking.ee_pos_cmd - tracking.ee_pos),
         "ee_ori_error": quat_distance(tracking.ee_quat_cmd, tracking.ee_quat),
     }
 
@@ -732,11 +731,12 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
     if not first._config.observation_noise:
         return layout_.assemble(parts)
     # Each env draws from its own random state, in the single-env order: heading, then the vector.
-    heading_draws = np.empty(len(tasks))
-    vector_draws = np.empty((len(tasks), layout_.size))
+    # One call per env: RandomState.uniform(size=1 + n) gives the numbers of uniform() then uniform(size=n).
+    size = layout_.size
+    draws = np.empty((len(tasks), 1 + size))
     for k, task in enumerate(tasks):
-        heading_draws[k] = task._random.uniform(-1, 1)
-        vector_draws[k] = task._random.uniform(-1.0, 1.0, size=layout_.size)
+        draws[k] = task._random.uniform(-1.0, 1.0, size=1 + size)
+    heading_draws, vector_draws = draws[:, 0], draws[:, 1:]
     # The heading command is noised as an angle, before its sine/cosine encoding.
     heading = parts["heading_cmd"]
     angle = np.arctan2(heading[:, 0], heading[:, 1]) + heading_draws * first._heading_noise

@@ -31,6 +31,8 @@ leaves the encoding open, and the 2-d encoding is what makes the total 77.
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -54,7 +56,7 @@ class ObservationLayout:
 
     components: tuple[ObservationComponent, ...]
 
-    @property
+    @functools.cached_property
     def size(self) -> int:
         """Total length of the vector."""
         return sum(c.size for c in self.components)
