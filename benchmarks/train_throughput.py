@@ -464,22 +464,24 @@ class HalfEnvs:
     terrain: str
     physics: str
     seed: int
+    acc_refresh: bool
     raw: RawPhysics
 
     @classmethod
-    def build(cls, num_envs: int, terrain: str, physics: str, seed: int) -> "HalfEnvs":
+    def build(cls, num_envs: int, terrain: str, physics: str, seed: int, acc_refresh: bool) -> "HalfEnvs":
         """Builds each half once in this process to copy its models, then closes it."""
         parts = []
         for w in range(MULTISYNC_WORKERS):
             half = ReferenceEnv.build("locomotion", num_envs // MULTISYNC_WORKERS, terrain, physics, seed + w)
             half.env.close()
             parts.append(half.raw)
-        return cls(num_envs, terrain, physics, seed, RawPhysics.concatenate(parts))
+        return cls(num_envs, terrain, physics, seed, acc_refresh, RawPhysics.concatenate(parts))
 
     def factories(self, layout: str) -> list[Callable[[], EnvBase]]:
         """One env factory per worker."""
         return [functools.partial(make_stage_env, "locomotion", self.num_envs // MULTISYNC_WORKERS, layout,
-                                  self.terrain, self.physics, self.seed + w) for w in range(MULTISYNC_WORKERS)]
+                                  self.terrain, self.physics, self.seed + w, self.acc_refresh)
+                for w in range(MULTISYNC_WORKERS)]
 
 
 def run(
@@ -518,19 +520,23 @@ def run(
     configs = {m: recipe_config(num_envs=num_envs, steps_per_env=steps_per_env, minibatches=m, terrain=terrain,
                                 physics=physics, seed=seed) for m in minibatch_counts}
     first = configs[minibatch_counts[0]]
+    acc_refresh = first.env.acc_refresh  # the recipe's (config_reference.toml [env])
     report: dict = {"num_envs": num_envs, "steps_per_env": steps_per_env, "iterations": iterations, "warmup": warmup,
-                    "epochs": first.loss.ppo_epochs, "terrain": terrain, "results": [], "collection_split_ms": {}}
+                    "epochs": first.loss.ppo_epochs, "terrain": terrain, "acc_refresh": acc_refresh, "results": [],
+                    "collection_split_ms": {}}
     print(f"# train throughput: {num_envs} envs x {steps_per_env} steps per iteration, {iterations} timed iterations "
           f"(+{warmup} warm-up), {first.loss.ppo_epochs} epochs, MLPs {list(first.model.actor_hidden_sizes)}, "
-          f"{terrain} terrain, {format_load(load_average())}", file=out, flush=True)
+          f"{terrain} terrain, acc refresh {'on' if acc_refresh else 'off'} (the recipe's), {format_load(load_average())}",
+          file=out, flush=True)
     print(f"building {num_envs} envs ...", file=out, flush=True)
     reference = ReferenceEnv.build("locomotion", num_envs, terrain, physics, seed)
     raw = reference.raw
     halves = None  # the multisync workers' envs, built when first needed
     for layout in layouts:
-        env = reference.env_for(layout, out)
+        env = reference.env_for(layout, out, acc_refresh=acc_refresh)
         # The async worker builds the same envs (same seed: same tasks, terrain, randomization).
-        make_env = functools.partial(make_stage_env, "locomotion", num_envs, layout, terrain, physics, seed)
+        make_env = functools.partial(make_stage_env, "locomotion", num_envs, layout, terrain, physics, seed,
+                                     acc_refresh)
         try:
             for loop, threads, minibatches, minibatch_layout, update_dtype, adam, switch_interval in itertools.product(
                 loops, torch_threads, minibatch_counts, minibatch_layouts, update_dtypes, adams, switch_intervals
@@ -542,7 +548,7 @@ def run(
                                         update_dtype, adam)
                 if loop == "multisync":
                     if halves is None:
-                        halves = HalfEnvs.build(num_envs, terrain, physics, seed)
+                        halves = HalfEnvs.build(num_envs, terrain, physics, seed, acc_refresh)
                     make_envs, loop_raw = halves.factories(layout), halves.raw
                 else:
                     make_envs, loop_raw = [make_env], raw
