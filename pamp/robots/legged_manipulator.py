@@ -361,12 +361,13 @@ class LeggedManipulator(composer.Entity):
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
             indices = robot._indices(env_physics)
             data = robot._synced(env_physics)
-            np.take(data.qpos, indices.joint_qpos, out=qpos[k])
-            np.take(data.qvel, indices.joint_dof, out=qvel[k])
+            # ndarray.take, not np.take: the same gather without numpy's Python-level dispatch.
+            data.qpos.take(indices.joint_qpos, out=qpos[k])
+            data.qvel.take(indices.joint_dof, out=qvel[k])
             xmat[k] = data.xmat[indices.base]
             xpos[k] = data.xpos[indices.base]
-            np.take(data.sensordata, indices.sensors, out=sensors[k])
-            np.take(data.actuator_force, indices.actuators, out=torque[k])
+            data.sensordata.take(indices.sensors, out=sensors[k])
+            data.actuator_force.take(indices.actuators, out=torque[k])
         columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
         return RobotStateBatch(
             qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque, **columns
