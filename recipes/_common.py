@@ -224,7 +224,7 @@ class ModelConfig:
             raise ValueError(f"model.init_action_std={self.init_action_std} must be positive")
         if not self.observation_clip > 0:
             raise ValueError(f"model.observation_clip={self.observation_clip} must be positive")
-        if not all(0 < bound <= 1 for bound in self.leg_action_bound):
+        if len(self.leg_action_bound) != 3 or not all(0 < bound <= 1 for bound in self.leg_action_bound):
             raise ValueError(f"model.leg_action_bound={list(self.leg_action_bound)} must lie in (0, 1] "
                              f"(hip, thigh, calf)")
 

@@ -415,3 +415,39 @@ def test_fast_path_reset_refuses_composers_step_until_composer_resets():
     first = composer_env.reset()
     assert composer_env.step(action).observation["observation"].shape == first.observation["observation"].shape
     env.close()
+
+
+def test_fast_path_reset_falls_back_when_observables_change_and_keeps_reset_forward_unless_opted_in(monkeypatch):
+    """The fast reset runs only while the observables are those it was bound with; the reset state's forward is
+    skipped only for tasks that read through bindings."""
+    env = make_locomotion_env(2, terrain="flat", render_meshes=False, seed=SEED)
+    composer_env = env.base_env.composer_envs[0]
+    calls = {"fast": 0, "composer": 0, "reset_context": 0}
+    fast, composer_reset = FastComposerEnvironment._fast_reset, FastComposerEnvironment.reset
+
+    def counting(kind, method, owner=composer_env):
+        def wrapped(self, *args):
+            if self is owner:
+                calls[kind] += 1
+            return method(self, *args)
+        return wrapped
+
+    monkeypatch.setattr(FastComposerEnvironment, "_fast_reset", counting("fast", fast))
+    monkeypatch.setattr(FastComposerEnvironment, "reset", counting("composer", composer_reset))
+    env.reset()
+    env.reset()
+    assert calls == {"fast": 1, "composer": 1, "reset_context": 0}
+    # A corruptor added between episodes: composer's reset (which applies it), then the fast path again.
+    observable = composer_env.task.observables["commands/lin_vel"]
+    observable.corruptor = lambda value, random_state: value
+    env.reset()
+    assert calls["composer"] == 2 and calls["fast"] == 1
+    env.reset()
+    assert calls["fast"] == 2
+    # A task that does not promise binding-only reads keeps Physics.reset_context (both forwards).
+    physics = composer_env._physics  # composer hands out a weak proxy; the class is the real one's
+    monkeypatch.setattr(LocomotionTask, "RESET_READS_THROUGH_BINDINGS", False)
+    monkeypatch.setattr(type(physics), "reset_context", counting("reset_context", type(physics).reset_context, physics))
+    env.reset()
+    assert calls["fast"] == 3 and calls["reset_context"] == 1
+    env.close()

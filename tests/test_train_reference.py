@@ -259,6 +259,8 @@ def test_leg_action_bound_shrinks_only_the_leg_joints_of_the_policy_box():
         assert box.high[index].item() == pytest.approx(1.0 + fraction), name
     with pytest.raises(ValueError, match=r"leg_action_bound=\[0.5, 1.5, 0.5\]"):
         dataclasses.replace(config, leg_action_bound=(0.5, 1.5, 0.5))
+    with pytest.raises(ValueError, match=r"leg_action_bound=\[0.5, 0.5\]"):
+        dataclasses.replace(config, leg_action_bound=(0.5, 0.5))
 
 
 def test_gaussian_kl_matches_torch_distributions():

@@ -105,7 +105,9 @@ class FastComposerEnvironment(composer.Environment):
         self._observations_stale = False
         self._acc_refresh = True
         self._acc_capture: _AccStageCapture | None = None
-        self._updater_current = True  # whether composer's observation buffers match the physics
+        # False after a fast-path reset: composer's buffers then hold the previous episode's values.
+        self._updater_current = True
+        self._bound_signature: tuple | None = None  # _observables_signature() when the fast path was bound
 
     @property
     def acc_refresh(self) -> bool:
@@ -127,13 +129,19 @@ class FastComposerEnvironment(composer.Environment):
     def reset_into(self, outputs: Sequence[np.ndarray]) -> None:
         """``reset()``, with the first observation written into ``outputs``.
 
-        On the fast path (after a first composer reset, no recompile) this is composer's reset
-        without two costs that the fast step does not need: the observation updater's buffers (the
-        observables are called as the updater's reset calls them) and the ``mj_forward`` of the reset
-        state, which the one after ``initialize_episode`` supersedes (a reader in between recomputes
-        it lazily). Bit-identical (tests/test_batched_env.py).
+        On the fast path (after a first composer reset, no recompile, the same observables enabled with
+        the same schedules) this is composer's reset without the observation updater's buffers, which
+        the fast step does not read: the observables are called as the updater's reset calls them, so
+        the random state advances alike. A task whose ``initialize_episode`` reads derived quantities
+        only through ``physics.bind`` (task class attribute ``RESET_READS_THROUGH_BINDINGS``, set by
+        pamp's robot tasks) also skips the ``mj_forward`` of the freshly reset state: the physics is
+        marked dirty instead, so a binding read recomputes what that forward would have given (raw
+        ``physics.data`` reads would see ``mj_resetData``'s zeros). Bit-identical to composer's reset
+        for such tasks (tests/test_batched_env.py). Unlike composer's ``reset``, the fast path makes
+        one attempt (composer retries an ``EpisodeInitializationError`` ``max_reset_attempts`` times).
         """
-        if self._fast and not (self._recompile_mjcf_every_episode or self._mjcf_never_compiled):
+        if (self._fast and not (self._recompile_mjcf_every_episode or self._mjcf_never_compiled)
+                and self._observables_signature() == self._bound_signature):
             self._fast_reset()
             for output, observe in zip(outputs, self._observables):
                 output[...] = observe()
@@ -148,22 +156,33 @@ class FastComposerEnvironment(composer.Environment):
         if self._fixed_initial_state:
             self._random_state.set_state(self._fixed_random_state)
         physics = self._physics
-        mujoco.mj_resetData(self._model, self._data)
-        # Physics.reset_context runs mj_forward after the reset and after the hooks, both with the
-        # actuation disabled; the first only matters to a reader before the hooks' writes, which
-        # the dirty flag serves with the same recompute.
-        with physics.model.disable("actuation"):
-            physics.mark_as_dirty()
+        if getattr(self._task, "RESET_READS_THROUGH_BINDINGS", False):
+            mujoco.mj_resetData(self._model, self._data)
+            physics.mark_as_dirty()  # stands in for reset_context's first forward
             self._hooks.initialize_episode(self._physics_proxy, self._random_state)
-            physics.forward()  # reset_context's second forward (whose errors it does not swallow either)
+            with physics.model.disable("actuation"):
+                physics.forward()  # reset_context's second forward (whose errors it does not swallow either)
+        else:
+            with physics.reset_context():
+                self._hooks.initialize_episode(self._physics_proxy, self._random_state)
         # composer's Updater.reset evaluates every observable without an array spec once to size its
         # buffer, then once more for the first observation: the same calls, in the same order, so that
         # observables with side effects (noise draws) leave the random state as composer does.
         with physics.suppress_physics_errors():
             for observe in self._sizing_observables:
                 observe()
-        self._updater_current = False  # composer's buffers still hold the last episode's observations
+        self._updater_current = False
         self._reset_next_step = False
+
+    def _observables_signature(self) -> tuple:
+        """What composer's updater builds its schedule from: each observable, enabled or not, and its settings."""
+        structure = self._observation_updater._observables
+        dicts = structure if isinstance(structure, (list, tuple)) else (structure,)
+        return tuple(
+            (name, id(item), item.enabled, item.update_interval, item.delay, item.buffer_size, item.aggregator,
+             item.corruptor)
+            for observables in dicts for name, item in observables.items()
+        )
 
     def reset(self) -> Any:
         """``composer.Environment.reset`` (rebuilds the observation buffers that ``step`` reads)."""
@@ -173,7 +192,7 @@ class FastComposerEnvironment(composer.Environment):
 
     def step(self, action):
         """``composer.Environment.step``; refused after a fast-path reset, whose buffers were not rebuilt."""
-        if not self._updater_current:
+        if not self._updater_current and not self._reset_next_step:
             raise RuntimeError("this environment was reset by BatchedComposerEnv's fast path: step it through "
                                "begin_step/simulate/finish_step, or reset() it before composer's step()")
         return super().step(action)
@@ -182,6 +201,7 @@ class FastComposerEnvironment(composer.Environment):
         """Caches the observable callables and MuJoCo handles of the current episode."""
         enabled = self._observation_updater._enabled_structure
         self._observables = [item.observation_callable for item in enabled.values()]
+        self._bound_signature = self._observables_signature()
         self._sizing_observables = [item.observation_callable for item in enabled.values()
                                     if item.observable.array_spec is None]
         self._observation_names = tuple(enabled)
@@ -243,8 +263,8 @@ class FastComposerEnvironment(composer.Environment):
         model, data, warnings, before = self._model, self._data, self._warnings, self._warnings_before
         capture = self._acc_capture
         last = self._n_sub_steps - 1
-        # One snapshot serves every substep's check: the counters only grow, and the loop stops at
-        # the first substep that raised one, as composer's per-substep check does.
+        # One snapshot serves every substep's check: the loop stops at the first substep whose
+        # counters rose above it, as composer's per-substep check does.
         np.copyto(before, warnings)
         try:
             for substep in range(self._n_sub_steps):

@@ -65,6 +65,11 @@ class BatchedStepOutput:
 class RobotTask(composer.Task):
     """Base task: the legged manipulator in an arena, actions are normalized PD targets (19)."""
 
+    #: ``initialize_episode`` (and every entity's) reads derived quantities (poses, sensors) only through
+    #: ``physics.bind`` or the robot's readers, which recompute a dirty physics: the batched env's fast
+    #: reset may then skip the forward of the freshly reset state (``FastComposerEnvironment.reset_into``).
+    RESET_READS_THROUGH_BINDINGS: bool = True
+
     def __init__(
         self,
         arena: composer.Arena | None = None,
