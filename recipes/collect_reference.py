@@ -90,7 +90,8 @@ def collect(
     policy = load_policy(checkpoint)
 
     start = time.perf_counter()
-    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(), seed=seed)
+    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(), seed=seed,
+                              render_meshes=False)  # never rendered; same dynamics bit for bit
     env.append_transform(StepCounter())
     steps_per_batch = min(steps_per_batch, steps_per_env)
     total_frames = num_envs * steps_per_batch * -(-steps_per_env // steps_per_batch)

@@ -125,7 +125,8 @@ def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: s
     config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length)
     if terrain == "rough":
         config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
-    return make_locomotion_env(num_envs, terrain=terrain, physics=physics, config=config, seed=seed)
+    # Never rendered: without the visual meshes (same dynamics bit for bit, ~16 instead of ~85 MB per env).
+    return make_locomotion_env(num_envs, terrain=terrain, physics=physics, config=config, seed=seed, render_meshes=False)
 
 
 @torch.no_grad()
