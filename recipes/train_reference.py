@@ -9,7 +9,9 @@ Usage::
 Hyper-parameters (``config_reference.toml``): the paper's PPO learning rate 1e-4, discount 0.99,
 clipping 0.2 and [512, 256, 128] actor and critic MLPs; the paper does not give the rest, which
 follow rsl_rl's legged_gym PPO defaults (GAE lambda 0.95, 5 epochs, 4 minibatches, 24 steps per
-env per iteration, entropy 0.01, value loss 1.0 with value clipping, gradient norm 1.0).
+env per iteration, value loss 1.0 with value clipping, gradient norm 1.0, the KL-adaptive learning
+rate). The config's comments give each departure and the run that motivated it (entropy 0.005, a
+softer lin-vel kernel, the policy's leg-action bound, 64 envs, no acceleration-stage refresh).
 
 Each iteration: a ``[num_envs, steps_per_env]`` batch from a TorchRL ``Collector`` (the
 single-process synchronous collector, TorchRL's former ``SyncDataCollector``), GAE once, then
