@@ -231,8 +231,8 @@ def test_adaptive_learning_rate_follows_the_kl():
         train_reference.OptimSection(lr=1e-4, lr_schedule="cosine", desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0)
 
 
-def test_shipped_session1_checkpoint_resumes_only_with_its_own_config():
-    shipped = RECIPES.parent / "checkpoints" / "reference" / "policy.pt"
+def test_session1_checkpoint_resumes_only_with_its_own_config():
+    shipped = RECIPES.parent / "checkpoints" / "reference_session1" / "policy.pt"
     saved = train_reference.with_legacy_defaults(load_checkpoint(shipped)["meta"]["config"])
     assert saved["task"]["lin_vel_tracking_sharpness"] == 16.0 and saved["optim"]["lr_schedule"] == "fixed"
     session1 = load_config(RECIPES / "config_reference_session1.toml", train_reference.ReferenceTrainConfig)
@@ -245,6 +245,22 @@ def test_shipped_session1_checkpoint_resumes_only_with_its_own_config():
     policy_box = load_policy(shipped).actor.spec["action"].space
     assert torch.equal(policy_box.low, -torch.ones(layout.NUM_ACTIONS))
     assert torch.equal(policy_box.high, torch.ones(layout.NUM_ACTIONS))
+
+
+def test_shipped_reference_resumes_with_the_current_config_and_acts_within_its_leg_bound():
+    shipped = RECIPES.parent / "checkpoints" / "reference" / "policy.pt"
+    checkpoint = load_checkpoint(shipped)
+    saved = train_reference.with_legacy_defaults(checkpoint["meta"]["config"])
+    current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
+    train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source="current")
+    assert checkpoint["meta"]["segment_boundary"]  # an interval checkpoint: a resume repeats the run exactly
+    bound = torch.tensor(saved["model"]["leg_action_bound"] * 4 + [1.0] * 7)
+    policy_box = load_policy(shipped).actor.spec["action"].space
+    assert torch.equal(policy_box.high, bound) and torch.equal(policy_box.low, -bound)
+    card = json.loads((shipped.parent / "policy.json").read_text())
+    assert card["env_steps"] == checkpoint["meta"]["env_steps"] and card["iterations"] == checkpoint["meta"]["iterations"]
+    for terrain in ("flat", "rough"):
+        assert card["evaluation"]["results_mean_ci95"][terrain]["episodes"] >= 500
 
 
 def test_leg_action_bound_shrinks_only_the_leg_joints_of_the_policy_box():
