@@ -208,6 +208,9 @@ class ModelConfig:
     critic_hidden_sizes: tuple[int, ...]
     activation: str  # a name of ACTIVATIONS
     init_action_std: float  # initial pre-tanh std of the TanhNormal policy
+    #: Floor of the pre-tanh std (the scale is clamped to it): keeps PPO exploring where the entropy would
+    #: collapse (session-4 run v7). 1e-4 is TensorDict's default, what checkpoints before it ran with.
+    min_action_std: float
     observation_clip: float  # normalized observations are clipped to +-this
     #: The policy's leg actions are bounded to +-this (hip, thigh, calf) inside the env's [-1, 1]
     #: box, i.e. PD targets within bound x ``layout.ACTION_SCALE`` of the default pose; 1 = the whole box.
@@ -222,6 +225,9 @@ class ModelConfig:
             raise ValueError(f"model.activation={self.activation!r}; valid: {sorted(ACTIVATIONS)}")
         if not self.init_action_std > 0:
             raise ValueError(f"model.init_action_std={self.init_action_std} must be positive")
+        if not 0 < self.min_action_std <= self.init_action_std:
+            raise ValueError(f"model.min_action_std={self.min_action_std} must lie in (0, init_action_std="
+                             f"{self.init_action_std}]")
         if not self.observation_clip > 0:
             raise ValueError(f"model.observation_clip={self.observation_clip} must be positive")
         if len(self.leg_action_bound) != 3 or not all(0 < bound <= 1 for bound in self.leg_action_bound):
@@ -246,7 +252,7 @@ class ModelConfig:
 
 
 #: ``[model]`` settings that checkpoints written before them predate, as those checkpoints ran.
-MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0]}
+MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0], "min_action_std": 1e-4}
 
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -340,7 +346,8 @@ def make_ppo_models(
     actor_net = nn.Sequential(
         MLP(in_features=observation_size, out_features=action_size, num_cells=list(config.actor_hidden_sizes),
             activation_class=activation),
-        AddStateIndependentNormalScale(action_size, scale_mapping="exp", init_value=math.log(config.init_action_std)),
+        AddStateIndependentNormalScale(action_size, scale_mapping="exp", init_value=math.log(config.init_action_std),
+                                       scale_lb=config.min_action_std),
     )
     actor = ProbabilisticActor(
         TensorDictSequential(

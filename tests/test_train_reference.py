@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import AddStateIndependentNormalScale
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from losses import ReferenceProvenance, ReferenceTransitions
@@ -263,6 +264,17 @@ def test_shipped_reference_resumes_with_the_current_config_and_acts_within_its_l
         assert card["evaluation"]["results_mean_ci95"][terrain]["episodes"] >= 500
 
 
+def test_min_action_std_floors_the_policy_scale():
+    config = load_config(RECIPES / "config_reference_std_floor.toml", train_reference.ReferenceTrainConfig).model
+    assert config.min_action_std == 0.2
+    models = _common.make_ppo_models(config, 77, _common.bounded_action_spec([-1.0] * 19, [1.0] * 19))
+    (scale_module,) = [m for m in models.actor.modules() if isinstance(m, AddStateIndependentNormalScale)]
+    with torch.no_grad():
+        scale_module.state_independent_scale.fill_(-10.0)  # std e^-10, as a collapsed policy would reach
+    scale = models.actor(TensorDict({"observation": torch.randn(3, 77)}, [3]))["scale"]
+    assert torch.allclose(scale, torch.full_like(scale, 0.2))
+
+
 def test_leg_action_bound_shrinks_only_the_leg_joints_of_the_policy_box():
     config = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig).model
     config = dataclasses.replace(config, leg_action_bound=(0.25, 0.5, 0.75))
@@ -456,6 +468,8 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     (f'base = "{SMOKE_CONFIG}"\n[task.command_curriculum]\niterations = [1, 2, 3]\n', TypeError,
      r"bad\.toml.*task\.command_curriculum\.iterations.*2 values"),
     (f'base = "{SMOKE_CONFIG}"\n[env]\nnum_workers = 3\n', ValueError, r"bad\.toml.*env\.num_workers=3.*num_envs=2"),
+    (f'base = "{SMOKE_CONFIG}"\n[model]\nmin_action_std = 0.8\n', ValueError,
+     r"bad\.toml: \[model\] model\.min_action_std=0\.8.*init_action_std=0\.5"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\nleg_action_bound = [0.5, 0.0, 0.5]\n', ValueError,
      r"bad\.toml: \[model\] model\.leg_action_bound=\[0\.5, 0\.0, 0\.5\]"),
 ]
