@@ -595,12 +595,13 @@ class _CommandBatch:
     def of(cls, tasks: Sequence["LocomotionTask"]) -> "_CommandBatch":
         """Stacks ``task.command`` of every task."""
         commands = [task._command for task in tasks]
+        lin_vel = np.stack([c.lin_vel for c in commands])
         return cls(
-            lin_vel=np.stack([c.lin_vel for c in commands]),
+            lin_vel=lin_vel,
             heading=np.array([c.heading for c in commands], dtype=np.float64),
             ee_pos=np.stack([c.ee_pos for c in commands]),
             ee_quat=np.stack([c.ee_quat for c in commands]),
-            speed=planar_speed(np.stack([c.lin_vel for c in commands])),
+            speed=planar_speed(lin_vel),
         )
 
 
