@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import operator
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Mapping, Sequence
@@ -63,6 +64,9 @@ __all__ = [
 ]
 
 _LOG = logging.getLogger(__name__)
+#: The observable settings composer's updater builds its schedule from (one C-level getter per observable).
+_OBSERVABLE_SETTINGS = operator.attrgetter("enabled", "update_interval", "delay", "buffer_size", "aggregator",
+                                           "corruptor")
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
 
 
@@ -178,10 +182,9 @@ class FastComposerEnvironment(composer.Environment):
         """What composer's updater builds its schedule from: each observable, enabled or not, and its settings."""
         structure = self._observation_updater._observables
         dicts = structure if isinstance(structure, (list, tuple)) else (structure,)
+        settings = _OBSERVABLE_SETTINGS
         return tuple(
-            (name, id(item), item.enabled, item.update_interval, item.delay, item.buffer_size, item.aggregator,
-             item.corruptor)
-            for observables in dicts for name, item in observables.items()
+            (name, id(item), settings(item)) for observables in dicts for name, item in observables.items()
         )
 
     def reset(self) -> Any:
@@ -264,15 +267,17 @@ class FastComposerEnvironment(composer.Environment):
         capture = self._acc_capture
         last = self._n_sub_steps - 1
         # One snapshot serves every substep's check: the loop stops at the first substep whose
-        # counters rose above it, as composer's per-substep check does.
+        # counters rose above it, as composer's per-substep check does. The counters only grow
+        # between resets, so "changed" is "rose": a bytes comparison, several times cheaper than numpy's.
         np.copyto(before, warnings)
+        snapshot = warnings.tobytes()
         try:
             for substep in range(self._n_sub_steps):
                 mujoco.mj_step2(model, data)
                 if capture is not None and substep == last:
                     capture.capture()
                 mujoco.mj_step1(model, data)
-                if (warnings > before).any():
+                if warnings.tobytes() != snapshot:
                     raise control.PhysicsError(_warning_message(warnings, before))
         except control.PhysicsError as error:
             if self._raise_exception_on_physics_error:
@@ -289,10 +294,10 @@ class FastComposerEnvironment(composer.Environment):
             capture.restore()
             physics._dirty = False  # the state is final: binding reads must not recompute it
         elif physics.is_dirty:
-            np.copyto(before, warnings)
+            # No substep warned, so ``before`` and ``snapshot`` still hold the current counters.
             mujoco.mj_forwardSkip(model, data, mujoco.mjtStage.mjSTAGE_VEL, 0)
             mujoco.mj_checkAcc(model, data)  # the rest of mj_forward (its pos/vel checks ran in mj_step1)
-            if (warnings > before).any():
+            if warnings.tobytes() != snapshot:
                 raise control.PhysicsError(_warning_message(warnings, before))
             physics._dirty = False  # what mjcf.Physics.forward() does after recomputing
 
@@ -410,7 +415,7 @@ class _AccStageCapture:
     def capture(self) -> None:
         """Copies the arrays out of ``data`` (call right after ``mj_step2``)."""
         data = self.data
-        np.take(data.sensordata, self.sensor_ids, out=self.sensors)
+        data.sensordata.take(self.sensor_ids, out=self.sensors)
         np.copyto(self.actuator_force, data.actuator_force)
         np.copyto(self.qacc, data.qacc)
 

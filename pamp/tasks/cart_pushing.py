@@ -817,7 +817,8 @@ class CartPushingTask(RobotTask):
             self._command_source.reset(self._cart_pose_message(physics))
         self._next_resample = 0.0
         self._update_command(physics, random_state)
-        self._ee_target = self._grasp_target_in_base(physics)
+        # The poses are those of _place_robot_and_cart's last mj_forward (only ctrl was written since).
+        self._ee_target = self._grasp_target_in_base(physics, kinematics_current=True)
         self._episode_started = True
 
     def _cache_ids(self, physics: mjcf.Physics) -> None:
@@ -839,6 +840,7 @@ class CartPushingTask(RobotTask):
             ),
             "cart_frame": int(bind(self._cart.cart_frame).element_id),
             "handle_site": int(bind(self._cart.handle_site).element_id),
+            "foot_geoms": np.array(bind(self._robot.foot_geoms).element_id),
             "cart_linvel": _sensor_slice(physics, self._cart.sensors["linear_velocity"]),
             "cart_angvel": _sensor_slice(physics, self._cart.sensors["angular_velocity"]),
             "foot_linvel": np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
@@ -940,11 +942,14 @@ class CartPushingTask(RobotTask):
         self._robot.set_velocity(
             physics, velocity=np.array([*draw.base_velocity_offset, 0.0]), angular_velocity=np.zeros(3)
         )
-        # Leg offsets move the feet: put the lowest foot exactly on the floor.
-        mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
-        foot_bottom = np.array(physics.bind(self._robot.foot_geoms).xpos)[:, 2] - np.array(
-            physics.bind(self._robot.foot_geoms).size
-        )[:, 0]
+        # Leg offsets move the feet: put the lowest foot exactly on the floor. The poses are read raw
+        # after mj_kinematics: a binding read would run a full mj_forward of this intermediate state
+        # (the robot may overlap the previous episode's cart: a costly contact solve), and every
+        # forward before the reset's last one is superseded by it.
+        model, data = physics.model.ptr, physics.data.ptr
+        mujoco.mj_kinematics(model, data)
+        feet = self._ids["foot_geoms"]
+        foot_bottom = data.geom_xpos[feet, 2] - model.geom_size[feet, 0]
         base_position = np.array([0.0, 0.0, stance.height - float(foot_bottom.min())])
         self._set_trunk_pose(physics, base_position, quat)
 
@@ -960,7 +965,7 @@ class CartPushingTask(RobotTask):
         self._cart.set_velocity(physics, velocity=np.zeros(3), angular_velocity=np.zeros(3))
         mujoco.mj_kinematics(physics.model.ptr, physics.data.ptr)
 
-        target_pos, target_quat = self._grasp_target_world(physics)
+        target_pos, target_quat = self._grasp_target_world(physics, kinematics_current=True)
         arm_qpos = self._solve_arm_ik(physics, target_pos, target_quat)
         self._close_jaws_on_handle(physics)
         mujoco.mj_forward(physics.model.ptr, physics.data.ptr)
@@ -976,14 +981,20 @@ class CartPushingTask(RobotTask):
         physics.bind(self._robot.actuators).ctrl = layout.action_to_joint_targets(self._holding_action)
 
     # -- grasp geometry -------------------------------------------------------------------------------
-    def _grasp_target_world(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
-        """Where the gripper tip site must be to hold the handle: world position and quaternion."""
-        position, quat = self._grasp_targets_world_batch([self], [physics])
+    def _grasp_target_world(
+        self, physics: mjcf.Physics, *, kinematics_current: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where the gripper tip site must be to hold the handle: world position and quaternion.
+
+        ``kinematics_current``: the caller has just computed the poses (``mj_kinematics``), so the
+        recompute that a dirty physics would otherwise get first is skipped.
+        """
+        position, quat = self._grasp_targets_world_batch([self], [physics], kinematics_current=kinematics_current)
         return position[0], quat[0]
 
     @staticmethod
     def _grasp_targets_world_batch(
-        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]
+        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], *, kinematics_current: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_grasp_target_world` of several envs: (N, 3) positions, (N, 4) quaternions."""
         count = len(tasks)
@@ -991,8 +1002,8 @@ class CartPushingTask(RobotTask):
         handle_quat = np.empty(4)
         for k, (task, env_physics) in enumerate(zip(tasks, physics)):
             task._cache_ids(env_physics)
-            # The recompute a binding read of the site pose would trigger (mjcf.Physics semantics).
-            data = LeggedManipulator._synced(env_physics)
+            # Else the recompute a binding read of the site pose would trigger (mjcf.Physics semantics).
+            data = env_physics.data.ptr if kinematics_current else LeggedManipulator._synced(env_physics)
             site = task._ids["handle_site"]
             position[k] = data.site_xpos[site]
             xmat[k] = data.site_xmat[site]
@@ -1001,17 +1012,20 @@ class CartPushingTask(RobotTask):
             mujoco.mju_mulQuat(quat[k], handle_quat, GRASP_QUAT)
         return position + GRASP_DEPTH * xmat[:, _X_AXIS], quat
 
-    def _grasp_target_in_base(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
-        """The EE command: the grasp pose on the handle in the trunk frame."""
-        position, quat = self._grasp_targets_in_base_batch([self], [physics])
+    def _grasp_target_in_base(
+        self, physics: mjcf.Physics, *, kinematics_current: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The EE command: the grasp pose on the handle in the trunk frame (``kinematics_current``: as
+        for :meth:`_grasp_target_world`)."""
+        position, quat = self._grasp_targets_in_base_batch([self], [physics], kinematics_current=kinematics_current)
         return position[0], quat[0]
 
     @classmethod
     def _grasp_targets_in_base_batch(
-        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]
+        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], *, kinematics_current: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_grasp_target_in_base` of several envs: (N, 3) positions, (N, 4) quaternions."""
-        position, quat = cls._grasp_targets_world_batch(tasks, physics)
+        position, quat = cls._grasp_targets_world_batch(tasks, physics, kinematics_current=kinematics_current)
         count = len(tasks)
         base_position, base_xmat, relative_quat = np.empty((count, 3)), np.empty((count, 9)), np.empty((count, 4))
         inverse = np.empty(4)
@@ -1036,6 +1050,7 @@ class CartPushingTask(RobotTask):
         q = np.array(layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)])
         jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
         site_quat, rotation_error = np.zeros(4), np.zeros(3)
+        damping = _IK_DAMPING**2 * np.eye(6)
         residual = np.inf
         for _ in range(_IK_ITERATIONS):
             data.qpos[qadr] = q
@@ -1050,7 +1065,7 @@ class CartPushingTask(RobotTask):
                 break
             mujoco.mj_jacSite(model, data, jacp, jacr, site)
             jac = np.vstack([jacp[:, dofadr], jacr[:, dofadr]])
-            step = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING**2 * np.eye(6), error)
+            step = jac.T @ np.linalg.solve(jac @ jac.T + damping, error)
             q = np.clip(q + step, lower, upper)
         if residual > _IK_MAX_RESIDUAL:
             raise RuntimeError(
