@@ -21,6 +21,7 @@ from pamp.envs import (
 )
 from pamp.envs.batched import FastComposerEnvironment
 from pamp.robots import LeggedManipulator, layout
+from pamp.robots.legged_manipulator import force_magnitudes
 from pamp.tasks.base import RobotTask
 from pamp.tasks.cart_pushing import (
     CartCommandConfig,
@@ -271,7 +272,7 @@ def test_parallel_env_matches_in_process_env():
 
 # -- acc_refresh=False: acceleration-stage quantities of the last substep -------------------------------------
 
-#: Output keys computed from acceleration-stage quantities (touch sensors, actuator forces): the only
+#: Output keys computed from acceleration-stage quantities (foot contact-force sensors, actuator forces): the only
 #: ones that may differ between the two acc_refresh modes.
 ACC_STAGE_KEYS = {
     ("robot", "foot_contact_force"), ("reward_terms", "torque"), ("reward_terms", "mechanical_power"),
@@ -281,9 +282,10 @@ _INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
 def _acc_stage(model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
-    """The acceleration-stage arrays the tasks read: touch sensors, actuator forces, qacc."""
-    touch = np.flatnonzero(model.sensor_type == mujoco.mjtSensor.mjSENS_TOUCH)
-    return {"touch": np.array(data.sensordata[model.sensor_adr[touch]]),
+    """The acceleration-stage arrays the tasks read: contact-force sensors, actuator forces, qacc."""
+    contact = np.flatnonzero(model.sensor_type == mujoco.mjtSensor.mjSENS_CONTACT)
+    entries = np.concatenate([np.arange(model.sensor_adr[i], model.sensor_adr[i] + model.sensor_dim[i]) for i in contact])
+    return {"foot_force": np.array(data.sensordata[entries]),
             "actuator_force": np.array(data.actuator_force), "qacc": np.array(data.qacc)}
 
 
@@ -300,7 +302,7 @@ def _replay(model: mujoco.MjModel, state: np.ndarray, ctrl: np.ndarray | None, s
 
 def test_without_acc_refresh_acc_stage_is_the_last_solver_pass():
     """acc_refresh=False: every step, resets between them included, gives the raw ``mj_step`` x4 positions,
-    and the touch sensors, actuator forces and qacc of its 4th substep's solve (not of the final state)."""
+    and the contact-force sensors, actuator forces and qacc of its 4th substep's solve (not of the final state)."""
     env = make_locomotion_env(2, config=CONFIG, seed=SEED, acc_refresh=False)
     assert env.base_env.acc_refresh is False
     composer_env = env.base_env.composer_envs[0]
@@ -325,8 +327,9 @@ def test_without_acc_refresh_acc_stage_is_the_last_solver_pass():
         np.testing.assert_array_equal(data.qvel, replay.qvel, err_msg=f"step {t}")
         for name, value in _acc_stage(model, replay).items():
             np.testing.assert_array_equal(_acc_stage(model, data)[name], value, err_msg=f"step {t}: {name}")
+        replay_forces = force_magnitudes(_acc_stage(model, replay)["foot_force"].reshape(-1, 3))
         torch.testing.assert_close(stepped["next", "robot", "foot_contact_force"][0],
-                                   torch.from_numpy(_acc_stage(model, replay)["touch"]).float(), rtol=0, atol=0)
+                                   torch.from_numpy(replay_forces).float(), rtol=0, atol=0)
         # The default mode's values are the final state's: another solve, so other numbers.
         mujoco.mj_forward(model, replay)
         assert not np.array_equal(_acc_stage(model, replay)["actuator_force"], data.actuator_force), t
@@ -360,7 +363,7 @@ def test_without_acc_refresh_only_acc_stage_outputs_differ(stage):
 
 
 def test_without_acc_refresh_standing_feet_carry_the_weight_and_lag_one_substep():
-    """A standing robot: the feet carry m g within 5 % (tests/test_robot.py's check), and the actuator
+    """A standing robot: the feet carry m g (tests/test_robot.py's check), and the actuator
     forces trail the default mode's by about one substep (a quarter of their change per control step)."""
     config = dataclasses.replace(CONFIG, episode_length=20.0, terrain=dataclasses.replace(CONFIG.terrain, flat=True))
     action = torch.as_tensor(layout.default_action(), dtype=torch.float32).expand(2, -1)
@@ -378,8 +381,10 @@ def test_without_acc_refresh_standing_feet_carry_the_weight_and_lag_one_substep(
             for k, (robot, env_physics) in enumerate(zip(robots, physics)):
                 mass = float(np.sum(env_physics.bind(robot.mjcf_model.find_all("body")).mass))
                 weight = mass * float(np.linalg.norm(env_physics.model.opt.gravity))
-                np.testing.assert_allclose(stepped["next", "robot", "foot_contact_force"][k].sum().item(), weight,
-                                           rtol=0.05, err_msg=f"env {k}")
+                # Net force magnitudes: their vertical parts carry m g, the friction that holds the splayed
+                # (randomized) stance adds a little, so the sum lies within [0.98, 1.1] m g.
+                total = stepped["next", "robot", "foot_contact_force"][k].sum().item()
+                assert 0.98 * weight <= total <= 1.1 * weight, (k, total, weight)
         env.close()
     torch.testing.assert_close(outputs[True]["observation"], outputs[False]["observation"], rtol=0, atol=0)
     lag = np.abs(torques[False] - torques[True])[40:]  # once standing (the first steps settle the robot)

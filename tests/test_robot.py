@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -124,6 +125,32 @@ def test_arm_weight_loads_trunk(training_robot):
     com_without_arm = np.array(physics.data.subtree_com[base_id])
     assert com_with_arm[2] - com_without_arm[2] > 0.02
     assert com_with_arm[0] - com_without_arm[0] > 0.01
+
+
+def test_foot_contact_force_is_the_net_contact_force_on_each_foot(training_robot):
+    """The foot force is the norm of the vector sum of the foot's contact forces (opposing contacts cancel)."""
+    robot, physics = training_robot
+    physics.reset()
+    robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
+    robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
+    physics.forward()
+    for _ in range(240):
+        robot.apply_action(physics, layout.default_action())
+        physics.step()
+    physics.forward()
+    model, data = physics.model.ptr, physics.data.ptr
+    feet = [int(i) for i in physics.bind(robot.foot_geoms).element_id]
+    net = np.zeros((len(feet), 3))
+    force = np.zeros(6)
+    for i in range(data.ncon):
+        contact = data.contact[i]
+        for k, foot in enumerate(feet):
+            if foot in (contact.geom1, contact.geom2):
+                mujoco.mj_contactForce(model, data, i, force)  # on geom2, in the contact frame
+                world = contact.frame.reshape(3, 3).T @ force[:3]
+                net[k] += world if contact.geom2 == foot else -world
+    assert (np.linalg.norm(net, axis=1) > 10.0).all()  # all four feet carry weight
+    np.testing.assert_allclose(robot.foot_contact_forces(physics), np.linalg.norm(net, axis=1), rtol=1e-9)
 
 
 def test_bad_actions_raise(training_robot):

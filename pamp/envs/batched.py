@@ -26,12 +26,12 @@ output TensorDict instead of in a ``DoubleToFloat`` pass.
 
 ``acc_refresh=False`` (opt-in, not composer-identical) skips the acceleration-stage recompute at
 the end of each control step (a full constraint solve, about a fifth of the physics cost). The
-acceleration-stage quantities the tasks read -- touch sensors (foot contact forces), actuator
+acceleration-stage quantities the tasks read -- foot contact-force sensors, actuator
 forces, ``qacc`` -- are then those of the last substep's solver pass, captured right after its
 ``mj_step2``, as IsaacGym/legged_gym report the forces of the last physics step; positions,
 velocities and kinematics still come from after the last ``mj_step1``, so the trajectory is the
 default mode's. ``data.efc_force`` (and ``mj_contactForce``) then no longer lines up with the contact
-list, which ``mj_step1`` rebuilt for the new positions: read contact forces from touch sensors.
+list, which ``mj_step1`` rebuilt for the new positions: read contact forces from sensors.
 """
 
 from __future__ import annotations
@@ -551,7 +551,7 @@ class BatchedComposerEnv(EnvBase):
 
     ``physics_threads > 1`` runs the physics substeps of the envs in that many threads.
     ``acc_refresh=False`` skips the acceleration-stage refresh at the end of each step (faster; the
-    touch sensors, actuator forces and ``qacc`` are then the last substep's, see the module
+    contact-force sensors, actuator forces and ``qacc`` are then the last substep's, see the module
     docstring); the default ``True`` is bit-identical to composer.
     ``packed=True`` emits every observation in one ``"packed_observation"`` tensor (N, D), the
     transport format of ``ParallelEnv`` workers (:class:`UnpackObservations` restores the keys).

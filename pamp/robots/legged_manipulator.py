@@ -33,9 +33,6 @@ ARM_JOINT_ARMATURE = 0.01
 #: Go2 trunk and head collision geoms: touching the ground with these ends an episode.
 _TRUNK_GEOM_COUNT = 3  # Menagerie's base body: trunk box, head cylinder, head sphere
 
-# Touch-sensor sphere around each foot (Menagerie foot: radius 0.022 at (-0.002, 0, -0.213) in the calf).
-_FOOT_SITE_POS = (-0.002, 0.0, -0.213)
-_FOOT_SITE_RADIUS = 0.03
 
 
 def _strip_for_attachment(model: mjcf.RootElement) -> None:
@@ -110,12 +107,6 @@ class LeggedManipulator(composer.Entity):
         self._foot_geoms = tuple(go2.find("geom", n) for n in layout.FOOT_NAMES)
         for geom in self._foot_geoms:
             geom.condim = config.foot_condim
-        self._foot_sites = tuple(
-            geom.parent.add(
-                "site", name=f"{geom.name}_touch", pos=_FOOT_SITE_POS, size=(_FOOT_SITE_RADIUS,), group=5
-            )
-            for geom in self._foot_geoms
-        )
         trunk_geoms = [g for g in base.geom if g.dclass is not None and g.dclass.dclass == "collision"]
         self._trunk_geoms = tuple(trunk_geoms[:_TRUNK_GEOM_COUNT])
         self._imu_site = go2.find("site", "imu")
@@ -127,8 +118,13 @@ class LeggedManipulator(composer.Entity):
         sensors = go2.sensor
         self._gyro = sensors.add("gyro", name="base_gyro", site=self._imu_site)
         self._velocimeter = sensors.add("velocimeter", name="base_velocimeter", site=self._imu_site)
-        self._foot_touch = tuple(
-            sensors.add("touch", name=f"{site.name}_force", site=site) for site in self._foot_sites
+        # The net contact force on each foot sphere (MuJoCo's contact sensor, netforce reduction), as
+        # IsaacGym's net contact forces. Not a touch sensor: that sums the contacts' normal force
+        # magnitudes, and a foot wedged in a heightfield crevice gets opposing side contacts of ~1e6 N
+        # each (measured on the rough mix) that cancel in the net force but not in the sum.
+        self._foot_force_sensors = tuple(
+            sensors.add("contact", name=f"{geom.name}_net_force", geom1=geom, num=1, reduce="netforce", data="force")
+            for geom in self._foot_geoms
         )
         self._ee_pos_sensor = sensors.add(
             "framepos", name="ee_pos_base", objtype="site", objname=self._ee_site, reftype="xbody", refname=base
@@ -334,8 +330,9 @@ class LeggedManipulator(composer.Entity):
         return self._synced(physics).xpos[self._indices(physics).base].copy()
 
     def foot_contact_forces(self, physics: mjcf.Physics) -> np.ndarray:
-        """Normal contact force on each foot FL, FR, RL, RR (N), from touch sensors."""
-        return self._synced(physics).sensordata[self._indices(physics).foot_touch]
+        """Magnitude of the net contact force on each foot FL, FR, RL, RR (N)."""
+        vectors = self._synced(physics).sensordata[self._indices(physics).foot_force]
+        return force_magnitudes(vectors.reshape(len(layout.FOOT_NAMES), 3))
 
     def ee_pose_in_base(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
         """Gripper-tip position (3,) and quaternion (w, x, y, z) in the trunk frame."""
@@ -369,20 +366,28 @@ class LeggedManipulator(composer.Entity):
             data.sensordata.take(indices.sensors, out=sensors[k])
             data.actuator_force.take(indices.actuators, out=torque[k])
         columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
+        foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
         return RobotStateBatch(
-            qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque, **columns
+            qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque,
+            foot_force=foot_force, **columns
         )
+
+
+def force_magnitudes(vectors: np.ndarray) -> np.ndarray:
+    """Euclidean norms of force vectors (..., 3), written out so that every row rounds alike whatever the batch."""
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    return np.sqrt(x * x + y * y + z * z)
 
 
 #: Columns of the sensor block read by :meth:`LeggedManipulator.read_batch` (field name -> columns).
 _SENSOR_LAYOUT: dict[str, slice] = {
     "gyro": slice(0, 3),
     "velocimeter": slice(3, 6),
-    "foot_touch": slice(6, 10),
-    "ee_pos": slice(10, 13),
-    "ee_quat": slice(13, 17),
+    "foot_force": slice(6, 18),  # net contact force vectors, 3 per foot
+    "ee_pos": slice(18, 21),
+    "ee_quat": slice(21, 25),
 }
-_SENSOR_COLUMNS = slice(0, 17)
+_SENSOR_COLUMNS = slice(0, 25)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -395,7 +400,7 @@ class RobotStateBatch:
     base_position: np.ndarray  # (N, 3) trunk position (world)
     gyro: np.ndarray  # (N, 3) base angular velocity (trunk frame)
     velocimeter: np.ndarray  # (N, 3) base linear velocity (trunk frame)
-    foot_touch: np.ndarray  # (N, 4) foot normal forces
+    foot_force: np.ndarray  # (N, 4) net contact force magnitudes on the feet
     ee_pos: np.ndarray  # (N, 3) gripper tip position (trunk frame)
     ee_quat: np.ndarray  # (N, 4) gripper tip orientation (trunk frame)
     torque: np.ndarray  # (N, 19) actuator forces
@@ -409,7 +414,7 @@ class RobotStateBatch:
             "projected_gravity": -self.rotation[:, 2, :],
             "base_lin_vel": self.velocimeter,
             "base_height": self.base_position[:, 2:3],
-            "foot_contact_force": self.foot_touch,
+            "foot_contact_force": self.foot_force,
             "ee_pos": self.ee_pos,
             "ee_quat": self.ee_quat,
         }
@@ -429,7 +434,7 @@ class _ModelIndices:
     base: int
     gyro: np.ndarray
     velocimeter: np.ndarray
-    foot_touch: np.ndarray
+    foot_force: np.ndarray  # 3 entries per foot
     ee_pos: np.ndarray
     ee_quat: np.ndarray
     sensors: np.ndarray  # all of the above sensor entries, in ``_SENSOR_LAYOUT`` order
@@ -447,7 +452,7 @@ class _ModelIndices:
         sensors = {
             "gyro": sensor(robot._gyro),
             "velocimeter": sensor(robot._velocimeter),
-            "foot_touch": np.array([sensor(s)[0] for s in robot._foot_touch]),
+            "foot_force": np.concatenate([sensor(s) for s in robot._foot_force_sensors]),
             "ee_pos": sensor(robot._ee_pos_sensor),
             "ee_quat": sensor(robot._ee_quat_sensor),
         }
@@ -522,7 +527,7 @@ class LeggedManipulatorObservables(composer.Observables):
 
     @composer.observable
     def foot_contact_force(self):
-        """Per-foot normal contact force (4)."""
+        """Per-foot net contact force magnitude (4)."""
         return observable.Generic(self._entity.foot_contact_forces)
 
     @composer.observable

@@ -19,7 +19,7 @@ MuJoCo env by construction, and the output keys and specs are the MuJoCo env's (
 ``DoubleToFloat``, as ``make_cart_env``).
 
 What stays simulator specific: the dynamics (all of it Genesis's) and the contact quantities that the
-twin reads from MuJoCo's collision pass on Genesis's state: the foot touch forces of the
+twin reads from MuJoCo's collision pass on Genesis's state: the foot contact forces of the
 ``foot_contact_force`` / ``feet_slide`` reward terms, the trunk-ground contact of the fall termination,
 and the jaw-handle distance of the grasp check (both geometric: they depend on the state only).
 

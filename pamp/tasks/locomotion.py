@@ -704,7 +704,7 @@ def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dic
         "qacc": (robot.qvel - previous_qvel) / dt,
         "torque": robot.torque,
         "actuated_qvel": robot.qvel[:, _ACTUATED],
-        "foot_forces": robot.foot_touch,
+        "foot_forces": robot.foot_force,
         "ee_pos": robot.ee_pos,
         "ee_quat": robot.ee_quat,
     }
