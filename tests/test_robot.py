@@ -101,15 +101,20 @@ def test_pd_standing_ten_seconds(config):
     np.testing.assert_allclose(robot.projected_gravity(physics), [0, 0, -1], atol=0.06)
 
 
-def test_arm_weight_loads_trunk(training_robot):
-    robot, physics = training_robot
+def _stand(robot: LeggedManipulator, physics: mjcf.Physics, substeps: int) -> None:
+    """Spawns the robot in its default pose and holds the default PD targets for ``substeps`` physics steps."""
     physics.reset()
     robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
     robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
     physics.forward()
-    for _ in range(480):
+    for _ in range(substeps):
         robot.apply_action(physics, layout.default_action())
         physics.step()
+
+
+def test_arm_weight_loads_trunk(training_robot):
+    robot, physics = training_robot
+    _stand(robot, physics, 480)
     bodies = robot.mjcf_model.find_all("body")
     total_mass = float(np.sum(physics.bind(bodies).mass))
     arm_bodies = robot.arm_bodies
@@ -130,13 +135,7 @@ def test_arm_weight_loads_trunk(training_robot):
 def test_foot_contact_force_is_the_net_contact_force_on_each_foot(training_robot):
     """The foot force is the norm of the vector sum of the foot's contact forces (opposing contacts cancel)."""
     robot, physics = training_robot
-    physics.reset()
-    robot.set_pose(physics, position=[0.0, 0.0, SPAWN_HEIGHT], quaternion=[1.0, 0.0, 0.0, 0.0])
-    robot.set_joint_positions(physics, layout.DEFAULT_JOINT_POS)
-    physics.forward()
-    for _ in range(240):
-        robot.apply_action(physics, layout.default_action())
-        physics.step()
+    _stand(robot, physics, 240)
     physics.forward()
     model, data = physics.model.ptr, physics.data.ptr
     feet = [int(i) for i in physics.bind(robot.foot_geoms).element_id]
