@@ -193,8 +193,10 @@ def measure_env(
 
 
 def base_batched_env(env: EnvBase) -> BatchedComposerEnv:
-    """The ``BatchedComposerEnv`` under an env's transforms."""
-    base = env.base_env if hasattr(env, "base_env") else env
+    """The ``BatchedComposerEnv`` under an env's transforms (however deeply nested)."""
+    base = env
+    while hasattr(base, "base_env"):
+        base = base.base_env
     if not isinstance(base, BatchedComposerEnv):
         raise TypeError(f"expected a BatchedComposerEnv under the transforms, got {type(base).__name__}")
     return base

@@ -239,10 +239,10 @@ class ModelConfig:
         if env_action_spec.shape[-1] != robot_layout.NUM_ACTIONS:
             raise ValueError(f"the action spec has {env_action_spec.shape[-1]} entries, "
                              f"the robot {robot_layout.NUM_ACTIONS}")
-        bound_by_kind = dict(zip(robot_layout.LEG_JOINT_KINDS, self.leg_action_bound))
-        fraction = torch.tensor(
-            [bound_by_kind[name.split("_")[1]] if name in robot_layout.LEG_JOINT_NAMES else 1.0
-             for name in robot_layout.ACTUATED_JOINT_NAMES],
+        kinds = (robot_layout.HIP_INDICES, robot_layout.THIGH_INDICES, robot_layout.CALF_INDICES)
+        bound_by_joint = {joint: bound for joints, bound in zip(kinds, self.leg_action_bound) for joint in joints}
+        fraction = torch.tensor(  # action k drives joint ACTUATED_INDICES[k]; the arm keeps the whole box
+            [bound_by_joint.get(joint, 1.0) for joint in robot_layout.ACTUATED_INDICES],
             dtype=env_action_spec.dtype, device=env_action_spec.device,
         )
         low, high = env_action_spec.space.low, env_action_spec.space.high
