@@ -670,7 +670,10 @@ def ppo_update(
     """
     with torch.no_grad():
         advantage(data)
-    flat = data.reshape(-1)
+    # Minibatches gather only what the loss and the KL read (the batch holds ~95 logged entries).
+    keys = loss_module.tensor_keys
+    flat = data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
+                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, "loc", "scale").reshape(-1)
     minibatch_size = flat.numel() // config.loss.num_minibatches
     records: dict[str, list[float]] = {}
     for _ in range(config.loss.ppo_epochs):
