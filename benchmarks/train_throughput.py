@@ -88,7 +88,7 @@ from benchmarks.env_throughput import LAYOUTS, RawPhysics, ReferenceEnv, make_st
 from pamp.robots import layout as robot_layout
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import load_config, make_ppo_models
-from recipes.train_reference import DEFAULT_CONFIG, ReferenceTrainConfig, with_overrides
+from recipes.train_reference import DEFAULT_CONFIG, ReferenceTrainConfig, minibatch_source, with_overrides
 
 LOOPS = ("sync", "thread", "async", "multisync")
 MINIBATCH_LAYOUTS = ("index", "shuffle")
@@ -174,7 +174,7 @@ def ppo_update(
     """
     with torch.no_grad():
         advantage(data)
-    flat = data.reshape(-1)
+    flat = minibatch_source(data, loss_module)
     size = flat.numel() // minibatches
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
     for _ in range(epochs):

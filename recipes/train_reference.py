@@ -654,6 +654,14 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     )
 
 
+def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss) -> TensorDictBase:
+    """The batch, flattened, with only the entries that ``loss_module`` and :func:`gaussian_kl` read once the
+    advantage is in: minibatches then gather ~10 entries instead of the ~95 the collector logs (6 % of the update)."""
+    keys = loss_module.tensor_keys
+    return data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
+                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, "loc", "scale").reshape(-1)
+
+
 def ppo_update(
     data: TensorDictBase,
     advantage: GAE,
@@ -670,10 +678,7 @@ def ppo_update(
     """
     with torch.no_grad():
         advantage(data)
-    # Minibatches gather only what the loss and the KL read (the batch holds ~95 logged entries).
-    keys = loss_module.tensor_keys
-    flat = data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
-                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, "loc", "scale").reshape(-1)
+    flat = minibatch_source(data, loss_module)
     minibatch_size = flat.numel() // config.loss.num_minibatches
     records: dict[str, list[float]] = {}
     for _ in range(config.loss.ppo_epochs):
