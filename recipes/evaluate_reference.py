@@ -14,7 +14,7 @@ mean / 95 % confidence half-width / count over episodes:
   yaw-rate (``ang_vel_error``), heading, end-effector position and orientation errors, each the
   per-episode mean over its steps;
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
-  of steps with a normal force above ``--contact-threshold``) and the diagonal-pair phase relation:
+  of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
   pairs' contact counts (a trot gives +1, +1 and -1).
 
@@ -220,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS)
     parser.add_argument("--physics", default="evaluation", choices=sorted(pamp_physics.PHYSICS_CONFIGS))
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--contact-threshold", type=float, default=1.0, help="N of normal force that counts as contact")
+    parser.add_argument("--contact-threshold", type=float, default=1.0, help="N of net foot contact force that counts as contact")
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: beside the checkpoint)")
     args = parser.parse_args(argv)
     report = evaluate(args.checkpoint, terrains=args.terrains, num_episodes=args.episodes, num_envs=args.num_envs,
