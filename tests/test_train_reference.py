@@ -264,6 +264,15 @@ def test_shipped_reference_resumes_with_the_current_config_and_acts_within_its_l
         assert card["evaluation"]["results_mean_ci95"][terrain]["episodes"] >= 500
 
 
+@pytest.mark.parametrize("path", sorted(RECIPES.glob("config_reference*.toml")), ids=lambda path: path.stem)
+def test_every_shipped_stage1_config_loads(path):
+    """Each experiment config (and its ``base`` chain) parses strictly and builds the recipe's policy box."""
+    config = load_config(path, train_reference.ReferenceTrainConfig)
+    box = config.model.policy_action_spec(_common.bounded_action_spec([-1.0] * 19, [1.0] * 19)).space
+    leg = torch.tensor(config.model.leg_action_bound * 4)
+    assert torch.equal(box.high[:12], leg) and torch.equal(box.high[12:], torch.ones(7))
+
+
 def test_min_action_std_floors_the_policy_scale():
     config = load_config(RECIPES / "config_reference_std_floor.toml", train_reference.ReferenceTrainConfig).model
     assert config.min_action_std == 0.2
