@@ -34,7 +34,6 @@ ARM_JOINT_ARMATURE = 0.01
 _TRUNK_GEOM_COUNT = 3  # Menagerie's base body: trunk box, head cylinder, head sphere
 
 
-
 def _strip_for_attachment(model: mjcf.RootElement) -> None:
     """Removes what composer or the attachment supplies: actuators, keyframes, the root freejoint."""
     for actuator in list(model.actuator.all_children()):
@@ -120,7 +119,7 @@ class LeggedManipulator(composer.Entity):
         self._velocimeter = sensors.add("velocimeter", name="base_velocimeter", site=self._imu_site)
         # The net contact force on each foot sphere (MuJoCo's contact sensor, netforce reduction), as
         # IsaacGym's net contact forces. Not a touch sensor: that sums the contacts' normal force
-        # magnitudes, and a foot wedged in a heightfield crevice gets opposing side contacts of ~1e6 N
+        # magnitudes, and a foot wedged in a heightfield crevice gets opposing side contacts of ~6e5 N
         # each (measured on the rough mix) that cancel in the net force but not in the sum.
         self._foot_force_sensors = tuple(
             sensors.add("contact", name=f"{geom.name}_net_force", geom1=geom, num=1, reduce="netforce", data="force")
