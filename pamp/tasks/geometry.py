@@ -14,21 +14,18 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    if a.shape == b.shape == (4,):
-        # One product (the resets' IK loops): the same float64 operations in the same order on Python
-        # floats, so the same bits, at a tenth of the cost of the array expressions.
-        w1, x1, y1, z1 = a.tolist()
-        w2, x2, y2, z2 = b.tolist()
-    else:
-        w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
-        w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
+    # One product (the resets' IK loops) runs on Python floats: the same float64 operations in the same
+    # order, so the same bits, at a tenth of the cost of the array expressions.
+    single = a.shape == b.shape == (4,)
+    w1, x1, y1, z1 = a.tolist() if single else np.moveaxis(a, -1, 0)
+    w2, x2, y2, z2 = b.tolist() if single else np.moveaxis(b, -1, 0)
     product = [
         w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
         w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
     ]
-    return np.array(product) if isinstance(w1, float) else np.stack(product, axis=-1)
+    return np.array(product) if single else np.stack(product, axis=-1)
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
