@@ -248,6 +248,11 @@ def test_session1_checkpoint_resumes_only_with_its_own_config():
     assert torch.equal(policy_box.high, torch.ones(layout.NUM_ACTIONS))
 
 
+def _policy_box_high(leg_action_bound) -> torch.Tensor:
+    """Upper corner of the policy box in the env's [-1, 1] box: (hip, thigh, calf) bounds per leg, the arm's whole range."""
+    return torch.tensor(list(leg_action_bound) * 4 + [1.0] * 7)
+
+
 def test_shipped_reference_resumes_with_the_current_config_and_acts_within_its_leg_bound():
     shipped = RECIPES.parent / "checkpoints" / "reference" / "policy.pt"
     checkpoint = load_checkpoint(shipped)
@@ -255,7 +260,7 @@ def test_shipped_reference_resumes_with_the_current_config_and_acts_within_its_l
     current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
     train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source="current")
     assert checkpoint["meta"]["segment_boundary"]  # an interval checkpoint: a resume repeats the run exactly
-    bound = torch.tensor(saved["model"]["leg_action_bound"] * 4 + [1.0] * 7)
+    bound = _policy_box_high(saved["model"]["leg_action_bound"])
     policy_box = load_policy(shipped).actor.spec["action"].space
     assert torch.equal(policy_box.high, bound) and torch.equal(policy_box.low, -bound)
     card = json.loads((shipped.parent / "policy.json").read_text())
@@ -269,8 +274,7 @@ def test_every_shipped_stage1_config_loads(path):
     """Each experiment config (and its ``base`` chain) parses strictly and builds the recipe's policy box."""
     config = load_config(path, train_reference.ReferenceTrainConfig)
     box = config.model.policy_action_spec(_common.bounded_action_spec([-1.0] * 19, [1.0] * 19)).space
-    leg = torch.tensor(config.model.leg_action_bound * 4)
-    assert torch.equal(box.high[:12], leg) and torch.equal(box.high[12:], torch.ones(7))
+    assert torch.equal(box.high, _policy_box_high(config.model.leg_action_bound))
 
 
 def test_min_action_std_floors_the_policy_scale():
