@@ -385,6 +385,10 @@ def test_without_acc_refresh_standing_feet_carry_the_weight_and_lag_one_substep(
                 # (randomized) stance adds a little, so the sum lies within [0.98, 1.1] m g.
                 total = stepped["next", "robot", "foot_contact_force"][k].sum().item()
                 assert 0.98 * weight <= total <= 1.1 * weight, (k, total, weight)
+                # The vertical parts alone carry m g within 5 % (the sensors' net forces are world-aligned;
+                # with geom1 = the foot, MuJoCo reports them pointing down, measured).
+                vectors = _acc_stage(env_physics.model.ptr, env_physics.data.ptr)["foot_force"].reshape(-1, 3)
+                np.testing.assert_allclose(-vectors[:, 2].sum(), weight, rtol=0.05, err_msg=f"env {k}")
         env.close()
     torch.testing.assert_close(outputs[True]["observation"], outputs[False]["observation"], rtol=0, atol=0)
     lag = np.abs(torques[False] - torques[True])[40:]  # once standing (the first steps settle the robot)
