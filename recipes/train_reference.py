@@ -5,6 +5,8 @@ Usage::
     python recipes/train_reference.py                                  # recipes/config_reference.toml
     python recipes/train_reference.py --config recipes/config_reference_smoke.toml
     python recipes/train_reference.py --resume runs/reference/checkpoints/latest.pt --total-frames 2e8
+    python recipes/train_reference.py --config recipes/config_reference_arm_weight.toml \
+        --init-from runs/reference_v10/checkpoints/iteration_001100.pt   # a new run from another's weights
 
 Hyper-parameters (``config_reference.toml``): the paper's PPO learning rate 1e-4, discount 0.99,
 clipping 0.2 and [512, 256, 128] actor and critic MLPs; the paper does not give the rest, which
@@ -49,13 +51,14 @@ import tqdm
 from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
+from torchrl.data import Bounded
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from pamp.envs import make_locomotion_env
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.locomotion import LocomotionConfig
+from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import (
     CHECKPOINT_FORMAT,
@@ -168,12 +171,24 @@ class TaskSection:
 
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
+    #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
+    reward_weight_overrides: dict[str, float]
     commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
     command_curriculum: CommandCurriculumSection
 
     def __post_init__(self) -> None:
         if not (self.lin_vel_tracking_sharpness > 0 and self.yaw_rate_tracking_sharpness > 0):
             raise ValueError(f"task tracking sharpness must be positive, got {self}")
+        if not isinstance(self.reward_weight_overrides, dict):
+            raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
+        unknown = sorted(set(self.reward_weight_overrides) - set(LOCOMOTION_REWARD_WEIGHTS))
+        if unknown:
+            raise ValueError(f"task.reward_weight_overrides has unknown terms {unknown}; "
+                             f"valid: {sorted(LOCOMOTION_REWARD_WEIGHTS)}")
+        not_numbers = {name: weight for name, weight in self.reward_weight_overrides.items()
+                       if isinstance(weight, bool) or not isinstance(weight, (int, float))}
+        if not_numbers:
+            raise ValueError(f"task.reward_weight_overrides must map terms to numbers, got {not_numbers}")
 
     def commands_at(self, iteration: int) -> CommandConfig:
         """The command ranges of PPO iteration ``iteration`` (the curriculum's interpolation)."""
@@ -189,8 +204,9 @@ class TaskSection:
         # Terms left out keep the paper's sharpness (LocomotionConfig.tracking_sharpness).
         sharpness = {"track_lin_vel": self.lin_vel_tracking_sharpness,
                      "track_yaw_rate": self.yaw_rate_tracking_sharpness}
+        weights = {**LOCOMOTION_REWARD_WEIGHTS, **{k: float(v) for k, v in self.reward_weight_overrides.items()}}
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
-                                commands=self.commands_at(0))
+                                reward_weights=weights, commands=self.commands_at(0))
 
 
 @dataclass(frozen=True)
@@ -357,7 +373,7 @@ _PAPER_COMMANDS = config_to_dict(CommandSection(**{f.name: getattr(CommandConfig
 #: these out for resuming.
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
-    "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0,
+    "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
@@ -481,8 +497,16 @@ def batch_statistics(data: TensorDictBase) -> dict[str, float]:
     return stats
 
 
-def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, config_source: str = "config") -> TrainSummary:
-    """Runs (or resumes) PPO training; see the module docstring."""
+def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, config_source: str = "config",
+          init_from: str | Path | None = None) -> TrainSummary:
+    """Runs (or resumes) PPO training; see the module docstring.
+
+    ``init_from`` starts a new run from another run's actor, critic and normalizer (see
+    :func:`load_initial_weights`); its optimizer, counters, curriculum and RNG start afresh.
+    """
+    if init_from is not None and resume is not None:
+        raise ValueError(f"init_from={str(init_from)!r} and resume={str(resume)!r}: a resumed run already "
+                         f"has its weights; give one of them")
     checkpoint = None
     if resume is not None:
         resume = Path(resume)
@@ -493,12 +517,42 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
     if config.torch_num_threads:
         torch.set_num_threads(config.torch_num_threads)
     try:
-        return _train(config, checkpoint, resume, config_source)
+        return _train(config, checkpoint, resume, config_source, init_from)
     finally:
         torch.set_num_threads(previous_threads)
 
 
-def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str) -> TrainSummary:
+def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, observation_size: int,
+                         action_spec: Bounded) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``actor``, ``critic`` and ``normalizer`` state of a train_reference checkpoint, and its provenance.
+
+    The checkpoint must have been written by this recipe for the same observation size, action box
+    and ``[model]`` settings; anything else raises ValueError naming the file and the mismatch.
+    """
+    path = Path(path)
+    checkpoint = load_checkpoint(path)
+    meta = checkpoint["meta"]
+    if meta.get("recipe") != "train_reference":
+        raise ValueError(f"init_from {path}: written by recipe {meta.get('recipe')!r}, not 'train_reference'")
+    if meta["observation_size"] != observation_size:
+        raise ValueError(f"init_from {path}: observation size {meta['observation_size']}, the env's {observation_size}")
+    box = (action_spec.space.low.tolist(), action_spec.space.high.tolist())
+    if (meta["action_low"], meta["action_high"]) != box:
+        raise ValueError(f"init_from {path}: its action box differs from the env's")
+    saved_model = flatten_config({**MODEL_LEGACY_DEFAULTS, **meta["model"]})
+    model = flatten_config(config_to_dict(config.model))
+    differences = [f"model.{key}: checkpoint {saved_model.get(key)!r} vs {model.get(key)!r}"
+                   for key in sorted(set(saved_model) | set(model)) if saved_model.get(key) != model.get(key)]
+    if differences:
+        raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences))
+    provenance = {"path": str(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
+                  "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
+                  "init_from": meta.get("init_from")}
+    return {key: checkpoint[key] for key in ("actor", "critic", "normalizer")}, provenance
+
+
+def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
+           init_from: str | Path | None = None) -> TrainSummary:
     output_dir = Path(config.output_dir)
     checkpoint_dir = output_dir / "checkpoints"
     device = torch.device(config.device)
@@ -532,6 +586,14 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                           auto_register_policy_transforms=False)  # a feed-forward policy needs no InitTracker
 
     counters = Counters()
+    # Where the weights of a warm-started run came from; a resumed run keeps its checkpoint's record.
+    initialized_from = checkpoint["meta"].get("init_from") if checkpoint is not None else None
+    if init_from is not None:
+        weights, initialized_from = load_initial_weights(init_from, config, observation_size, action_spec)
+        actor.load_state_dict(weights["actor"])
+        critic.load_state_dict(weights["critic"])
+        normalizer.load_state_dict(weights["normalizer"])
+        collector.update_policy_weights_()
     if checkpoint is not None:
         actor.load_state_dict(checkpoint["actor"])
         critic.load_state_dict(checkpoint["critic"])
@@ -574,6 +636,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         "action_high": action_spec.space.high.tolist(),
         "model": config_to_dict(config.model),
         "torch_version": str(torch.__version__),
+        "init_from": initialized_from,
     }
 
     interval = config.checkpoint.interval_iterations
@@ -728,6 +791,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--config", type=Path, default=None,
                         help=f"TOML config (default: {DEFAULT_CONFIG.name}, or the checkpoint's config with --resume)")
     parser.add_argument("--resume", type=Path, default=None, help="checkpoint to continue from")
+    parser.add_argument("--init-from", type=Path, default=None,
+                        help="start a new run from this checkpoint's actor, critic and normalizer (same [model] "
+                             "settings; fresh optimizer, counters and curriculum)")
     parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
     parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
     parser.add_argument("--num-workers", type=int, default=None,
@@ -755,7 +821,7 @@ def main(argv: Sequence[str] | None = None) -> TrainSummary:
     """Entry point: parses options, trains, prints a summary."""
     args = parse_args(argv)
     config, source = config_from_args(args)
-    summary = train(config, resume=args.resume, config_source=source)
+    summary = train(config, resume=args.resume, config_source=source, init_from=args.init_from)
     status = "interrupted" if summary.interrupted else "done"
     print(f"{status}: {summary.counters.iterations} iterations, {summary.counters.env_steps} env steps, "
           f"{summary.seconds_per_iteration:.2f} s/iteration, {summary.env_steps_per_second:.0f} env steps/s "

@@ -277,6 +277,23 @@ def test_every_shipped_stage1_config_loads(path):
     assert torch.equal(box.high, _policy_box_high(config.model.leg_action_bound))
 
 
+def test_reward_weight_overrides_reach_the_training_envs(tmp_path):
+    """``[task.reward_weight_overrides]`` replaces those weights in every env; the others keep their defaults."""
+    config = smoke_config(tmp_path, **{"task.reward_weight_overrides": {"track_ee_pos": 60.0}})
+    env = train_reference.make_train_env(config)
+    try:
+        for task in _common.get_tasks(env):
+            weights = task._config.reward_weights
+            assert weights["track_ee_pos"] == 60.0
+            assert {k: v for k, v in weights.items() if k != "track_ee_pos"} == {
+                k: v for k, v in LOCOMOTION_REWARD_WEIGHTS.items() if k != "track_ee_pos"}
+    finally:
+        env.close()
+    arm = load_config(RECIPES / "config_reference_arm_weight.toml", train_reference.ReferenceTrainConfig)
+    assert arm.task.reward_weight_overrides == {"track_ee_pos": 60.0}
+    assert load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig).task.reward_weight_overrides == {}
+
+
 def test_min_action_std_floors_the_policy_scale():
     config = load_config(RECIPES / "config_reference_std_floor.toml", train_reference.ReferenceTrainConfig).model
     assert config.min_action_std == 0.2
@@ -485,6 +502,10 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
      r"bad\.toml: \[model\] model\.min_action_std=0\.8.*init_action_std=0\.5"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\nleg_action_bound = [0.5, 0.0, 0.5]\n', ValueError,
      r"bad\.toml: \[model\] model\.leg_action_bound=\[0\.5, 0\.0, 0\.5\]"),
+    (f'base = "{SMOKE_CONFIG}"\n[task.reward_weight_overrides]\ntrack_ee = 60.0\n', ValueError,
+     r"bad\.toml: \[task\] task\.reward_weight_overrides has unknown terms \['track_ee'\]; valid: .*'track_ee_pos'"),
+    (f'base = "{SMOKE_CONFIG}"\n[task.reward_weight_overrides]\ntrack_ee_pos = "high"\n', ValueError,
+     r"bad\.toml.*reward_weight_overrides must map terms to numbers, got \{'track_ee_pos': 'high'\}"),
 ]
 
 
@@ -562,3 +583,40 @@ def test_get_tasks_and_curriculum_states_round_trip():
         _common.load_curriculum_states(batched, saved[:1], source="ckpt.pt")
     with pytest.raises(ValueError, match="ckpt.pt: curriculum of env 1: .*num_levels=3"):
         _common.load_curriculum_states(batched, [saved[0], {**saved[1], "num_levels": 3}], source="ckpt.pt")
+
+
+def test_init_from_starts_a_new_run_from_another_runs_weights(smoke_run, tmp_path, monkeypatch):
+    """``--init-from``: the source's actor, critic and normalizer; a fresh optimizer and counters; provenance in meta."""
+    run_dir, _ = smoke_run
+    source_path = run_dir / "checkpoints" / "latest.pt"
+    source = load_checkpoint(source_path)
+    # Without the PPO step the weights after one iteration are the loaded ones.
+    monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
+    summary = train_reference.main(["--config", str(SMOKE_CONFIG), "--init-from", str(source_path),
+                                    "--total-frames", "32", "--output-dir", str(tmp_path / "warm")])
+    warm = load_checkpoint(summary.checkpoint)
+    assert warm["counters"]["iterations"] == 1 and warm["counters"]["env_steps"] == 32
+    for part in ("actor", "critic"):
+        for name, value in source[part].items():
+            if name.endswith(("count", "mean", "var")):  # the normalizer inside the modules absorbed a batch
+                continue
+            assert torch.equal(warm[part][name], value), (part, name)
+    assert warm["normalizer"]["count"].item() == source["normalizer"]["count"].item() + 32
+    assert warm["optimizer"]["state"] == {}  # no step taken: Adam's moments were not carried over
+    record = warm["meta"]["init_from"]
+    assert record["path"] == str(source_path) and record["env_steps"] == 96 and record["iterations"] == 3
+    # A resume of the warm-started run keeps the record.
+    monkeypatch.undo()
+    resumed = train_reference.main(["--resume", str(summary.checkpoint), "--total-frames", "64",
+                                    "--output-dir", str(tmp_path / "warm_resumed")])
+    assert load_checkpoint(resumed.checkpoint)["meta"]["init_from"] == record
+
+
+def test_init_from_refuses_other_networks_and_a_resume(smoke_run, tmp_path):
+    run_dir, _ = smoke_run
+    source_path = run_dir / "checkpoints" / "latest.pt"
+    other_bound = smoke_config(tmp_path, **{"model.leg_action_bound": [0.75, 0.75, 0.75]})
+    with pytest.raises(ValueError, match=r"init_from .*latest\.pt.*model\.leg_action_bound: checkpoint \[0\.5, 0\.5, 0\.5\] vs \[0\.75"):
+        train_reference.train(other_bound, init_from=source_path)
+    with pytest.raises(ValueError, match=r"init_from=.*latest\.pt.*resume=.*give one of them"):
+        train_reference.train(smoke_config(tmp_path), init_from=source_path, resume=source_path)
