@@ -88,7 +88,8 @@ from benchmarks.env_throughput import LAYOUTS, RawPhysics, ReferenceEnv, make_st
 from pamp.robots import layout as robot_layout
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import load_config, make_ppo_models
-from recipes.train_reference import DEFAULT_CONFIG, ReferenceTrainConfig, minibatch_source, with_overrides
+from recipes.train_reference import (DEFAULT_CONFIG, ReferenceTrainConfig, epoch_minibatches, minibatch_source, ppo_step,
+                                     with_overrides)
 
 LOOPS = ("sync", "thread", "async", "multisync")
 MINIBATCH_LAYOUTS = ("index", "shuffle")
@@ -152,8 +153,7 @@ class Learner:
     def update(self, data: TensorDictBase) -> tuple[float, float]:
         """GAE, the PPO epochs and the normalizer update on ``data``; wall and CPU seconds of this thread."""
         start, cpu_start = time.perf_counter(), time.thread_time()
-        ppo_update(data, self.advantage, self.loss_module, self.optimizer, self.config.loss.ppo_epochs,
-                   self.config.loss.num_minibatches, self.config.optim.max_grad_norm, self.minibatch_layout,
+        ppo_update(data, self.advantage, self.loss_module, self.optimizer, self.config, self.minibatch_layout,
                    bfloat16=self.bfloat16)
         self.normalizer.update(data["observation"])
         return time.perf_counter() - start, time.thread_time() - cpu_start
@@ -164,35 +164,29 @@ class Learner:
 
 
 def ppo_update(
-    data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss, optimizer: torch.optim.Optimizer, epochs: int,
-    minibatches: int, max_grad_norm: float, layout: str = "index", bfloat16: bool = False,
+    data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss, optimizer: torch.optim.Optimizer,
+    config: ReferenceTrainConfig, layout: str = "index", bfloat16: bool = False,
 ) -> None:
-    """GAE on the batch, then ``epochs`` passes of ``minibatches`` ClipPPOLoss steps (the recipe's loop).
+    """The recipe's update (GAE, then ``ppo_epochs`` x ``num_minibatches`` of its ``ppo_step``) with two levers.
 
     ``layout="shuffle"`` gathers the permuted batch once per epoch and slices it; ``bfloat16`` runs
     the loss under CPU autocast. Both are speed levers measured here, not used by the recipe.
     """
+    if layout not in MINIBATCH_LAYOUTS:
+        raise ValueError(f"minibatch layout {layout!r}; valid: {list(MINIBATCH_LAYOUTS)}")
     with torch.no_grad():
         advantage(data)
     flat = minibatch_source(data, loss_module)
-    size = flat.numel() // minibatches
+    minibatches = config.loss.num_minibatches
     parameters = [p for group in optimizer.param_groups for p in group["params"]]
-    for _ in range(epochs):
-        permutation = torch.randperm(flat.numel())
+    loss_context = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16, enabled=bfloat16)
+    for _ in range(config.loss.ppo_epochs):
         if layout == "index":
-            batches = (flat[indices] for indices in permutation.split(size))
-        elif layout == "shuffle":
-            batches = flat[permutation].split(size)
+            batches = epoch_minibatches(flat, minibatches)
         else:
-            raise ValueError(f"minibatch layout {layout!r}; valid: {list(MINIBATCH_LAYOUTS)}")
+            batches = flat[torch.randperm(flat.numel())].split(flat.numel() // minibatches)
         for batch in batches:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bfloat16):
-                losses = loss_module(batch)
-            total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
-            optimizer.step()
+            ppo_step(batch, loss_module, optimizer, parameters, config, loss_context=loss_context)
 
 
 # ----------------------------------------------------------------------------------------------- loops

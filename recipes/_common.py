@@ -54,6 +54,7 @@ __all__ = [
     "GracefulShutdown",
     "MODEL_LEGACY_DEFAULTS",
     "ModelConfig",
+    "DIST_PARAM_KEYS",
     "NORMALIZED_OBSERVATION_KEY",
     "OBSERVATION_KEY",
     "PPOModels",
@@ -80,6 +81,8 @@ __all__ = [
 
 OBSERVATION_KEY = "observation"
 NORMALIZED_OBSERVATION_KEY = "observation_normalized"
+#: Where the actor writes its pre-tanh Gaussian parameters (the collector stores them with each step).
+DIST_PARAM_KEYS: tuple[str, str] = ("loc", "scale")
 #: Version tag of the checkpoint dict layout written by :func:`save_checkpoint`.
 CHECKPOINT_FORMAT = "pamp.ppo_checkpoint/1"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -351,9 +354,9 @@ def make_ppo_models(
     )
     actor = ProbabilisticActor(
         TensorDictSequential(
-            normalize, TensorDictModule(actor_net, in_keys=[NORMALIZED_OBSERVATION_KEY], out_keys=["loc", "scale"])
+            normalize, TensorDictModule(actor_net, in_keys=[NORMALIZED_OBSERVATION_KEY], out_keys=list(DIST_PARAM_KEYS))
         ),
-        in_keys=["loc", "scale"],
+        in_keys=list(DIST_PARAM_KEYS),
         spec=action_spec,
         distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},

@@ -33,6 +33,7 @@ learning state exactly but starts new episodes there.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import json
@@ -40,7 +41,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, ContextManager, Iterator, Sequence
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -62,6 +63,7 @@ from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import (
     CHECKPOINT_FORMAT,
+    DIST_PARAM_KEYS,
     LOGGER_BACKENDS,
     GracefulShutdown,
     MODEL_LEGACY_DEFAULTS,
@@ -279,8 +281,9 @@ def gaussian_kl(minibatch: TensorDictBase, actor: ProbabilisticTensorDictSequent
     """
     with torch.no_grad():
         current = actor.get_dist_params(minibatch.select(*actor.in_keys).clone())
-        loc_old, scale_old = minibatch["loc"], minibatch["scale"]
-        loc_new, scale_new = current["loc"], current["scale"]
+        loc_key, scale_key = DIST_PARAM_KEYS
+        loc_old, scale_old = minibatch[loc_key], minibatch[scale_key]
+        loc_new, scale_new = current[loc_key], current[scale_key]
         kl = (torch.log(scale_new / scale_old)
               + (scale_old.square() + (loc_old - loc_new).square()) / (2.0 * scale_new.square()) - 0.5)
         return kl.sum(-1).mean().item()
@@ -722,7 +725,50 @@ def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss) -> TensorDi
     advantage is in: minibatches then gather ~10 entries instead of the ~95 the collector logs (6 % of the update)."""
     keys = loss_module.tensor_keys
     return data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
-                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, "loc", "scale").reshape(-1)
+                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, *DIST_PARAM_KEYS).reshape(-1)
+
+
+def epoch_minibatches(flat: TensorDictBase, num_minibatches: int) -> Iterator[TensorDictBase]:
+    """One epoch's minibatches: a fresh permutation of ``flat`` (torch RNG) in ``num_minibatches`` equal parts.
+
+    (A replay buffer's ``SamplerWithoutReplacement`` draws its next permutation eagerly and keeps
+    it across iterations: state a checkpoint would have to carry for an exact resume.)
+    """
+    size = flat.numel() // num_minibatches
+    for indices in torch.randperm(flat.numel(), device=flat.device).split(size):
+        yield flat[indices]
+
+
+def ppo_step(
+    minibatch: TensorDictBase,
+    loss_module: ClipPPOLoss,
+    optimizer: torch.optim.Optimizer,
+    parameters: Sequence[torch.nn.Parameter],
+    config: ReferenceTrainConfig,
+    loss_context: Callable[[], ContextManager] = contextlib.nullcontext,
+) -> dict[str, float]:
+    """One ClipPPOLoss step on ``minibatch`` (the adaptive lr set first); its losses, KL and gradient norm.
+
+    ``loss_context`` wraps the loss's forward pass (benchmarks/train_throughput.py measures autocast).
+    """
+    stats: dict[str, float] = {}
+    if config.optim.lr_schedule == "adaptive":
+        # rsl_rl's order: the KL of the current policy from the collecting one sets this step's lr.
+        stats["optim/kl_gaussian"] = gaussian_kl(minibatch, loss_module.actor_network)
+        adapt_learning_rate(optimizer, stats["optim/kl_gaussian"], config.optim.desired_kl)
+    with loss_context():
+        losses = loss_module(minibatch)
+    total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
+    optimizer.step()
+    for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
+                "explained_variance"):
+        if key in losses.keys():
+            stats[f"loss/{key}"] = losses[key].detach().item()
+    stats["optim/grad_norm"] = grad_norm.item()
+    return stats
 
 
 def ppo_update(
@@ -733,36 +779,15 @@ def ppo_update(
     parameters: Sequence[torch.nn.Parameter],
     config: ReferenceTrainConfig,
 ) -> dict[str, float]:
-    """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` ClipPPOLoss steps; mean losses.
-
-    Minibatches are a fresh permutation of the batch each epoch, drawn from the torch RNG. (A
-    replay buffer's ``SamplerWithoutReplacement`` draws its next permutation eagerly and keeps it
-    across iterations: state a checkpoint would have to carry for an exact resume.)
-    """
+    """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` :func:`ppo_step`; mean statistics."""
     with torch.no_grad():
         advantage(data)
     flat = minibatch_source(data, loss_module)
-    minibatch_size = flat.numel() // config.loss.num_minibatches
     records: dict[str, list[float]] = {}
     for _ in range(config.loss.ppo_epochs):
-        for indices in torch.randperm(flat.numel(), device=flat.device).split(minibatch_size):
-            minibatch = flat[indices]
-            if config.optim.lr_schedule == "adaptive":
-                # rsl_rl's order: the KL of the current policy from the collecting one sets this step's lr.
-                kl = gaussian_kl(minibatch, loss_module.actor_network)
-                adapt_learning_rate(optimizer, kl, config.optim.desired_kl)
-                records.setdefault("optim/kl_gaussian", []).append(kl)
-            losses = loss_module(minibatch)
-            total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
-            optimizer.step()
-            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
-                        "explained_variance"):
-                if key in losses.keys():
-                    records.setdefault(f"loss/{key}", []).append(losses[key].detach().item())
-            records.setdefault("optim/grad_norm", []).append(grad_norm.item())
+        for minibatch in epoch_minibatches(flat, config.loss.num_minibatches):
+            for key, value in ppo_step(minibatch, loss_module, optimizer, parameters, config).items():
+                records.setdefault(key, []).append(value)
     stats = {key: float(np.mean(values)) for key, values in records.items()}
     stats["optim/lr"] = optimizer.param_groups[0]["lr"]
     stats["train/advantage_std"] = data["advantage"].std().item()
