@@ -457,15 +457,18 @@ class LocomotionTask(RobotTask):
     def _policy_observation_parts_batch(
         tasks: Sequence["LocomotionTask"],
         robot: RobotStateBatch,
-        yaw_rate_cmd: np.ndarray | None = None,
+        state: Mapping[str, np.ndarray] | None = None,
         commands: "_CommandBatch | None" = None,
     ) -> dict[str, np.ndarray]:
-        """:meth:`policy_observation_parts` of several envs, stacked; ``yaw_rate_cmd`` if already known."""
+        """:meth:`policy_observation_parts` of several envs, stacked; the heading terms from ``state``
+        (:meth:`_state_batch` of the same step) if already computed."""
         commands = commands or _CommandBatch.of(tasks)
-        yaw = yaw_from_rotation(robot.rotation)
-        heading_error = wrap_angle(commands.heading - yaw)
-        if yaw_rate_cmd is None:
+        if state is None:
+            yaw = yaw_from_rotation(robot.rotation)
+            heading_error = wrap_angle(commands.heading - yaw)
             yaw_rate_cmd = np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, commands.heading, yaw))
+        else:
+            heading_error, yaw_rate_cmd = state["heading_error"], state["yaw_rate_cmd"]
         return {
             **proprioception_parts(tasks, robot),
             "lin_vel_cmd": commands.lin_vel,
@@ -516,7 +519,7 @@ class LocomotionTask(RobotTask):
             RobotTask.after_step(task, env_physics, task._random)
 
         robot = state["robot"]
-        parts = cls._policy_observation_parts_batch(tasks, robot, yaw_rate_cmd=state["yaw_rate_cmd"], commands=commands)
+        parts = cls._policy_observation_parts_batch(tasks, robot, state=state, commands=commands)
         observations = {
             "observation": noisy_policy_observations(tasks, parts),
             "commands/lin_vel": commands.lin_vel,
