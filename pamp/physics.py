@@ -8,6 +8,9 @@ so a policy trained in one runs unchanged in the other.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Iterable
+
+import numpy as np
 
 #: Simulation and control rates of the paper ("The policy runs at 60 Hz ... the simulation runs at 240 Hz").
 SIM_TIMESTEP = 1.0 / 240.0
@@ -102,3 +105,9 @@ def apply_to_mjcf(mjcf_root, config: PhysicsConfig) -> None:
     option.solver = config.solver
     option.iterations = config.iterations
     option.ls_iterations = config.ls_iterations
+
+
+def sensordata_indices(model, sensor_ids: Iterable[int]) -> np.ndarray:
+    """The ``sensordata`` entries of the given sensors, in order (``model``: an ``MjModel`` or its dm_control wrapper)."""
+    ranges = [np.arange(int(model.sensor_adr[i]), int(model.sensor_adr[i]) + int(model.sensor_dim[i])) for i in sensor_ids]
+    return np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.intp)

@@ -20,6 +20,7 @@ from pamp.envs import (
     wrap_composer_task,
 )
 from pamp.envs.batched import FastComposerEnvironment
+from pamp.physics import sensordata_indices
 from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import force_magnitudes
 from pamp.tasks.base import RobotTask
@@ -284,7 +285,7 @@ _INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 def _acc_stage(model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, np.ndarray]:
     """The acceleration-stage arrays the tasks read: contact-force sensors, actuator forces, qacc."""
     contact = np.flatnonzero(model.sensor_type == mujoco.mjtSensor.mjSENS_CONTACT)
-    entries = np.concatenate([np.arange(model.sensor_adr[i], model.sensor_adr[i] + model.sensor_dim[i]) for i in contact])
+    entries = sensordata_indices(model, contact)
     return {"foot_force": np.array(data.sensordata[entries]),
             "actuator_force": np.array(data.actuator_force), "qacc": np.array(data.qacc)}
 

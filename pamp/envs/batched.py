@@ -57,6 +57,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, Transform
 
 from pamp.envs.composer_wrapper import ComposerWrapper
+from pamp.physics import sensordata_indices
 
 __all__ = [
     "BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "allocate_step_buffers", "cast_float64_specs",
@@ -408,8 +409,7 @@ class _AccStageCapture:
         """Buffers for ``physics``' compiled model."""
         model, data = physics.model.ptr, physics.data.ptr
         acc = np.flatnonzero(model.sensor_needstage == mujoco.mjtStage.mjSTAGE_ACC)
-        ids = np.concatenate([np.arange(model.sensor_adr[i], model.sensor_adr[i] + model.sensor_dim[i]) for i in acc]
-                             ) if len(acc) else np.zeros(0, dtype=np.intp)
+        ids = sensordata_indices(model, acc)
         return cls(data, ids, np.empty(len(ids)), np.empty(model.nu), np.empty(model.nv))
 
     def capture(self) -> None:

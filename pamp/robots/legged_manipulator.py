@@ -444,9 +444,7 @@ class _ModelIndices:
         model = physics.model
 
         def sensor(element: mjcf.Element) -> np.ndarray:
-            sensor_id = int(physics.bind(element).element_id)
-            start = int(model.sensor_adr[sensor_id])
-            return np.arange(start, start + int(model.sensor_dim[sensor_id]))
+            return pamp_physics.sensordata_indices(model, [int(physics.bind(element).element_id)])
 
         sensors = {
             "gyro": sensor(robot._gyro),
