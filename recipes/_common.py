@@ -211,6 +211,10 @@ class ModelConfig:
     critic_hidden_sizes: tuple[int, ...]
     activation: str  # a name of ACTIVATIONS
     init_action_std: float  # initial pre-tanh std of the TanhNormal policy
+    #: The arm's and gripper's initial pre-tanh std is ``init_action_std`` times this: their actions are
+    #: scaled by 1.5 rad (layout.ACTION_SCALE) instead of the legs' 0.5-1 rad, so the same std jerks them
+    #: harder, and every jerk shakes the trunk.
+    arm_init_std_factor: float
     #: Floor of the pre-tanh std (the scale is clamped to it): keeps PPO exploring where the entropy would
     #: collapse (session-4 run v7). 1e-4 is TensorDict's default, what checkpoints before it ran with.
     min_action_std: float
@@ -228,9 +232,13 @@ class ModelConfig:
             raise ValueError(f"model.activation={self.activation!r}; valid: {sorted(ACTIVATIONS)}")
         if not self.init_action_std > 0:
             raise ValueError(f"model.init_action_std={self.init_action_std} must be positive")
-        if not 0 < self.min_action_std <= self.init_action_std:
-            raise ValueError(f"model.min_action_std={self.min_action_std} must lie in (0, init_action_std="
-                             f"{self.init_action_std}]")
+        if not self.arm_init_std_factor > 0:
+            raise ValueError(f"model.arm_init_std_factor={self.arm_init_std_factor} must be positive")
+        smallest_std = self.init_action_std * min(1.0, self.arm_init_std_factor)
+        if not 0 < self.min_action_std <= smallest_std:
+            raise ValueError(f"model.min_action_std={self.min_action_std} must lie in (0, {smallest_std:g}], "
+                             f"the smallest initial std (init_action_std={self.init_action_std}, "
+                             f"arm_init_std_factor={self.arm_init_std_factor})")
         if not self.observation_clip > 0:
             raise ValueError(f"model.observation_clip={self.observation_clip} must be positive")
         if len(self.leg_action_bound) != 3 or not all(0 < bound <= 1 for bound in self.leg_action_bound):
@@ -255,7 +263,8 @@ class ModelConfig:
 
 
 #: ``[model]`` settings that checkpoints written before them predate, as those checkpoints ran.
-MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0], "min_action_std": 1e-4}
+MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0], "min_action_std": 1e-4,
+                                         "arm_init_std_factor": 1.0}
 
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -346,11 +355,14 @@ def make_ppo_models(
     activation = ACTIVATIONS[config.activation]
     normalizer = RunningMeanStd(observation_size, clip=config.observation_clip)
     normalize = TensorDictModule(normalizer, in_keys=[OBSERVATION_KEY], out_keys=[NORMALIZED_OBSERVATION_KEY])
+    scale = AddStateIndependentNormalScale(action_size, scale_mapping="exp", init_value=math.log(config.init_action_std),
+                                           scale_lb=config.min_action_std)
+    with torch.no_grad():  # actions past the legs' drive the arm and the gripper (layout.ACTUATED_JOINT_NAMES)
+        scale.state_independent_scale[robot_layout.NUM_LEG_JOINTS:] += math.log(config.arm_init_std_factor)
     actor_net = nn.Sequential(
         MLP(in_features=observation_size, out_features=action_size, num_cells=list(config.actor_hidden_sizes),
             activation_class=activation),
-        AddStateIndependentNormalScale(action_size, scale_mapping="exp", init_value=math.log(config.init_action_std),
-                                       scale_lb=config.min_action_std),
+        scale,
     )
     actor = ProbabilisticActor(
         TensorDictSequential(

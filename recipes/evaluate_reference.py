@@ -13,6 +13,10 @@ mean / 95 % confidence half-width / count over episodes:
 * the paper's tracking errors (``pamp.tasks.locomotion.TRACKING_METRICS``): linear-velocity,
   yaw-rate (``ang_vel_error``), heading, end-effector position and orientation errors, each the
   per-episode mean over its steps;
+* ``ee_command_correlation`` per axis (x, y, z of the trunk frame): Pearson correlation of the
+  commanded and the reached EE position over an episode's steps. It tells an arm that follows
+  its commands (near 1) from one that holds a pose (near 0): both can have similar errors,
+  since an arm held at the centre of the command box is 0.26 m from a uniform command on average;
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
   of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
@@ -49,6 +53,7 @@ from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
 from recipes._common import curriculum_states, load_checkpoint, load_curriculum_states, load_policy, mean_ci95
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
+EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
 TERRAINS = ("flat", "rough")
 #: Diagonal leg pairs of a trot, as indices into ``pamp.robots.layout.FOOT_NAMES`` (FL, FR, RL, RR).
 DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RR")),
@@ -84,6 +89,7 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None) ->
     done = nxt["done"].squeeze(-1).cpu().numpy()
     terminated = nxt["terminated"].squeeze(-1).cpu().numpy()
     metrics = {name: nxt["metrics", name].squeeze(-1).cpu().numpy() for name in TRACKING_METRICS}
+    ee_command, ee_reached = (nxt[key].cpu().numpy() for key in (EE_COMMAND_KEY, EE_POSITION_KEY))
     levels = rollout["terrain_level"].squeeze(-1).cpu().numpy()
     forces = nxt[FOOT_CONTACT_KEY].cpu().numpy() if contact_threshold is not None else None
     records = []
@@ -97,6 +103,9 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None) ->
             "terrain_level": int(levels[env_index, 0]),
         }
         record.update({name: float(values[env_index, :length].mean()) for name, values in metrics.items()})
+        record.update({f"ee_command_correlation/{axis}": _correlation(ee_command[env_index, :length, i],
+                                                                      ee_reached[env_index, :length, i])
+                       for i, axis in enumerate("xyz")})
         if forces is not None:
             record.update(gait_statistics(forces[env_index, :length] > contact_threshold))
         records.append(record)
@@ -112,6 +121,8 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     }
     for name in TRACKING_METRICS:
         summary[name] = mean_ci95([r[name] for r in records])
+    summary["ee_command_correlation"] = {axis: mean_ci95([r[f"ee_command_correlation/{axis}"] for r in records])
+                                         for axis in "xyz"}
     if gait_available:
         gait_keys = sorted(k for k in records[0] if k.startswith(("duty_factor/", "correlation/")))
         summary["gait"] = {key: mean_ci95([r[key] for r in records]) for key in gait_keys}
@@ -233,6 +244,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     for terrain, result in report["results"].items():
         errors = ", ".join(f"{name} {_format(result[name])}" for name in TRACKING_METRICS)
         print(f"{terrain}: {result['episodes']} episodes, survival {_format(result['survival_rate'], 100)} %, {errors}")
+        correlations = ", ".join(f"{axis} {_format(stat)}" for axis, stat in result["ee_command_correlation"].items())
+        print(f"  EE command correlation: {correlations}")
         if result["gait"] is None:
             print(f"  gait: unavailable ({result['gait_unavailable']})")
     print(f"wrote {output}")

@@ -294,6 +294,22 @@ def test_reward_weight_overrides_reach_the_training_envs(tmp_path):
     assert load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig).task.reward_weight_overrides == {}
 
 
+def test_arm_init_std_factor_scales_the_arm_and_gripper_std_only():
+    arm_std = load_config(RECIPES / "config_reference_arm_std.toml", train_reference.ReferenceTrainConfig).model
+    default = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig).model
+    box = _common.bounded_action_spec([-1.0] * 19, [1.0] * 19)
+    observation = TensorDict({"observation": torch.randn(3, 77)}, [3])
+    torch.manual_seed(0)
+    scaled = _common.make_ppo_models(arm_std, 77, box).actor(observation.clone())  # the actor writes in place
+    torch.manual_seed(0)
+    plain = _common.make_ppo_models(default, 77, box).actor(observation.clone())
+    legs = layout.NUM_LEG_JOINTS
+    assert torch.allclose(scaled["scale"][:, :legs], torch.full((3, legs), 0.5))
+    assert torch.allclose(scaled["scale"][:, legs:], torch.full((3, 19 - legs), 0.2))
+    assert torch.equal(plain["scale"], torch.full((3, 19), 0.5))
+    assert torch.equal(scaled["loc"], plain["loc"])  # the same networks: the factor draws no random numbers
+
+
 def test_min_action_std_floors_the_policy_scale():
     config = load_config(RECIPES / "config_reference_std_floor.toml", train_reference.ReferenceTrainConfig).model
     assert config.min_action_std == 0.2
@@ -388,16 +404,27 @@ def test_episode_records_take_each_envs_first_episode():
     metric = torch.arange(2 * steps, dtype=torch.float32).reshape(2, steps, 1)
     forces = torch.zeros(2, steps, 4)
     forces[..., 0] = 50.0
+    # Env 0's arm follows its commands along x and y (two commands: at steps 0 and 2), holds z still.
+    ee_command = torch.zeros(2, steps, 3)
+    ee_command[0, :, 0] = ee_command[0, :, 1] = ee_command[0, :, 2] = torch.tensor([0.2, 0.2, 0.5, 0.5, 0.5, 0.5])
+    ee_reached = ee_command.clone()
+    ee_reached[0, :, 1] = 0.8 - 0.5 * ee_command[0, :, 1]  # moves the other way: correlation -1
+    ee_reached[0, :, 2] = 0.3
     rollout = TensorDict({
         "terrain_level": torch.full((2, steps, 1), 3.0),
-        "next": {"done": done, "terminated": terminated, "robot": {"foot_contact_force": forces},
-                 "metrics": {name: metric for name in TRACKING_METRICS}},
+        "next": {"done": done, "terminated": terminated, "robot": {"foot_contact_force": forces, "ee_pos": ee_reached},
+                 "commands": {"ee_pos": ee_command}, "metrics": {name: metric for name in TRACKING_METRICS}},
     }, [2, steps])
     first, second = evaluate_reference.episode_records(rollout, contact_threshold=1.0)
     assert (first["survived"], first["length"], first["lin_vel_error"]) == (False, 3, pytest.approx(1.0))
     assert (second["survived"], second["length"], second["lin_vel_error"]) == (True, 6, pytest.approx(8.5))
     assert first["duty_factor/FL"] == 1.0 and first["duty_factor/FR"] == 0.0 and first["terrain_level"] == 3
+    assert first["ee_command_correlation/x"] == pytest.approx(1.0)
+    assert first["ee_command_correlation/y"] == pytest.approx(-1.0)
+    assert math.isnan(first["ee_command_correlation/z"])  # a still arm: undefined
+    assert math.isnan(second["ee_command_correlation/x"])  # a constant command: undefined
     summary = evaluate_reference.summarize([first, second], gait_available=True)
+    assert summary["ee_command_correlation"]["x"] == {"mean": pytest.approx(1.0), "ci95": None, "n": 1}
     assert summary["survival_rate"]["mean"] == 0.5 and summary["survival_rate"]["n"] == 2
     assert summary["terrain_levels"] == {"3": 2}
 
@@ -413,6 +440,8 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
     assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
     for name in TRACKING_METRICS:
         assert flat[name]["n"] == 3 and flat[name]["mean"] >= 0 and flat[name]["ci95"] >= 0
+    # 0.25 s episodes hold one command each: its correlation with the reached position is undefined.
+    assert flat["ee_command_correlation"] == {axis: {"mean": None, "ci95": None, "n": 0} for axis in "xyz"}
     if flat["gait"] is None:  # pamp's env does not output the foot contact forces (yet)
         assert "foot_contact_force" in flat["gait_unavailable"]
     else:
@@ -499,7 +528,11 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
      r"bad\.toml.*task\.command_curriculum\.iterations.*2 values"),
     (f'base = "{SMOKE_CONFIG}"\n[env]\nnum_workers = 3\n', ValueError, r"bad\.toml.*env\.num_workers=3.*num_envs=2"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\nmin_action_std = 0.8\n', ValueError,
-     r"bad\.toml: \[model\] model\.min_action_std=0\.8.*init_action_std=0\.5"),
+     r"bad\.toml: \[model\] model\.min_action_std=0\.8 must lie in \(0, 0\.5\].*init_action_std=0\.5"),
+    (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = 0.0\n', ValueError,
+     r"bad\.toml: \[model\] model\.arm_init_std_factor=0\.0 must be positive"),
+    (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = 0.1\nmin_action_std = 0.1\n', ValueError,
+     r"bad\.toml: \[model\] model\.min_action_std=0\.1 must lie in \(0, 0\.05\].*arm_init_std_factor=0\.1"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\nleg_action_bound = [0.5, 0.0, 0.5]\n', ValueError,
      r"bad\.toml: \[model\] model\.leg_action_bound=\[0\.5, 0\.0, 0\.5\]"),
     (f'base = "{SMOKE_CONFIG}"\n[task.reward_weight_overrides]\ntrack_ee = 60.0\n', ValueError,
