@@ -614,8 +614,7 @@ def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:
 
 def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *, source: str) -> None:
     """Restores :func:`curriculum_states`; ``source`` (e.g. the checkpoint file) is named in errors."""
-    parallel = _parallel_base(env)
-    num_tasks = parallel.batch_size.numel() if parallel is not None else len(get_tasks(env))
+    num_tasks = env.batch_size.numel()  # one task per sub-env, however the env batches them
     if len(states) != num_tasks:
         raise ValueError(f"{source}: holds the curriculum of {len(states)} envs, this env has {num_tasks}")
     try:

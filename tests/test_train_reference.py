@@ -601,7 +601,7 @@ def test_get_tasks_and_curriculum_states_round_trip():
     config = TerrainConfig()
     tasks = [SimpleNamespace(curriculum=TerrainCurriculum(config, num_envs=2, max_initial_level=3, seed=s))
              for s in (1, 2)]
-    batched = SimpleNamespace(tasks=tasks)  # a batched env exposing its tasks
+    batched = SimpleNamespace(tasks=tasks, batch_size=torch.Size([2]))  # a batched env exposing its tasks
     assert _common.get_tasks(batched) == tasks
     assert _common.get_tasks(SimpleNamespace(task=tasks[0])) == [tasks[0]]
     with pytest.raises(TypeError, match="SimpleNamespace"):
