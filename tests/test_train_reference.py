@@ -253,17 +253,20 @@ def _policy_box_high(leg_action_bound) -> torch.Tensor:
     return torch.tensor(list(leg_action_bound) * 4 + [1.0] * 7)
 
 
-def test_shipped_reference_resumes_with_the_current_config_and_acts_within_its_leg_bound():
+def test_shipped_reference_resumes_with_its_cards_config_and_acts_within_its_leg_bound():
     shipped = RECIPES.parent / "checkpoints" / "reference" / "policy.pt"
     checkpoint = load_checkpoint(shipped)
+    card = json.loads((shipped.parent / "policy.json").read_text())
+    # The card's resume command names the config file that continues the run.
+    resume_args = card["resume"].split()
+    config_path = RECIPES.parent / resume_args[resume_args.index("--config") + 1]
     saved = train_reference.with_legacy_defaults(checkpoint["meta"]["config"])
-    current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
-    train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source="current")
+    current = load_config(config_path, train_reference.ReferenceTrainConfig)
+    train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source=str(config_path))
     assert checkpoint["meta"]["segment_boundary"]  # an interval checkpoint: a resume repeats the run exactly
     bound = _policy_box_high(saved["model"]["leg_action_bound"])
     policy_box = load_policy(shipped).actor.spec["action"].space
     assert torch.equal(policy_box.high, bound) and torch.equal(policy_box.low, -bound)
-    card = json.loads((shipped.parent / "policy.json").read_text())
     assert card["env_steps"] == checkpoint["meta"]["env_steps"] and card["iterations"] == checkpoint["meta"]["iterations"]
     for terrain in ("flat", "rough"):
         assert card["evaluation"]["results_mean_ci95"][terrain]["episodes"] >= 500
