@@ -172,8 +172,6 @@ def ppo_update(
     ``layout="shuffle"`` gathers the permuted batch once per epoch and slices it; ``bfloat16`` runs
     the loss under CPU autocast. Both are speed levers measured here, not used by the recipe.
     """
-    if layout not in MINIBATCH_LAYOUTS:
-        raise ValueError(f"minibatch layout {layout!r}; valid: {list(MINIBATCH_LAYOUTS)}")
     with torch.no_grad():
         advantage(data)
     flat = minibatch_source(data, loss_module)
@@ -184,7 +182,7 @@ def ppo_update(
         if layout == "index":
             batches = epoch_minibatches(flat, minibatches)
         else:
-            batches = flat[torch.randperm(flat.numel())].split(flat.numel() // minibatches)
+            batches = flat[torch.randperm(flat.numel())].split(flat.numel() // minibatches)  # layout "shuffle"
         for batch in batches:
             ppo_step(batch, loss_module, optimizer, parameters, config, loss_context=loss_context)
 

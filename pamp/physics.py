@@ -8,7 +8,7 @@ so a policy trained in one runs unchanged in the other.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -107,7 +107,7 @@ def apply_to_mjcf(mjcf_root, config: PhysicsConfig) -> None:
     option.ls_iterations = config.ls_iterations
 
 
-def sensordata_indices(model, sensor_ids: Iterable[int]) -> np.ndarray:
+def sensordata_indices(model: Any, sensor_ids: Iterable[int]) -> np.ndarray:
     """The ``sensordata`` entries of the given sensors, in order (``model``: an ``MjModel`` or its dm_control wrapper)."""
     ranges = [np.arange(int(model.sensor_adr[i]), int(model.sensor_adr[i]) + int(model.sensor_dim[i])) for i in sensor_ids]
     return np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.intp)

@@ -49,12 +49,12 @@ from transforms import AMPStateLayout
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "DIST_PARAM_KEYS",
     "DeterministicPolicy",
     "LOGGER_BACKENDS",
     "GracefulShutdown",
     "MODEL_LEGACY_DEFAULTS",
     "ModelConfig",
-    "DIST_PARAM_KEYS",
     "NORMALIZED_OBSERVATION_KEY",
     "OBSERVATION_KEY",
     "PPOModels",
@@ -77,6 +77,7 @@ __all__ = [
     "restore_rng_states",
     "rng_states",
     "save_checkpoint",
+    "saved_model_config",
 ]
 
 OBSERVATION_KEY = "observation"
@@ -211,9 +212,10 @@ class ModelConfig:
     critic_hidden_sizes: tuple[int, ...]
     activation: str  # a name of ACTIVATIONS
     init_action_std: float  # initial pre-tanh std of the TanhNormal policy
-    #: The arm's and gripper's initial pre-tanh std is ``init_action_std`` times this: their actions are
-    #: scaled by 1.5 rad (layout.ACTION_SCALE) instead of the legs' 0.5-1 rad, so the same std jerks them
-    #: harder, and every jerk shakes the trunk.
+    #: The initial pre-tanh std of the arm's six joints and of the gripper is ``init_action_std`` times
+    #: this. The arm's actions are scaled by 1.5 rad (layout.ACTION_SCALE) instead of the legs' 0.5-1 rad,
+    #: so the same std jerks it harder, and every jerk shakes the trunk; the gripper (0.022 m per unit
+    #: action) does nothing in stage 1 and follows the arm.
     arm_init_std_factor: float
     #: Floor of the pre-tanh std (the scale is clamped to it): keeps PPO exploring where the entropy would
     #: collapse (session-4 run v7). 1e-4 is TensorDict's default, what checkpoints before it ran with.
@@ -232,8 +234,8 @@ class ModelConfig:
             raise ValueError(f"model.activation={self.activation!r}; valid: {sorted(ACTIVATIONS)}")
         if not self.init_action_std > 0:
             raise ValueError(f"model.init_action_std={self.init_action_std} must be positive")
-        if not self.arm_init_std_factor > 0:
-            raise ValueError(f"model.arm_init_std_factor={self.arm_init_std_factor} must be positive")
+        if not (self.arm_init_std_factor > 0 and math.isfinite(self.arm_init_std_factor)):
+            raise ValueError(f"model.arm_init_std_factor={self.arm_init_std_factor} must be positive and finite")
         smallest_std = self.init_action_std * min(1.0, self.arm_init_std_factor)
         if not 0 < self.min_action_std <= smallest_std:
             raise ValueError(f"model.min_action_std={self.min_action_std} must lie in (0, {smallest_std:g}], "
@@ -412,6 +414,11 @@ class DeterministicPolicy(TensorDictModuleBase):
             return self.actor(tensordict)
 
 
+def saved_model_config(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's ``meta.model`` with the settings it predates filled in as it ran."""
+    return {**MODEL_LEGACY_DEFAULTS, **meta["model"]}
+
+
 def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> DeterministicPolicy:
     """The checkpoint's actor with its frozen observation normalizer, acting deterministically.
 
@@ -419,8 +426,7 @@ def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu")
     """
     checkpoint = load_checkpoint(checkpoint_path)
     meta = checkpoint["meta"]
-    model_config = config_from_dict({**MODEL_LEGACY_DEFAULTS, **meta["model"]}, ModelConfig,
-                                    source=f"{checkpoint_path} (meta.model)")
+    model_config = config_from_dict(saved_model_config(meta), ModelConfig, source=f"{checkpoint_path} (meta.model)")
     action_spec = bounded_action_spec(meta["action_low"], meta["action_high"])
     models = make_ppo_models(model_config, meta["observation_size"], action_spec, return_log_prob=False)
     try:

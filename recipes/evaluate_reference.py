@@ -200,7 +200,7 @@ def evaluate(
     policy = load_policy(checkpoint)
     report = {
         "checkpoint": str(checkpoint),
-        "checkpoint_meta": {key: meta.get(key) for key in ("iterations", "env_steps", "git_commit", "reason")},
+        "checkpoint_meta": {key: meta.get(key) for key in ("iterations", "env_steps", "git_commit", "reason", "init_from")},
         "settings": {"num_episodes": num_episodes, "num_envs": num_envs, "episode_length_s": episode_length,
                      "physics": physics, "seed": seed, "contact_threshold_n": contact_threshold,
                      "domain_randomization": True, "action": "deterministic (mean)"},

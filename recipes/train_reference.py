@@ -37,11 +37,12 @@ import contextlib
 import copy
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, ContextManager, Iterator, Sequence
+from typing import Any, Callable, ContextManager, Iterator, Mapping, Sequence
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -52,7 +53,6 @@ import tqdm
 from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import Bounded
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -82,6 +82,7 @@ from recipes._common import (
     restore_rng_states,
     rng_states,
     save_checkpoint,
+    saved_model_config,
     set_command_config,
 )
 
@@ -183,14 +184,15 @@ class TaskSection:
             raise ValueError(f"task tracking sharpness must be positive, got {self}")
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
+        # LocomotionConfig checks the names too; here the error names the TOML key.
         unknown = sorted(set(self.reward_weight_overrides) - set(LOCOMOTION_REWARD_WEIGHTS))
         if unknown:
             raise ValueError(f"task.reward_weight_overrides has unknown terms {unknown}; "
                              f"valid: {sorted(LOCOMOTION_REWARD_WEIGHTS)}")
         not_numbers = {name: weight for name, weight in self.reward_weight_overrides.items()
-                       if isinstance(weight, bool) or not isinstance(weight, (int, float))}
+                       if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight)}
         if not_numbers:
-            raise ValueError(f"task.reward_weight_overrides must map terms to numbers, got {not_numbers}")
+            raise ValueError(f"task.reward_weight_overrides must map terms to finite numbers, got {not_numbers}")
 
     def commands_at(self, iteration: int) -> CommandConfig:
         """The command ranges of PPO iteration ``iteration`` (the curriculum's interpolation)."""
@@ -393,14 +395,20 @@ def with_legacy_defaults(saved: dict[str, Any]) -> dict[str, Any]:
     return filled
 
 
-def check_resume_config(saved: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, source: str) -> None:
-    """Raises ValueError naming the checkpoint, the config source and every differing setting."""
-    saved_flat, requested_flat = flatten_config(saved), flatten_config(requested)
-    differences = [
+def config_differences(saved: Mapping[str, Any], requested: Mapping[str, Any], *, prefix: str = "",
+                       ignore: Sequence[str] = ()) -> list[str]:
+    """``"key: checkpoint X vs Y"`` for every flattened setting that differs (``ignore``: keys that may)."""
+    saved_flat, requested_flat = flatten_config(saved, prefix), flatten_config(requested, prefix)
+    return [
         f"{key}: checkpoint {saved_flat.get(key, '<absent>')!r} vs {requested_flat.get(key, '<absent>')!r}"
         for key in sorted(set(saved_flat) | set(requested_flat))
-        if key not in RESUMABLE_CHANGES and saved_flat.get(key, "<absent>") != requested_flat.get(key, "<absent>")
+        if key not in ignore and saved_flat.get(key, "<absent>") != requested_flat.get(key, "<absent>")
     ]
+
+
+def check_resume_config(saved: dict[str, Any], requested: dict[str, Any], *, checkpoint: Path, source: str) -> None:
+    """Raises ValueError naming the checkpoint, the config source and every differing setting."""
+    differences = config_differences(saved, requested, ignore=RESUMABLE_CHANGES)
     if differences:
         raise ValueError(f"cannot resume {checkpoint} with a different config ({source}): " + "; ".join(differences))
 
@@ -516,46 +524,55 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
         checkpoint = load_checkpoint(resume)
         saved_config = with_legacy_defaults(checkpoint["meta"]["config"])
         check_resume_config(saved_config, config_to_dict(config), checkpoint=resume, source=config_source)
+    # Checked before any env exists: a bad file fails fast and leaves no worker processes behind.
+    initial = load_initial_weights(init_from, config) if init_from is not None else None
     previous_threads = torch.get_num_threads()
     if config.torch_num_threads:
         torch.set_num_threads(config.torch_num_threads)
     try:
-        return _train(config, checkpoint, resume, config_source, init_from)
+        return _train(config, checkpoint, resume, config_source, initial)
     finally:
         torch.set_num_threads(previous_threads)
 
 
-def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, observation_size: int,
-                         action_spec: Bounded) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The ``actor``, ``critic`` and ``normalizer`` state of a train_reference checkpoint, and its provenance.
+@dataclass(frozen=True)
+class InitialWeights:
+    """The weights a warm-started run begins with (:func:`load_initial_weights`) and where they came from."""
 
-    The checkpoint must have been written by this recipe for the same observation size, action box
-    and ``[model]`` settings; anything else raises ValueError naming the file and the mismatch.
+    state: dict[str, Any]  # "actor", "critic", "normalizer" state dicts
+    action_low: list[float]
+    action_high: list[float]
+    provenance: dict[str, Any]  # recorded in the new run's checkpoints as meta.init_from
+
+
+def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> InitialWeights:
+    """The actor, critic and normalizer of a train_reference checkpoint, for a new run under ``config``.
+
+    The checkpoint must come from this recipe, with the same ``[model]`` settings, and lie outside
+    the new run's ``output_dir`` (whose checkpoints would overwrite it); else ValueError naming the
+    file and the mismatch. The env's action box is compared once the env exists.
     """
     path = Path(path)
-    checkpoint = load_checkpoint(path)
+    checkpoint = load_checkpoint(path)  # checks the format and the observation and action sizes
     meta = checkpoint["meta"]
     if meta.get("recipe") != "train_reference":
         raise ValueError(f"init_from {path}: written by recipe {meta.get('recipe')!r}, not 'train_reference'")
-    if meta["observation_size"] != observation_size:
-        raise ValueError(f"init_from {path}: observation size {meta['observation_size']}, the env's {observation_size}")
-    box = (action_spec.space.low.tolist(), action_spec.space.high.tolist())
-    if (meta["action_low"], meta["action_high"]) != box:
-        raise ValueError(f"init_from {path}: its action box differs from the env's")
-    saved_model = flatten_config({**MODEL_LEGACY_DEFAULTS, **meta["model"]})
-    model = flatten_config(config_to_dict(config.model))
-    differences = [f"model.{key}: checkpoint {saved_model.get(key)!r} vs {model.get(key)!r}"
-                   for key in sorted(set(saved_model) | set(model)) if saved_model.get(key) != model.get(key)]
+    output_dir = Path(config.output_dir).resolve()
+    if output_dir in path.resolve().parents:
+        raise ValueError(f"init_from {path} lies inside the new run's output_dir {config.output_dir!r}, whose "
+                         f"checkpoints would overwrite it; give the new run another --output-dir")
+    differences = config_differences(saved_model_config(meta), config_to_dict(config.model), prefix="model.")
     if differences:
         raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences))
-    provenance = {"path": str(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
+    provenance = {"path": str(path.resolve()), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
                   "init_from": meta.get("init_from")}
-    return {key: checkpoint[key] for key in ("actor", "critic", "normalizer")}, provenance
+    return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
+                          list(meta["action_low"]), list(meta["action_high"]), provenance)
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
-           init_from: str | Path | None = None) -> TrainSummary:
+           initial: InitialWeights | None = None) -> TrainSummary:
     output_dir = Path(config.output_dir)
     checkpoint_dir = output_dir / "checkpoints"
     device = torch.device(config.device)
@@ -591,12 +608,17 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     counters = Counters()
     # Where the weights of a warm-started run came from; a resumed run keeps its checkpoint's record.
     initialized_from = checkpoint["meta"].get("init_from") if checkpoint is not None else None
-    if init_from is not None:
-        weights, initialized_from = load_initial_weights(init_from, config, observation_size, action_spec)
-        actor.load_state_dict(weights["actor"])
-        critic.load_state_dict(weights["critic"])
-        normalizer.load_state_dict(weights["normalizer"])
+    if initial is not None:
+        box = (action_spec.space.low.tolist(), action_spec.space.high.tolist())
+        if (initial.action_low, initial.action_high) != box:
+            collector.shutdown()
+            raise ValueError(f"init_from {initial.provenance['path']}: action box low {initial.action_low}, high "
+                             f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
+        actor.load_state_dict(initial.state["actor"])
+        critic.load_state_dict(initial.state["critic"])
+        normalizer.load_state_dict(initial.state["normalizer"])
         collector.update_policy_weights_()
+        initialized_from = initial.provenance
     if checkpoint is not None:
         actor.load_state_dict(checkpoint["actor"])
         critic.load_state_dict(checkpoint["critic"])
@@ -734,6 +756,8 @@ def epoch_minibatches(flat: TensorDictBase, num_minibatches: int) -> Iterator[Te
     (A replay buffer's ``SamplerWithoutReplacement`` draws its next permutation eagerly and keeps
     it across iterations: state a checkpoint would have to carry for an exact resume.)
     """
+    if not 0 < num_minibatches <= flat.numel() or flat.numel() % num_minibatches:
+        raise ValueError(f"a batch of {flat.numel()} steps does not split into {num_minibatches} equal minibatches")
     size = flat.numel() // num_minibatches
     for indices in torch.randperm(flat.numel(), device=flat.device).split(size):
         yield flat[indices]

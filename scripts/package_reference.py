@@ -92,7 +92,8 @@ def package(
         "config_source": meta["config_source"],
         "git_commit": meta["git_commit"],
         "iterations": meta["iterations"],
-        "env_steps": meta["env_steps"],
+        "env_steps": meta["env_steps"],  # of this run; a warm start's source is in init_from
+        "init_from": meta.get("init_from"),
         "wall_time_s": round(meta["wall_time"], 1),
         "saved_at": meta["saved_at"],
         "resume": (f"python recipes/train_reference.py --config {resume_config or meta['config_source']} "

@@ -533,7 +533,7 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     (f'base = "{SMOKE_CONFIG}"\n[model]\nmin_action_std = 0.8\n', ValueError,
      r"bad\.toml: \[model\] model\.min_action_std=0\.8 must lie in \(0, 0\.5\].*init_action_std=0\.5"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = 0.0\n', ValueError,
-     r"bad\.toml: \[model\] model\.arm_init_std_factor=0\.0 must be positive"),
+     r"bad\.toml: \[model\] model\.arm_init_std_factor=0\.0 must be positive and finite"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = 0.1\nmin_action_std = 0.1\n', ValueError,
      r"bad\.toml: \[model\] model\.min_action_std=0\.1 must lie in \(0, 0\.05\].*arm_init_std_factor=0\.1"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\nleg_action_bound = [0.5, 0.0, 0.5]\n', ValueError,
@@ -541,7 +541,13 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     (f'base = "{SMOKE_CONFIG}"\n[task.reward_weight_overrides]\ntrack_ee = 60.0\n', ValueError,
      r"bad\.toml: \[task\] task\.reward_weight_overrides has unknown terms \['track_ee'\]; valid: .*'track_ee_pos'"),
     (f'base = "{SMOKE_CONFIG}"\n[task.reward_weight_overrides]\ntrack_ee_pos = "high"\n', ValueError,
-     r"bad\.toml.*reward_weight_overrides must map terms to numbers, got \{'track_ee_pos': 'high'\}"),
+     r"bad\.toml.*reward_weight_overrides must map terms to finite numbers, got \{'track_ee_pos': 'high'\}"),
+    (f'base = "{SMOKE_CONFIG}"\n[task.reward_weight_overrides]\ntrack_ee_pos = nan\n', ValueError,
+     r"bad\.toml.*reward_weight_overrides must map terms to finite numbers, got \{'track_ee_pos': nan\}"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\nreward_weight_overrides = 5\n', TypeError,
+     r"bad\.toml.*task\.reward_weight_overrides must be a table, got 5"),
+    (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = inf\n', ValueError,
+     r"bad\.toml: \[model\] model\.arm_init_std_factor=inf must be positive and finite"),
 ]
 
 
@@ -640,7 +646,7 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(smoke_run, tmp_pat
     assert warm["normalizer"]["count"].item() == source["normalizer"]["count"].item() + 32
     assert warm["optimizer"]["state"] == {}  # no step taken: Adam's moments were not carried over
     record = warm["meta"]["init_from"]
-    assert record["path"] == str(source_path) and record["env_steps"] == 96 and record["iterations"] == 3
+    assert record["path"] == str(source_path.resolve()) and record["env_steps"] == 96 and record["iterations"] == 3
     # A resume of the warm-started run keeps the record.
     monkeypatch.undo()
     resumed = train_reference.main(["--resume", str(summary.checkpoint), "--total-frames", "64",
@@ -656,3 +662,20 @@ def test_init_from_refuses_other_networks_and_a_resume(smoke_run, tmp_path):
         train_reference.train(other_bound, init_from=source_path)
     with pytest.raises(ValueError, match=r"init_from=.*latest\.pt.*resume=.*give one of them"):
         train_reference.train(smoke_config(tmp_path), init_from=source_path, resume=source_path)
+    with pytest.raises(ValueError, match=r"init_from .*latest\.pt lies inside the new run's output_dir"):
+        train_reference.train(smoke_config(run_dir), init_from=source_path)
+    other_recipe = load_checkpoint(source_path)
+    other_recipe["meta"]["recipe"] = "train_cart"
+    torch.save(other_recipe, tmp_path / "cart.pt")
+    with pytest.raises(ValueError, match=r"init_from .*cart\.pt: written by recipe 'train_cart'"):
+        train_reference.train(smoke_config(tmp_path / "out"), init_from=tmp_path / "cart.pt")
+
+
+def test_epoch_minibatches_split_a_permutation_into_equal_parts():
+    flat = TensorDict({"x": torch.arange(12)}, [12])
+    parts = list(train_reference.epoch_minibatches(flat, 3))
+    assert [part.numel() for part in parts] == [4, 4, 4]
+    assert sorted(torch.cat([part["x"] for part in parts]).tolist()) == list(range(12))
+    for bad in (5, 0, 13):
+        with pytest.raises(ValueError, match=f"a batch of 12 steps does not split into {bad} equal minibatches"):
+            list(train_reference.epoch_minibatches(flat, bad))
