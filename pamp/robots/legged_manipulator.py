@@ -443,13 +443,13 @@ class _ModelIndices:
         """Looks the ids up once through ``physics.bind``."""
         model = physics.model
 
-        def sensor(element: mjcf.Element) -> np.ndarray:
-            return pamp_physics.sensordata_indices(model, [int(physics.bind(element).element_id)])
+        def sensor(*elements: mjcf.Element) -> np.ndarray:
+            return pamp_physics.sensordata_indices(model, np.atleast_1d(physics.bind(list(elements)).element_id))
 
         sensors = {
             "gyro": sensor(robot._gyro),
             "velocimeter": sensor(robot._velocimeter),
-            "foot_force": np.concatenate([sensor(s) for s in robot._foot_force_sensors]),
+            "foot_force": sensor(*robot._foot_force_sensors),
             "ee_pos": sensor(robot._ee_pos_sensor),
             "ee_quat": sensor(robot._ee_quat_sensor),
         }
