@@ -48,6 +48,7 @@ from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from transforms import AMPStateLayout
 
 __all__ = [
+    "ACTION_STD_PARAMETER",
     "CHECKPOINT_FORMAT",
     "DIST_PARAM_KEYS",
     "DeterministicPolicy",
@@ -329,6 +330,10 @@ class RunningMeanStd(nn.Module):
         return f"size={self.size}, clip={self.clip}, count={int(self.count)}, frozen={self.frozen}"
 
 
+#: The actor's log-std parameter (``AddStateIndependentNormalScale``'s), as named in its state dict.
+ACTION_STD_PARAMETER = "state_independent_scale"
+
+
 class PPOModels(NamedTuple):
     """The actor, the critic and the observation normalizer both of them start with."""
 
@@ -360,7 +365,7 @@ def make_ppo_models(
     scale = AddStateIndependentNormalScale(action_size, scale_mapping="exp", init_value=math.log(config.init_action_std),
                                            scale_lb=config.min_action_std)
     with torch.no_grad():  # actions past the legs' drive the arm and the gripper (layout.ACTUATED_JOINT_NAMES)
-        scale.state_independent_scale[robot_layout.NUM_LEG_JOINTS:] += math.log(config.arm_init_std_factor)
+        getattr(scale, ACTION_STD_PARAMETER)[robot_layout.NUM_LEG_JOINTS:] += math.log(config.arm_init_std_factor)
     actor_net = nn.Sequential(
         MLP(in_features=observation_size, out_features=action_size, num_cells=list(config.actor_hidden_sizes),
             activation_class=activation),

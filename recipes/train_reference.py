@@ -62,6 +62,7 @@ from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import (
+    ACTION_STD_PARAMETER,
     CHECKPOINT_FORMAT,
     DIST_PARAM_KEYS,
     LOGGER_BACKENDS,
@@ -543,6 +544,13 @@ class InitialWeights:
     action_low: list[float]
     action_high: list[float]
     provenance: dict[str, Any]  # recorded in the new run's checkpoints as meta.init_from
+    reset_action_std: bool  # the new run's config sets another initial std: start from it, not the learned one
+
+
+#: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
+#: which the new run then starts from (session 6: a learned std barely moves in runs of a few M steps,
+#: so a walking policy's arm noise can only be lowered by resetting it).
+EXPLORATION_STD_SETTINGS: tuple[str, ...] = ("model.init_action_std", "model.arm_init_std_factor")
 
 
 def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> InitialWeights:
@@ -550,7 +558,9 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> Init
 
     The checkpoint must come from this recipe, with the same ``[model]`` settings, and lie outside
     the new run's ``output_dir`` (whose checkpoints would overwrite it); else ValueError naming the
-    file and the mismatch. The env's action box is compared once the env exists.
+    file and the mismatch. The env's action box is compared once the env exists. Only the
+    :data:`EXPLORATION_STD_SETTINGS` may differ: then the actor's std starts at the new config's
+    initial value (every joint) instead of the source's learned one.
     """
     path = Path(path)
     checkpoint = load_checkpoint(path)  # checks the format and the observation and action sizes
@@ -561,14 +571,16 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> Init
     if output_dir in path.resolve().parents:
         raise ValueError(f"init_from {path} lies inside the new run's output_dir {config.output_dir!r}, whose "
                          f"checkpoints would overwrite it; give the new run another --output-dir")
-    differences = config_differences(saved_model_config(meta), config_to_dict(config.model), prefix="model.")
+    saved_model, requested_model = saved_model_config(meta), config_to_dict(config.model)
+    differences = config_differences(saved_model, requested_model, prefix="model.", ignore=EXPLORATION_STD_SETTINGS)
     if differences:
         raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences))
+    std_changes = config_differences(saved_model, requested_model, prefix="model.")
     provenance = {"path": str(path.resolve()), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
-                  "init_from": meta.get("init_from")}
+                  "init_from": meta.get("init_from"), "action_std_reset": std_changes}
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
-                          list(meta["action_low"]), list(meta["action_high"]), provenance)
+                          list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes))
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -614,7 +626,11 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             collector.shutdown()
             raise ValueError(f"init_from {initial.provenance['path']}: action box low {initial.action_low}, high "
                              f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
-        actor.load_state_dict(initial.state["actor"])
+        actor_state = dict(initial.state["actor"])
+        if initial.reset_action_std:  # keep this config's freshly initialized std
+            actor_state.update({name: value for name, value in actor.state_dict().items()
+                                if name.endswith(ACTION_STD_PARAMETER)})
+        actor.load_state_dict(actor_state)
         critic.load_state_dict(initial.state["critic"])
         normalizer.load_state_dict(initial.state["normalizer"])
         collector.update_policy_weights_()
@@ -842,7 +858,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", type=Path, default=None, help="checkpoint to continue from")
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this checkpoint's actor, critic and normalizer (same [model] "
-                             "settings; fresh optimizer, counters and curriculum)")
+                             "settings but the initial std, which then resets the actor's std; fresh optimizer, "
+                             "counters and curriculum)")
     parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
     parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
     parser.add_argument("--num-workers", type=int, default=None,

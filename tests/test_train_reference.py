@@ -654,6 +654,27 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(smoke_run, tmp_pat
     assert load_checkpoint(resumed.checkpoint)["meta"]["init_from"] == record
 
 
+def test_init_from_with_another_initial_std_resets_the_actors_std(smoke_run, tmp_path, monkeypatch):
+    """A warm start whose config sets another arm std keeps the source's networks but starts from the new std."""
+    run_dir, _ = smoke_run
+    source_path = run_dir / "checkpoints" / "latest.pt"
+    source = load_checkpoint(source_path)
+    monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
+    config = smoke_config(tmp_path / "warm", **{"model.arm_init_std_factor": 0.4, "collector.total_frames": 32})
+    warm = load_checkpoint(train_reference.train(config, init_from=source_path).checkpoint)
+    (std_name,) = [name for name in source["actor"] if name.endswith(_common.ACTION_STD_PARAMETER)]
+    std = warm["actor"][std_name].exp()
+    legs = layout.NUM_LEG_JOINTS
+    init_std = config.model.init_action_std
+    torch.testing.assert_close(std[:legs], torch.full((legs,), init_std))
+    torch.testing.assert_close(std[legs:], torch.full((std.numel() - legs,), 0.4 * init_std))
+    assert not torch.allclose(source["actor"][std_name].exp(), std)  # the smoke run's PPO steps moved it
+    for name, value in source["actor"].items():
+        if name != std_name and not name.endswith(("count", "mean", "var")):
+            assert torch.equal(warm["actor"][name], value), name
+    assert warm["meta"]["init_from"]["action_std_reset"] == ["model.arm_init_std_factor: checkpoint 1.0 vs 0.4"]
+
+
 def test_init_from_refuses_other_networks_and_a_resume(smoke_run, tmp_path):
     run_dir, _ = smoke_run
     source_path = run_dir / "checkpoints" / "latest.pt"
