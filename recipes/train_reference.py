@@ -617,49 +617,54 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                           storing_device=device, max_frames_per_traj=-1,
                           auto_register_policy_transforms=False)  # a feed-forward policy needs no InitTracker
 
-    counters = Counters()
-    # Where the weights of a warm-started run came from; a resumed run keeps its checkpoint's record.
-    initialized_from = checkpoint["meta"].get("init_from") if checkpoint is not None else None
-    if initial is not None:
-        box = (action_spec.space.low.tolist(), action_spec.space.high.tolist())
-        if (initial.action_low, initial.action_high) != box:
-            collector.shutdown()
-            raise ValueError(f"init_from {initial.provenance['path']}: action box low {initial.action_low}, high "
-                             f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
-        actor_state = dict(initial.state["actor"])
-        if initial.reset_action_std:  # keep this config's freshly initialized std
-            actor_state.update({name: value for name, value in actor.state_dict().items()
-                                if name.endswith(ACTION_STD_PARAMETER)})
-        actor.load_state_dict(actor_state)
-        critic.load_state_dict(initial.state["critic"])
-        normalizer.load_state_dict(initial.state["normalizer"])
-        collector.update_policy_weights_()
-        initialized_from = initial.provenance
-    if checkpoint is not None:
-        actor.load_state_dict(checkpoint["actor"])
-        critic.load_state_dict(checkpoint["critic"])
-        normalizer.load_state_dict(checkpoint["normalizer"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        counters = Counters(**checkpoint["counters"])
-        curriculum = checkpoint["curriculum"]
-        load_curriculum_states(env, curriculum, source=str(resume))
-        restore_rng_states(checkpoint["rng"])
-        collector.update_policy_weights_()
-    else:
-        curriculum = curriculum_states(env)
-    applied_commands: CommandConfig | None = None
+    # Until the training loop's own try/finally takes over, a failing setup step (a mismatched
+    # checkpoint or init_from file) must not leave the collector's worker processes behind.
+    try:
+        counters = Counters()
+        # Where the weights of a warm-started run came from; a resumed run keeps its checkpoint's record.
+        initialized_from = checkpoint["meta"].get("init_from") if checkpoint is not None else None
+        if initial is not None:
+            box = (action_spec.space.low.tolist(), action_spec.space.high.tolist())
+            if (initial.action_low, initial.action_high) != box:
+                raise ValueError(f"init_from {initial.provenance['path']}: action box low {initial.action_low}, high "
+                                 f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
+            actor_state = dict(initial.state["actor"])
+            if initial.reset_action_std:  # keep this config's freshly initialized std
+                actor_state.update({name: value for name, value in actor.state_dict().items()
+                                    if name.endswith(ACTION_STD_PARAMETER)})
+            actor.load_state_dict(actor_state)
+            critic.load_state_dict(initial.state["critic"])
+            normalizer.load_state_dict(initial.state["normalizer"])
+            collector.update_policy_weights_()
+            initialized_from = initial.provenance
+        if checkpoint is not None:
+            actor.load_state_dict(checkpoint["actor"])
+            critic.load_state_dict(checkpoint["critic"])
+            normalizer.load_state_dict(checkpoint["normalizer"])
+            optimizer.load_state_dict(checkpoint["optimizer"])
+            counters = Counters(**checkpoint["counters"])
+            curriculum = checkpoint["curriculum"]
+            load_curriculum_states(env, curriculum, source=str(resume))
+            restore_rng_states(checkpoint["rng"])
+            collector.update_policy_weights_()
+        else:
+            curriculum = curriculum_states(env)
+        applied_commands: CommandConfig | None = None
 
-    def apply_command_ranges(iteration: int) -> None:
-        # Before every collection and segment reset, so that a resumed run samples what the
-        # uninterrupted one did; only changes reach the (worker processes') tasks.
-        nonlocal applied_commands
-        commands = config.task.commands_at(iteration)
-        if commands != applied_commands:
-            call_with_tasks(env, set_command_config, commands)
-            applied_commands = commands
+        def apply_command_ranges(iteration: int) -> None:
+            # Before every collection and segment reset, so that a resumed run samples what the
+            # uninterrupted one did; only changes reach the (worker processes') tasks.
+            nonlocal applied_commands
+            commands = config.task.commands_at(iteration)
+            if commands != applied_commands:
+                call_with_tasks(env, set_command_config, commands)
+                applied_commands = commands
 
-    apply_command_ranges(counters.iterations)
-    start_segment(env, collector, config.seed, counters.iterations, curriculum)
+        apply_command_ranges(counters.iterations)
+        start_segment(env, collector, config.seed, counters.iterations, curriculum)
+    except BaseException:
+        collector.shutdown()
+        raise
 
     output_dir.mkdir(parents=True, exist_ok=True)
     (output_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))

@@ -690,6 +690,11 @@ def test_init_from_refuses_other_networks_and_a_resume(smoke_run, tmp_path):
     torch.save(other_recipe, tmp_path / "cart.pt")
     with pytest.raises(ValueError, match=r"init_from .*cart\.pt: written by recipe 'train_cart'"):
         train_reference.train(smoke_config(tmp_path / "out"), init_from=tmp_path / "cart.pt")
+    other_box = load_checkpoint(source_path)
+    other_box["meta"]["action_low"] = [-2.0] * len(other_box["meta"]["action_low"])
+    torch.save(other_box, tmp_path / "box.pt")
+    with pytest.raises(ValueError, match=r"init_from .*box\.pt: action box low \[-2\.0, .*the env's: low \[-1\.0"):
+        train_reference.train(smoke_config(tmp_path / "out"), init_from=tmp_path / "box.pt")
 
 
 def test_epoch_minibatches_split_a_permutation_into_equal_parts():
