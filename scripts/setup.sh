@@ -10,8 +10,10 @@ if [[ ! -x .venv/bin/python ]]; then
   "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
-# The CPU build of torch 2.13.0 (a plain `torch` requirement could pull a multi-GB CUDA build).
-.venv/bin/python -m pip install --quiet torch==2.13.0
+# torch 2.13.0 first, so that the project's `torch>=2.6` is already met. The development and CI machines'
+# pip finds the CPU build in a local wheel store; where pip reaches PyPI instead, a plain install on
+# Linux pulls the multi-GB CUDA build: set TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu.
+.venv/bin/python -m pip install --quiet torch==2.13.0 ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"}
 extras=$(IFS=,; echo "${*:-test}")
 .venv/bin/python -m pip install --quiet -e ".[${extras}]"
 # Offline machines: use the local Menagerie copy beside the checkout when there is one.
