@@ -62,7 +62,8 @@ DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.
 
 def _correlation(a: np.ndarray, b: np.ndarray) -> float:
     """Pearson correlation; NaN when either signal is constant (e.g. all feet down while standing)."""
-    if a.std() == 0 or b.std() == 0:
+    # np.ptp, not std: a float32 constant's std can be a rounding residue that corrcoef turns into 0/0.
+    if np.ptp(a) == 0 or np.ptp(b) == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
 
@@ -224,13 +225,15 @@ def _format(stat: dict[str, Any], scale: float = 1.0) -> str:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Entry point: evaluates, writes the JSON, prints a table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    parser.add_argument("checkpoint", type=Path)
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--num-envs", type=int, default=8)
+    parser.add_argument("checkpoint", type=Path, help="a train_reference.py checkpoint (e.g. checkpoints/reference/policy.pt)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per terrain (issue #6's protocol: >= 500)")
+    parser.add_argument("--num-envs", type=int, default=8, help="envs stepped side by side")
     parser.add_argument("--episode-length", type=float, default=20.0, help="s (the paper: 20)")
-    parser.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS)
-    parser.add_argument("--physics", default="evaluation", choices=sorted(pamp_physics.PHYSICS_CONFIGS))
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS,
+                        help="flat ground and/or the rough mix (envs spread over all curriculum levels)")
+    parser.add_argument("--physics", default="evaluation", choices=sorted(pamp_physics.PHYSICS_CONFIGS),
+                        help="physics settings (the shipped figures use 'training', the ones the policy trained in)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds commands, domain randomization and terrain")
     parser.add_argument("--contact-threshold", type=float, default=1.0, help="N of net foot contact force that counts as contact")
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: beside the checkpoint)")
     args = parser.parse_args(argv)

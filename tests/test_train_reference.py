@@ -9,6 +9,7 @@ import math
 import os
 import signal
 import sys
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -396,6 +397,16 @@ def test_gait_statistics_of_a_trot_and_of_standing():
     assert standing["duty_factor/FL"] == 1.0 and math.isnan(standing["correlation/FL_RR"])
     with pytest.raises(ValueError, match="bool array"):
         evaluate_reference.gait_statistics(np.ones((50, 3), dtype=bool))
+
+
+def test_correlation_of_a_float32_constant_is_nan_without_a_warning():
+    held = np.full(7, 0.1, dtype=np.float32)
+    assert held.std() != 0  # float32 rounding: the case np.corrcoef turns into 0/0
+    moving = np.linspace(0.0, 1.0, 7, dtype=np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert math.isnan(evaluate_reference._correlation(held, moving))
+        assert evaluate_reference._correlation(moving, 2 * moving) == pytest.approx(1.0)
 
 
 def test_episode_records_take_each_envs_first_episode():
