@@ -254,8 +254,15 @@ def _policy_box_high(leg_action_bound) -> torch.Tensor:
     return torch.tensor(list(leg_action_bound) * 4 + [1.0] * 7)
 
 
-def test_shipped_reference_resumes_with_its_cards_config_and_acts_within_its_leg_bound():
-    shipped = RECIPES.parent / "checkpoints" / "reference" / "policy.pt"
+SHIPPED_REFERENCE_POLICIES = sorted((RECIPES.parent / "checkpoints").glob("reference*/policy.pt"))
+
+
+def test_the_main_reference_policy_is_shipped():
+    assert RECIPES.parent / "checkpoints" / "reference" / "policy.pt" in SHIPPED_REFERENCE_POLICIES
+
+
+@pytest.mark.parametrize("shipped", SHIPPED_REFERENCE_POLICIES, ids=lambda path: path.parent.name)
+def test_shipped_reference_resumes_with_its_cards_config_and_acts_within_its_leg_bound(shipped):
     checkpoint = load_checkpoint(shipped)
     card = json.loads((shipped.parent / "policy.json").read_text())
     # The card's resume command names the config file that continues the run.
