@@ -50,6 +50,7 @@ from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
+from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
 from recipes._common import curriculum_states, load_checkpoint, load_curriculum_states, load_policy, mean_ci95
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
@@ -234,7 +235,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--physics", default="evaluation", choices=sorted(pamp_physics.PHYSICS_CONFIGS),
                         help="physics settings (the shipped figures use 'training', the ones the policy trained in)")
     parser.add_argument("--seed", type=int, default=0, help="seeds commands, domain randomization and terrain")
-    parser.add_argument("--contact-threshold", type=float, default=1.0, help="N of net foot contact force that counts as contact")
+    parser.add_argument("--contact-threshold", type=float, default=FOOT_CONTACT_THRESHOLD,
+                        help="N of net foot contact force that counts as contact")
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: beside the checkpoint)")
     args = parser.parse_args(argv)
     report = evaluate(args.checkpoint, terrains=args.terrains, num_episodes=args.episodes, num_envs=args.num_envs,

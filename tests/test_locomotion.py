@@ -75,6 +75,59 @@ def test_penalty_terms_hand_computed():
     with pytest.raises(KeyError, match="missing_term"):
         rewards.weighted_sum({"a": 1.0}, {"missing_term": 1.0}, dt=1.0)
 
+    assert rewards.stand_still([0.1, -0.2], rewards.STILL_COMMAND_SPEED) == 0.0  # the threshold itself is walking
+
+
+def test_gait_terms_hand_computed():
+    # Feet FL, FR, RL, RR; FL lands after 0.4 s in the air, RR after 0.1 s.
+    swing, touchdown = np.array([0.4, 0.0, 0.0, 0.1]), np.array([True, False, False, True])
+    assert rewards.feet_air_time(swing, touchdown, 0.5, target=0.25) == pytest.approx(0.15 - 0.15)
+    assert rewards.feet_air_time(swing[None], touchdown[None], np.array([0.5]), target=0.2)[0] == pytest.approx(0.1)
+    assert rewards.feet_air_time(swing, touchdown, 0.05, target=0.25) == 0.0  # a stand command
+    trot = np.array([True, False, False, True])  # FL and RR down together
+    walk = np.array([True, True, False, True])  # three feet down, RL swinging
+    pace = np.array([True, False, True, False])  # the left feet together
+    assert rewards.diagonal_contact_mismatch(trot, 0.5) == 0.0
+    assert rewards.diagonal_contact_mismatch(walk, 0.5) == 1.0
+    assert rewards.diagonal_contact_mismatch(pace, 0.5) == 2.0
+    assert rewards.diagonal_contact_mismatch(pace, 0.0) == 0.0
+    np.testing.assert_array_equal(rewards.diagonal_contact_mismatch(np.stack([trot, pace]), np.array([0.5, 0.5])),
+                                  [0.0, 2.0])
+
+
+def test_gait_clock_times_a_drop_on_real_physics():
+    """Dropped from 0.35 m above its spawn height, each foot's touchdown reports its time in the air."""
+    config = _config(randomization=RandomizationConfig(enabled=False), observation_noise=False)
+    env = _env(config)
+    env.reset()
+    task: LocomotionTask = env.task
+    task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
+                                       ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    position = task.robot.base_position(env.physics) + np.array([0.0, 0.0, 0.35])
+    task.robot.set_pose(env.physics, position=position, quaternion=[1.0, 0.0, 0.0, 0.0])
+    dt = task.control_timestep
+    steps_in_air = np.zeros(4, dtype=int)
+    landed = np.zeros(4, dtype=bool)
+    touchdowns = []  # (the step's feet-air-time term, the sum over the landing feet of their time in the air - target)
+    for _ in range(60):
+        env.step(layout.default_action())
+        forces = task.robot.read_batch([task.robot], [env.physics]).foot_force[0]
+        in_contact = forces > rewards.FOOT_CONTACT_THRESHOLD
+        landing = in_contact & ~landed
+        airborne = ~in_contact & ~landed
+        if landing.any():
+            touchdowns.append((task._terms["feet_air_time"],
+                               np.sum((steps_in_air[landing] + 1) * dt - config.feet_air_time_target)))
+        np.testing.assert_allclose(task._feet_air_time[airborne], (steps_in_air[airborne] + 1) * dt)
+        np.testing.assert_array_equal(task._feet_air_time[landing], 0.0)
+        steps_in_air += airborne
+        landed |= in_contact
+        if landed.all():
+            break
+    assert landed.all() and steps_in_air.min() >= 12  # ~0.27 s of free fall at 60 Hz
+    assert touchdowns and all(term == pytest.approx(expected) for term, expected in touchdowns)
+    assert touchdowns[0][0] > 0  # longer in the air than the 0.25 s target
+
 
 def test_task_reward_terms_on_constructed_state(env):
     env.reset()
@@ -93,6 +146,9 @@ def test_task_reward_terms_on_constructed_state(env):
         "qvel": np.ones(20), "qacc": np.full(20, 2.0), "torque": np.full(19, 3.0), "actuated_qvel": np.ones(19),
         "foot_forces": np.array([50.0, 60.0, 150.0, 70.0]),
         "ee_pos": np.array([0.3, 0.1, 0.25]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
+        # FL and RR land together after 0.3 s in the air; FR is down, RL up: one diagonal pair disagrees
+        "feet_in_contact": np.array([True, True, False, True]), "feet_touchdown": np.array([True, False, False, True]),
+        "feet_swing_time": np.array([0.3, 0.0, 0.0, 0.3]),
     }
     terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.full(19, 0.5), dt=1 / 60)
     assert set(terms) == set(LOCOMOTION_REWARD_WEIGHTS)
@@ -115,6 +171,8 @@ def test_task_reward_terms_on_constructed_state(env):
     assert terms["thigh_posture"] == pytest.approx(0.0)
     assert terms["calf_posture"] == pytest.approx(4 * 0.06**2)
     assert terms["termination"] == 0.0
+    assert terms["feet_air_time"] == pytest.approx(2 * (0.3 - 0.25))
+    assert terms["diagonal_contact_mismatch"] == 1.0
 
 
 def test_tracking_sharpness_is_configurable():
@@ -130,6 +188,8 @@ def test_tracking_sharpness_is_configurable():
         "qpos": layout.DEFAULT_JOINT_POS.copy(), "qvel": np.zeros(20), "qacc": np.zeros(20), "torque": np.zeros(19),
         "actuated_qvel": np.zeros(19), "foot_forces": np.zeros(4),
         "ee_pos": np.array([0.4, 0.0, 0.2]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
+        "feet_in_contact": np.zeros(4, dtype=bool), "feet_touchdown": np.zeros(4, dtype=bool),
+        "feet_swing_time": np.zeros(4),
     }
     terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.zeros(19), dt=1 / 60)
     assert terms["track_lin_vel"] == pytest.approx(np.exp(-4 * 0.25))  # not exp(-16 * 0.25)

@@ -163,8 +163,6 @@ HANDLE_FRICTION = (1.0, 0.01, 0.0001)
 #: A jaw within this distance of the handle (m) counts as touching it (see ``_holds_handle_batch``): the
 #: jaws bounce by a millimetre or so while the robot settles, without letting go.
 GRASP_CONTACT_DISTANCE = 0.002
-#: Foot touch force (N) above which a foot counts as in contact (feet-slide term).
-FOOT_CONTACT_THRESHOLD = 1.0
 #: IK convergence tolerance on the position (m) and orientation (rad) residuals, and the residual
 #: beyond which a reset is refused (the sampled relative pose is out of the arm's reach).
 _IK_TOLERANCE = 1e-5
@@ -1272,7 +1270,7 @@ class CartPushingTask(RobotTask):
             **tracking_terms(CartPushingTask._tracking_batch(state, commands)),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "vertical_velocity": rewards.vertical_velocity(state["base_lin_vel"][:, 2]),
-            "feet_slide": rewards.feet_slide(state["foot_speeds"], state["foot_forces"] > FOOT_CONTACT_THRESHOLD),
+            "feet_slide": rewards.feet_slide(state["foot_speeds"], state["foot_forces"] > rewards.FOOT_CONTACT_THRESHOLD),
             "arm_joint_vel": rewards.squared_norm(qvel[:, _ARM]),
             "cart_height": rewards.cart_height_violation(
                 state["handle_height"], first._cart.nominal_handle_height, first._config.cart_height_tolerance

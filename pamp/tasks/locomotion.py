@@ -54,6 +54,10 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     "foot_contact_force": -0.01,
     "stand_still": -0.4,
     "termination": -1.0,
+    # Gait timing (not in the paper, whose gait shaping has no contact-timing term): off by default, so
+    # that the shipped configs keep their MDP; config_reference_trot_warm.toml weights them.
+    "feet_air_time": 0.0,
+    "diagonal_contact_mismatch": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -98,10 +102,15 @@ class LocomotionConfig:
     #: A softer lin-vel kernel (legged_gym's k = 4) still rewards a policy that is 0.5 m/s off,
     #: where the paper's k = 16 gives exp(-4) ~ 0.02 and almost no gradient towards walking.
     tracking_sharpness: Mapping[str, float] = field(default_factory=lambda: dict(rewards.PAPER_TRACKING_SHARPNESS))
+    #: Swing time (s) above which a touchdown earns the feet-air-time term: legged_gym's 0.5 s is for
+    #: ANYmal's ~0.5 m legs; the Go2's ~0.2 m thigh and calf swing in about half that at a trot.
+    feet_air_time_target: float = 0.25
 
     def __post_init__(self) -> None:
         if self.episode_length <= 0:
             raise ValueError(f"episode_length={self.episode_length} must be positive")
+        if not self.feet_air_time_target > 0:
+            raise ValueError(f"feet_air_time_target={self.feet_air_time_target} must be positive")
         unknown = sorted(set(self.reward_weights) - set(LOCOMOTION_REWARD_WEIGHTS))
         if unknown:
             raise ValueError(f"reward_weights has unknown terms {unknown}; valid: {sorted(LOCOMOTION_REWARD_WEIGHTS)}")
@@ -261,6 +270,7 @@ class LocomotionTask(RobotTask):
         self._episode_started = True
         self._steps_in_episode = 0
         self._last_base_xy = self._spawn_xy.copy()
+        self._feet_air_time = np.zeros(len(layout.FOOT_NAMES))
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
         """Resamples commands when due, then sets the PD targets."""
@@ -295,6 +305,7 @@ class LocomotionTask(RobotTask):
         self._time += dt
         self._commanded_distance += self._command.speed * dt
         state = self._state(physics)
+        state.update({name: value[0] for name, value in self._advance_gait_clocks([self], state["foot_forces"][None]).items()})
         self._terminated = self._check_termination(physics, state)
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action, dt=dt)
         self._metrics = self._tracking_metrics(state)
@@ -353,8 +364,8 @@ class LocomotionTask(RobotTask):
     def _reward_terms(
         self, state: Mapping[str, np.ndarray], action: np.ndarray, previous_action: np.ndarray, dt: float
     ) -> dict[str, float]:
-        """Every stage-1 reward term (unweighted)."""
-        batch = {name: np.asarray(value)[None] for name, value in state.items() if name in _STATE_KEYS}
+        """Every stage-1 reward term (unweighted); ``state`` holds :meth:`_state`'s and the gait clocks' entries."""
+        batch = {name: np.asarray(value)[None] for name, value in state.items() if name in _STATE_KEYS + _GAIT_KEYS}
         terms = self._reward_terms_batch(
             [self], batch, np.asarray(action)[None], np.asarray(previous_action)[None], np.array([self._terminated])
         )
@@ -381,7 +392,27 @@ class LocomotionTask(RobotTask):
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
             "thigh_posture": rewards.posture_deadband(qpos[:, _THIGH], *cfg.thigh_posture),
             "calf_posture": rewards.posture_deadband(qpos[:, _CALF], *cfg.calf_posture),
+            "feet_air_time": rewards.feet_air_time(state["feet_swing_time"], state["feet_touchdown"], commands.speed,
+                                                   cfg.feet_air_time_target),
+            "diagonal_contact_mismatch": rewards.diagonal_contact_mismatch(state["feet_in_contact"], commands.speed),
         }
+
+    @staticmethod
+    def _advance_gait_clocks(tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray) -> dict[str, np.ndarray]:
+        """One control step of every task's per-foot air-time clock, from (N, 4) net foot forces.
+
+        Returns (N, 4) ``feet_in_contact``, ``feet_touchdown`` (in contact now, in the air before) and
+        ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere).
+        """
+        in_contact = np.asarray(foot_forces) > rewards.FOOT_CONTACT_THRESHOLD
+        air_time = np.stack([task._feet_air_time for task in tasks])
+        dt = np.array([task.control_timestep for task in tasks])[:, None]
+        touchdown = in_contact & (air_time > 0)
+        elapsed = air_time + dt
+        for task, clock in zip(tasks, np.where(in_contact, 0.0, elapsed)):
+            task._feet_air_time = clock
+        return {"feet_in_contact": in_contact, "feet_touchdown": touchdown,
+                "feet_swing_time": np.where(touchdown, elapsed, 0.0)}
 
     @staticmethod
     def _tracking_batch(state: Mapping[str, np.ndarray], commands: "_CommandBatch") -> "TrackingBatch":
@@ -504,6 +535,7 @@ class LocomotionTask(RobotTask):
             task._time += dt
             task._commanded_distance += speed * dt
         state = cls._state_batch(tasks, physics, commands)
+        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"]))
         terminated = cls._termination_batch(tasks, physics, state)
         action = np.stack([task._last_action for task in tasks])
         previous_action = np.stack([task._previous_action for task in tasks])
@@ -538,6 +570,8 @@ class LocomotionTask(RobotTask):
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
                "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
+#: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
+_GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time")
 _ACTUATED = np.array(layout.ACTUATED_INDICES)
 _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)

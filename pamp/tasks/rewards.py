@@ -107,10 +107,40 @@ def foot_contact_force(forces: np.ndarray, threshold: float = 100.0) -> np.ndarr
     return np.sum(np.maximum(np.asarray(forces) - threshold, 0.0), axis=-1)
 
 
-def stand_still(leg_offsets: np.ndarray, command_speed: np.ndarray, threshold: float = 0.1) -> np.ndarray:
+#: Commanded speed (m/s) below which a command means "stand still" (stand-still and gait terms).
+STILL_COMMAND_SPEED = 0.1
+#: Net foot contact force (N) above which a foot counts as in contact (gait terms, feet slide, evaluation).
+FOOT_CONTACT_THRESHOLD = 1.0
+
+
+def stand_still(leg_offsets: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED) -> np.ndarray:
     """sum_legs |q - q_default| when the commanded speed is below 0.1 m/s, else 0."""
     active = np.asarray(command_speed) < threshold
     return np.sum(np.abs(leg_offsets), axis=-1) * active
+
+
+def feet_air_time(
+    swing_time: np.ndarray, touchdown: np.ndarray, command_speed: np.ndarray, target: float,
+    threshold: float = STILL_COMMAND_SPEED,
+) -> np.ndarray:
+    """sum over the feet touching down of (t_air - target), while walking (legged_gym's feet_air_time).
+
+    Rewards swing phases longer than ``target`` s and penalises shorter ones; 0 for a stand command.
+    """
+    moving = np.asarray(command_speed) >= threshold
+    return np.sum((np.asarray(swing_time) - target) * touchdown, axis=-1) * moving
+
+
+def diagonal_contact_mismatch(
+    in_contact: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED
+) -> np.ndarray:
+    """How many diagonal foot pairs (FL-RR, FR-RL; feet ordered FL, FR, RL, RR) disagree on contact, while walking.
+
+    0 at every step of a trot (diagonal feet land and lift together); a walk or a pace pays it.
+    """
+    contact = np.asarray(in_contact, dtype=np.float64)
+    mismatch = np.abs(contact[..., 0] - contact[..., 3]) + np.abs(contact[..., 1] - contact[..., 2])
+    return mismatch * (np.asarray(command_speed) >= threshold)
 
 
 # -------------------------------------------------------------------------------------- stage-2 specific
