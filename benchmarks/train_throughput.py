@@ -27,6 +27,10 @@ Loops (``--loops``):
   with the previous and partly with the current weights (at most one version stale). The worker
   gets a copy of the actor: TorchRL puts the policy it is given into shared memory, so without the
   copy the worker would see every optimizer step of the update.
+* ``overlap``: the recipe's ``collector.overlap_update``: its ``LearnerProcess`` (the recipe's update in
+  a worker process, float32, index minibatches) updates batch k while this process collects batch k+1
+  with the weights from before that update, taken between batches only: one version stale,
+  deterministic. The minibatch, dtype and Adam levers do not apply to it.
 * ``multisync``: TorchRL's ``MultiSyncCollector`` of 2 worker processes, each an env of half the
   envs (seeded ``seed`` and ``seed + 1``) running its own copy of the policy; the workers collect
   one batch together and wait during the update, so the data stay on-policy, as in ``sync``.
@@ -87,11 +91,11 @@ from benchmarks._report import benchmark_parser, comma_list, format_load, load_a
 from benchmarks.env_throughput import LAYOUTS, RawPhysics, ReferenceEnv, make_stage_env, measure_raw
 from pamp.robots import layout as robot_layout
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
-from recipes._common import load_config, make_ppo_models
-from recipes.train_reference import (DEFAULT_CONFIG, ReferenceTrainConfig, epoch_minibatches, minibatch_source, ppo_step,
-                                     with_overrides)
+from recipes._common import PPOModels, load_config, make_ppo_models
+from recipes.train_reference import (DEFAULT_CONFIG, LearnerProcess, ReferenceTrainConfig, epoch_minibatches,
+                                     learner_inputs, minibatch_source, ppo_step, with_overrides)
 
-LOOPS = ("sync", "thread", "async", "multisync")
+LOOPS = ("sync", "thread", "async", "overlap", "multisync")
 MINIBATCH_LAYOUTS = ("index", "shuffle")
 UPDATE_DTYPES = ("float32", "bfloat16")
 ADAM_IMPLEMENTATIONS = ("default", "fused")
@@ -263,6 +267,33 @@ def thread_loop(env: EnvBase, learner: Learner, frames: int, switch_interval: fl
         collector.shutdown(close_env=False)
 
 
+def overlap_loop(env: EnvBase, learner: Learner, frames: int) -> Iterator[Iteration]:
+    """The recipe's ``collector.overlap_update``: a ``LearnerProcess`` updates batch k while batch k+1 is collected."""
+    collector = Collector(env, learner.actor, frames_per_batch=frames, total_frames=-1, max_frames_per_traj=-1,
+                          auto_register_policy_transforms=False)
+    config = with_overrides(learner.config, torch_num_threads=torch.get_num_threads())
+    process = LearnerProcess(config, PPOModels(learner.actor, learner.critic, learner.normalizer), learner.optimizer,
+                             collector, LOCOMOTION_OBSERVATION.size, env.action_spec_unbatched, torch.get_rng_state(),
+                             functools.partial(learner_inputs, advantage=learner.advantage,
+                                               loss_module=learner.loss_module))
+    try:
+        iterator = iter(collector)
+        data = next(iterator)
+        while True:
+            start, cpu_start, learner_start = time.perf_counter(), time.process_time(), process_cpu_seconds(process.pid)
+            process.submit(data)
+            following = next(iterator)  # with the weights from before the update
+            collected = time.perf_counter()
+            stats = process.result()
+            collection_cpu, update_cpu = time.process_time() - cpu_start, process_cpu_seconds(process.pid) - learner_start
+            yield Iteration(data, time.perf_counter() - start, collected - start, stats["time/learner_update_s"],
+                            collection_cpu, update_cpu, max(collection_cpu, update_cpu))
+            data = following
+    finally:
+        process.close()
+        collector.shutdown(close_env=False)
+
+
 def async_loop(make_env: Callable[[], EnvBase], learner: Learner, frames: int) -> Iterator[Iteration]:
     """TorchRL's ``AsyncCollector`` collects in a worker process while this process updates."""
     collector = AsyncCollector(make_env, copy.deepcopy(learner.actor), frames_per_batch=frames, total_frames=-1,
@@ -341,6 +372,8 @@ def measure_training(
     elif loop == "async":
         (make_env,) = make_envs
         generator = async_loop(make_env, learner, frames)
+    elif loop == "overlap":
+        generator = overlap_loop(env, learner, frames)
     elif loop == "multisync":
         generator = multisync_loop(make_envs, learner, frames)
     else:

@@ -68,6 +68,7 @@ __all__ = [
     "flatten_config",
     "get_tasks",
     "git_commit",
+    "repo_relative",
     "load_checkpoint",
     "load_config",
     "load_curriculum_states",
@@ -506,6 +507,15 @@ def restore_rng_states(states: Mapping[str, Any]) -> None:
                          numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
     python_state = states["python"]
     random.setstate((python_state[0], tuple(python_state[1]), python_state[2]))
+
+
+def repo_relative(path: str | Path) -> str:
+    """``path`` relative to the repository root when it lies inside it (as recorded in checkpoints), else absolute."""
+    resolved = Path(path).resolve()
+    try:
+        return str(resolved.relative_to(REPO_ROOT))
+    except ValueError:
+        return str(resolved)
 
 
 def git_commit(repo: Path = REPO_ROOT) -> str | None:

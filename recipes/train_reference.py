@@ -19,7 +19,12 @@ Each iteration: a ``[num_envs, steps_per_env]`` batch from a TorchRL ``Collector
 single-process synchronous collector, TorchRL's former ``SyncDataCollector``), GAE once, then
 ``ppo_epochs`` x ``num_minibatches`` ``ClipPPOLoss`` steps with one Adam optimizer, then the
 observation normalizer absorbs the batch (so collection and update of one iteration see the same
-normalization).
+normalization). With ``collector.overlap_update = true`` the update runs in a worker process
+(:class:`LearnerProcess`) while this process collects the next batch with the weights and
+normalizer from before that update; every batch but a segment's first is then one policy version
+stale, which PPO's importance ratio accounts for (each frame stores the log-probability of the
+weights that acted), and the run stays deterministic: the worker has its own torch RNG and the
+weights change only between batches.
 
 Checkpoints (``OUTPUT/checkpoints/iteration_NNNNNN.pt`` and ``latest.pt``) are written every
 ``checkpoint.interval_iterations``, at the end, and on SIGINT/SIGTERM (after the current
@@ -36,6 +41,7 @@ import argparse
 import contextlib
 import copy
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -53,6 +59,7 @@ import tqdm
 from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
+from torchrl.data import Bounded
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -69,6 +76,8 @@ from recipes._common import (
     GracefulShutdown,
     MODEL_LEGACY_DEFAULTS,
     ModelConfig,
+    PPOModels,
+    bounded_action_spec,
     call_with_tasks,
     config_from_dict,
     config_to_dict,
@@ -80,6 +89,7 @@ from recipes._common import (
     load_curriculum_states,
     make_logger,
     make_ppo_models,
+    repo_relative,
     restore_rng_states,
     rng_states,
     save_checkpoint,
@@ -220,11 +230,17 @@ class CollectorSection:
 
     steps_per_env: int  # env steps per env per iteration (frames_per_batch = num_envs * steps_per_env)
     total_frames: int  # env steps over all envs; training stops after ceil(total / frames_per_batch) iterations
+    #: True: the PPO update runs in a worker process (:class:`LearnerProcess`) while this process collects
+    #: the next batch with the weights from before that update, so every batch but a segment's first is
+    #: one policy version stale (exact for PPO's importance ratio; still deterministic and exactly resumable).
+    overlap_update: bool
 
     def __post_init__(self) -> None:
         if self.steps_per_env < 1 or self.total_frames < 1:
             raise ValueError(f"collector.steps_per_env={self.steps_per_env} and total_frames={self.total_frames} "
                              "must be >= 1")
+        if not isinstance(self.overlap_update, bool):
+            raise TypeError(f"collector.overlap_update must be true or false, got {self.overlap_update!r}")
 
 
 @dataclass(frozen=True)
@@ -382,6 +398,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
+    "collector": {"overlap_update": False},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
 }
 
@@ -576,7 +593,7 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> Init
     if differences:
         raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences))
     std_changes = config_differences(saved_model, requested_model, prefix="model.")
-    provenance = {"path": str(path.resolve()), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
+    provenance = {"path": repo_relative(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
                   "init_from": meta.get("init_from"), "action_std_reset": std_changes}
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
@@ -599,19 +616,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     actor, critic = actor.to(device), critic.to(device)
 
     loss_cfg = config.loss
-    advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
-    loss_module = ClipPPOLoss(
-        actor,
-        critic,
-        clip_epsilon=loss_cfg.clip_epsilon,
-        entropy_coeff=loss_cfg.entropy_coeff,
-        critic_coeff=loss_cfg.critic_coeff,
-        loss_critic_type=loss_cfg.loss_critic_type,
-        normalize_advantage=loss_cfg.normalize_advantage,
-        clip_value=loss_cfg.clip_value,
-    )
-    parameters = list(loss_module.parameters())
-    optimizer = torch.optim.Adam(parameters, lr=config.optim.lr, eps=config.optim.adam_eps)
+    advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
     frames_per_batch = config.frames_per_batch
     collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=device,
                           storing_device=device, max_frames_per_traj=-1,
@@ -662,6 +667,14 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
 
         apply_command_ranges(counters.iterations)
         start_segment(env, collector, config.seed, counters.iterations, curriculum)
+        if config.collector.overlap_update:
+            learner_rng = (checkpoint["learner_rng"] if checkpoint is not None
+                           else torch.Generator().manual_seed(learner_seed(config.seed)).get_state())
+            learner = LearnerProcess(config, PPOModels(actor, critic, normalizer), optimizer, collector,
+                                     observation_size, action_spec, learner_rng,
+                                     functools.partial(learner_inputs, advantage=advantage, loss_module=loss_module))
+        else:
+            learner = InProcessLearner(config, advantage, loss_module, optimizer, normalizer, collector)
     except BaseException:
         collector.shutdown()
         raise
@@ -688,6 +701,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     interval = config.checkpoint.interval_iterations
 
     def write_checkpoint(reason: str) -> Path:
+        learner_rng = learner.synchronize()  # a learner process's weights and optimizer into this process's
         meta = {**meta_static, "reason": reason, "iterations": counters.iterations, "env_steps": counters.env_steps,
                 "wall_time": counters.wall_time, "segment_boundary": counters.iterations % interval == 0,
                 "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
@@ -701,6 +715,8 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             "counters": dataclasses.asdict(counters),
             "rng": rng_states(),
         }
+        if learner_rng is not None:
+            state["learner_rng"] = learner_rng
         path = save_checkpoint(checkpoint_dir / f"iteration_{counters.iterations:06d}.pt", state)
         save_checkpoint(checkpoint_dir / "latest.pt", state)
         return path
@@ -714,18 +730,30 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     try:
         with shutdown:
             iterator = iter(collector)
+            collected: TensorDictBase | None = None  # the next iteration's batch, collected during this update
             while counters.iterations < total_iterations and shutdown.requested is None:
                 collection_start = time.perf_counter()
-                apply_command_ranges(counters.iterations)
-                data = next(iterator)
+                if collected is None:  # on-policy: a segment's first batch, or every batch without overlap
+                    apply_command_ranges(counters.iterations)
+                    collected = next(iterator)
+                data, collected = collected, None
                 update_start = time.perf_counter()
                 log = batch_statistics(data)
-                log.update(ppo_update(data, advantage, loss_module, optimizer, parameters, config))
+                learner.submit(data)
+                following = counters.iterations + 1
+                overlap_start = time.perf_counter()
+                if (learner.overlaps and following % interval and following < total_iterations
+                        and shutdown.requested is None):
+                    # During the update: the next batch, with the weights from before it (one version stale).
+                    # Never across a segment boundary, where a resumed run starts from the updated weights.
+                    apply_command_ranges(following)
+                    collected = next(iterator)
+                overlap_end = time.perf_counter()
+                log.update(learner.result())
                 counters.network_updates += loss_cfg.ppo_epochs * loss_cfg.num_minibatches
-                normalizer.update(data["observation"])
-                collector.update_policy_weights_()
                 end = time.perf_counter()
-                collection_time, update_time = update_start - collection_start, end - update_start
+                collection_time = (update_start - collection_start) + (overlap_end - overlap_start)
+                update_time = (end - collection_start) - collection_time  # the part of the update nothing hid
                 timings.append((collection_time, update_time))
                 counters.iterations += 1
                 counters.env_steps += data.numel()
@@ -754,6 +782,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     start_segment(env, collector, config.seed, counters.iterations, curriculum_states(env))
     finally:
         progress.close()
+        learner.close()
         collector.shutdown()
     return TrainSummary(
         counters=counters,
@@ -761,6 +790,39 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         interrupted=shutdown.requested is not None,
         **_timing_summary(timings, frames_per_batch),
     )
+
+
+def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
+                  critic: torch.nn.Module) -> tuple[GAE, ClipPPOLoss, torch.optim.Optimizer]:
+    """GAE, ``ClipPPOLoss`` and Adam over ``actor`` and ``critic``, as ``config`` sets them."""
+    loss_cfg = config.loss
+    advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
+    loss_module = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=loss_cfg.clip_epsilon,
+        entropy_coeff=loss_cfg.entropy_coeff,
+        critic_coeff=loss_cfg.critic_coeff,
+        loss_critic_type=loss_cfg.loss_critic_type,
+        normalize_advantage=loss_cfg.normalize_advantage,
+        clip_value=loss_cfg.clip_value,
+    )
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps)
+    return advantage, loss_module, optimizer
+
+
+def optimized_parameters(optimizer: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
+    """Every parameter ``optimizer`` updates (what the gradient norm is clipped over)."""
+    return [parameter for group in optimizer.param_groups for parameter in group["params"]]
+
+
+def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss) -> TensorDictBase:
+    """The entries of a collected batch that GAE, ``ClipPPOLoss``, the KL and the normalizer update read
+    (what :class:`LearnerProcess` ships: ~10 of the ~95 entries the collector logs)."""
+    value_keys, adv, loss = loss_module.critic_network.in_keys, advantage.tensor_keys, loss_module.tensor_keys
+    keys = {*loss_module.actor_network.in_keys, *value_keys, loss.action, loss.sample_log_prob, *DIST_PARAM_KEYS,
+            *(("next", key) for key in value_keys), ("next", adv.reward), ("next", adv.done), ("next", adv.terminated)}
+    return data.select(*keys, strict=True)
 
 
 def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss) -> TensorDictBase:
@@ -839,6 +901,199 @@ def ppo_update(
     return stats
 
 
+# ------------------------------------------------------------------------------------------ learners
+
+
+class InProcessLearner:
+    """The PPO update in the training process, after the batch's collection (the on-policy loop)."""
+
+    overlaps = False
+
+    def __init__(self, config: ReferenceTrainConfig, advantage: GAE, loss_module: ClipPPOLoss,
+                 optimizer: torch.optim.Optimizer, normalizer: torch.nn.Module, collector: Collector) -> None:
+        """Updates these modules in place; the collector's policy is the updated actor itself."""
+        self._config, self._advantage, self._loss_module, self._optimizer = config, advantage, loss_module, optimizer
+        self._normalizer, self._collector = normalizer, collector
+        self._parameters = optimized_parameters(optimizer)
+        self._data: TensorDictBase | None = None
+
+    def submit(self, data: TensorDictBase) -> None:
+        """Queues the update on ``data``; :meth:`result` runs it."""
+        self._data = data
+
+    def result(self) -> dict[str, float]:
+        """Runs the queued update (GAE, PPO epochs, then the normalizer absorbs the batch); its statistics."""
+        data, self._data = self._data, None
+        stats = ppo_update(data, self._advantage, self._loss_module, self._optimizer, self._parameters, self._config)
+        self._normalizer.update(data["observation"])
+        self._collector.update_policy_weights_()
+        return stats
+
+    def synchronize(self) -> torch.Tensor | None:
+        """Nothing to fetch: the training process holds the learning state (no separate learner RNG)."""
+        return None
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def learner_seed(seed: int) -> int:
+    """The torch seed of a :class:`LearnerProcess` starting a run of ``seed`` (another stream than collection's)."""
+    return int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+
+
+class LearnerProcess:
+    """The PPO update in a worker process, so that the training process collects the next batch meanwhile.
+
+    The worker builds the same models, ``ClipPPOLoss`` and Adam from the config and receives the training
+    process's state once; after each update it sends back the statistics and the actor's weights (normalizer
+    included), which the collector's actor then takes. :meth:`synchronize` copies the whole learning state
+    back (for checkpoints). Its own torch RNG (minibatch permutations, the entropy estimate) keeps the
+    collection's draws, and so the run, independent of timing.
+    """
+
+    overlaps = True
+
+    def __init__(self, config: ReferenceTrainConfig, models: PPOModels, optimizer: torch.optim.Optimizer,
+                 collector: Collector, observation_size: int, action_spec: Bounded, rng: torch.Tensor,
+                 select_inputs: Callable[[TensorDictBase], TensorDictBase]) -> None:
+        """Starts the worker and loads ``models`` and ``optimizer`` (the training process's) and ``rng`` into it.
+
+        ``select_inputs`` picks what the update reads from a batch (:func:`learner_inputs`): it travels
+        through one shared-memory buffer, which the worker copies before updating.
+        """
+        self._models, self._optimizer, self._collector = models, optimizer, collector
+        self._select_inputs = select_inputs
+        self._buffer: TensorDictBase | None = None
+        context = torch.multiprocessing.get_context("spawn")  # forking a process with MuJoCo and torch threads is unsafe
+        self._connection, child = context.Pipe()
+        self._process = context.Process(
+            target=_learner_worker, name="ppo-learner", daemon=True,
+            args=(child, config, observation_size, action_spec.space.low.tolist(), action_spec.space.high.tolist()),
+        )
+        self._process.start()
+        child.close()
+        self._pending = False
+        try:
+            self._call("load", {"actor": models.actor.state_dict(), "critic": models.critic.state_dict(),
+                                "normalizer": models.normalizer.state_dict(), "optimizer": optimizer.state_dict(),
+                                "rng": rng})
+        except BaseException:
+            self.close()
+            raise
+
+    def _call(self, command: str, payload: Any = None) -> Any:
+        self._connection.send((command, payload))
+        return self._receive(command)
+
+    def _receive(self, command: str) -> Any:
+        try:
+            reply, payload = self._connection.recv()
+        except EOFError:
+            raise RuntimeError(f"the PPO learner process died (exit code {self._process.exitcode}) during "
+                               f"{command!r}") from None
+        if reply == "error":
+            raise RuntimeError(f"the PPO learner process failed during {command!r}:\n{payload}")
+        return payload
+
+    @property
+    def pid(self) -> int:
+        """The worker's process id."""
+        return self._process.pid
+
+    def submit(self, data: TensorDictBase) -> None:
+        """Starts the update on ``data`` in the worker and returns at once."""
+        inputs = self._select_inputs(data)
+        if self._buffer is None:
+            self._buffer = inputs.clone().share_memory_()
+            self._call("buffer", self._buffer)
+        else:  # the worker has copied the previous batch out of the buffer (its update finished)
+            self._buffer.update_(inputs)
+        self._connection.send(("update", None))
+        self._pending = True
+
+    def result(self) -> dict[str, float]:
+        """Waits for the submitted update; the collector's actor takes the new weights."""
+        self._pending = False
+        stats, actor_state = self._receive("update")
+        self._models.actor.load_state_dict(actor_state)
+        self._collector.update_policy_weights_()
+        return stats
+
+    def synchronize(self) -> torch.Tensor:
+        """Copies the worker's actor, critic, normalizer and optimizer into the training process's; its torch RNG state."""
+        state = self._call("state")
+        self._models.actor.load_state_dict(state["actor"])
+        self._models.critic.load_state_dict(state["critic"])
+        self._models.normalizer.load_state_dict(state["normalizer"])
+        self._optimizer.load_state_dict(state["optimizer"])
+        return state["rng"]
+
+    def close(self) -> None:
+        """Stops the worker (waiting for an update still running)."""
+        if self._process.is_alive():
+            with contextlib.suppress(BrokenPipeError, EOFError, RuntimeError):
+                if self._pending:
+                    self._receive("update")
+                self._call("close")
+        self._process.join(timeout=30)
+        if self._process.is_alive():
+            self._process.kill()
+        self._connection.close()
+
+
+def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_size: int,
+                    action_low: list[float], action_high: list[float]) -> None:
+    """:class:`LearnerProcess`'s worker: answers ``load``, ``update``, ``state`` and ``close`` requests."""
+    import signal
+    import traceback
+
+    # Ctrl-C reaches the whole process group: the training process stops the learner itself.
+    for sig in GracefulShutdown.SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    command = "start"
+    try:
+        if config.torch_num_threads:
+            torch.set_num_threads(config.torch_num_threads)
+        device = torch.device(config.device)
+        models = make_ppo_models(config.model, observation_size, bounded_action_spec(action_low, action_high).to(device))
+        actor, critic = models.actor.to(device), models.critic.to(device)
+        advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
+        parameters = optimized_parameters(optimizer)
+        buffer: TensorDictBase | None = None
+        while True:
+            command, payload = connection.recv()
+            if command == "load":
+                actor.load_state_dict(payload["actor"])
+                critic.load_state_dict(payload["critic"])
+                models.normalizer.load_state_dict(payload["normalizer"])
+                optimizer.load_state_dict(payload["optimizer"])
+                torch.set_rng_state(payload["rng"])
+                connection.send(("load", None))
+            elif command == "buffer":
+                buffer = payload
+                connection.send(("buffer", None))
+            elif command == "update":
+                start = time.perf_counter()
+                data = buffer.clone()  # GAE writes into the batch; the buffer is refilled while this update runs
+                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config)
+                models.normalizer.update(data["observation"])
+                stats["time/learner_update_s"] = time.perf_counter() - start
+                connection.send(("update", (stats, actor.state_dict())))
+            elif command == "state":
+                connection.send(("state", {"actor": actor.state_dict(), "critic": critic.state_dict(),
+                                           "normalizer": models.normalizer.state_dict(),
+                                           "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state()}))
+            elif command == "close":
+                connection.send(("close", None))
+                return
+            else:
+                raise ValueError(f"unknown learner command {command!r}")
+    except Exception:  # report to the training process, which raises it
+        with contextlib.suppress(BrokenPipeError, OSError):
+            connection.send(("error", f"{command}: {traceback.format_exc()}"))
+
+
 def _timing_summary(timings: list[tuple[float, float]], frames_per_batch: int) -> dict[str, float]:
     if not timings:
         return {"seconds_per_iteration": float("nan"), "env_steps_per_second": float("nan"),
@@ -877,12 +1132,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def config_from_args(args: argparse.Namespace) -> tuple[ReferenceTrainConfig, str]:
     """The config the options describe, and where it came from (for error messages and the checkpoint)."""
     if args.config is not None:
-        config, source = load_config(args.config, ReferenceTrainConfig), str(args.config)
+        config, source = load_config(args.config, ReferenceTrainConfig), repo_relative(args.config)
     elif args.resume is not None:
         saved = with_legacy_defaults(load_checkpoint(args.resume)["meta"]["config"])
-        config, source = config_from_dict(saved, ReferenceTrainConfig, source=f"{args.resume} (meta.config)"), str(args.resume)
+        config, source = config_from_dict(saved, ReferenceTrainConfig, source=f"{args.resume} (meta.config)"), repo_relative(args.resume)
     else:
-        config, source = load_config(DEFAULT_CONFIG, ReferenceTrainConfig), str(DEFAULT_CONFIG)
+        config, source = load_config(DEFAULT_CONFIG, ReferenceTrainConfig), repo_relative(DEFAULT_CONFIG)
     overrides = {"collector.total_frames": args.total_frames, "env.num_envs": args.num_envs,
                  "env.num_workers": args.num_workers, "device": args.device, "output_dir": args.output_dir}
     return with_overrides(config, **overrides), source

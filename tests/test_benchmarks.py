@@ -20,7 +20,7 @@ def _run_quick(module: str, tmp_path: pathlib.Path) -> tuple[str, dict]:
     report = tmp_path / f"{module}.json"
     result = subprocess.run(
         [sys.executable, "-m", f"benchmarks.{module}", "--quick", "--json", str(report)],
-        cwd=REPO_ROOT, env={**os.environ, "PYTHONWARNINGS": "ignore"}, capture_output=True, text=True, timeout=240,
+        cwd=REPO_ROOT, env={**os.environ, "PYTHONWARNINGS": "ignore"}, capture_output=True, text=True, timeout=600,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     return result.stdout, json.loads(report.read_text())
@@ -42,7 +42,7 @@ def test_env_throughput_quick(tmp_path):
 
 def test_train_throughput_quick(tmp_path):
     out, report = _run_quick("train_throughput", tmp_path)
-    for loop in ("sync", "thread", "async", "multisync"):
+    for loop in ("sync", "thread", "async", "overlap", "multisync"):
         line = re.search(rf"\[train\] {loop} .*: +({NUMBER}) env steps/s, update +({NUMBER})% of the time.*"
                          rf"\| raw physics +({NUMBER}) \(1 thread\) +({NUMBER}) \(2 threads\) steps/s "
                          rf"\| ratio ({NUMBER}) \(1 thread\)", out)
@@ -50,7 +50,7 @@ def test_train_throughput_quick(tmp_path):
         rate, _, raw_1, raw_2, ratio_1 = map(float, line.groups())
         assert rate > 0 and raw_1 > 0 and raw_2 > 0 and ratio_1 == pytest.approx(rate / raw_1, rel=0.5, abs=0.01)
     results = {r["loop"]: r for r in report["results"]}
-    assert set(results) == {"sync", "thread", "async", "multisync"}
+    assert set(results) == {"sync", "thread", "async", "overlap", "multisync"}
     for result in results.values():
         assert result["env_steps_per_s"] > 0 and 0 < result["update_share"] < 1
         assert result["raw_1_thread_steps_per_s"] > 0 and result["raw_2_threads_steps_per_s"] > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -18,6 +19,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale
+from torchrl.collectors import Collector
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from losses import ReferenceProvenance, ReferenceTransitions
@@ -723,3 +725,70 @@ def test_epoch_minibatches_split_a_permutation_into_equal_parts():
     for bad in (5, 0, 13):
         with pytest.raises(ValueError, match=f"a batch of 12 steps does not split into {bad} equal minibatches"):
             list(train_reference.epoch_minibatches(flat, bad))
+
+
+def test_overlapped_update_is_deterministic_and_resumes_exactly(smoke_run, tmp_path):
+    """collector.overlap_update: the update in a learner process, the next batch one policy version stale.
+
+    4 iterations, segments [0, 1] and [2, 3]: batches 1 and 3 are collected during updates 0 and 2. A run
+    resumed from iteration 2 in a fresh learner process repeats the uninterrupted one bit for bit.
+    """
+    run_dir, _ = smoke_run
+    overrides = {"collector.overlap_update": True, "collector.total_frames": 128}
+    summary = train_reference.train(smoke_config(tmp_path / "overlap", **overrides), config_source="overlap")
+    assert summary.counters.iterations == 4 and summary.counters.network_updates == 4 * 2 * 2
+    values = [v for _, v in read_scalar(tmp_path / "overlap", "loss/loss_objective")]
+    assert len(values) == 4 and all(math.isfinite(v) for v in values)
+    checkpoints = tmp_path / "overlap" / "checkpoints"
+    at_2, final = load_checkpoint(checkpoints / "iteration_000002.pt"), load_checkpoint(checkpoints / "latest.pt")
+    assert "learner_rng" in at_2 and not torch.equal(at_2["learner_rng"], final["learner_rng"])
+    # Batch 1 came from the weights before update 0, so the weights after update 1 differ from the on-policy run's.
+    on_policy = load_checkpoint(run_dir / "checkpoints" / "iteration_000002.pt")
+    assert any(not torch.equal(at_2["actor"][key], on_policy["actor"][key]) for key in at_2["actor"])
+
+    resumed = train_reference.main(["--resume", str(checkpoints / "iteration_000002.pt"),
+                                    "--output-dir", str(tmp_path / "resumed")])
+    assert resumed.counters.iterations == 4
+    resumed_state = load_checkpoint(resumed.checkpoint)
+    assert_same_training_state(resumed_state, final)
+    assert torch.equal(resumed_state["learner_rng"], final["learner_rng"])
+    # The mode is part of the algorithm: a checkpoint of one does not resume in the other.
+    with pytest.raises(ValueError, match="collector.overlap_update"):
+        train_reference.train(smoke_config(tmp_path / "sync"), resume=checkpoints / "iteration_000002.pt",
+                              config_source="sync")
+
+
+def test_learner_inputs_hold_everything_the_update_reads(tmp_path):
+    """The update on :func:`learner_inputs` of a real batch (what LearnerProcess ships) equals the update on the batch."""
+    config = smoke_config(tmp_path)
+    env = train_reference.make_train_env(config)
+    try:
+        models = _common.make_ppo_models(config.model, 77, env.action_spec_unbatched)
+        collector = Collector(env, models.actor, frames_per_batch=config.frames_per_batch, total_frames=-1,
+                              max_frames_per_traj=-1, auto_register_policy_transforms=False)
+        data = next(iter(collector))
+        collector.shutdown(close_env=False)
+    finally:
+        env.close()
+    results = []
+    for select in (False, True):
+        copies = copy.deepcopy(models)  # one deep copy: actor and critic keep sharing the normalizer
+        advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, copies.actor, copies.critic)
+        batch = train_reference.learner_inputs(data.clone(), advantage, loss_module) if select else data.clone()
+        entries = len(batch.keys(True, True))
+        torch.manual_seed(0)
+        stats = train_reference.ppo_update(batch, advantage, loss_module, optimizer,
+                                           train_reference.optimized_parameters(optimizer), config)
+        results.append((stats, copies.actor.state_dict(), entries))
+    (full_stats, full_actor, full_keys), (selected_stats, selected_actor, selected_keys) = results
+    assert selected_stats == full_stats
+    assert all(torch.equal(full_actor[key], selected_actor[key]) for key in full_actor)
+    assert selected_keys <= 12 < full_keys
+
+
+def test_checkpoints_record_repo_relative_paths(tmp_path):
+    """Paths inside the repository are recorded relative to its root (a clone elsewhere resolves them), others absolute."""
+    assert _common.repo_relative(SMOKE_CONFIG) == "recipes/config_reference_smoke.toml"
+    assert _common.repo_relative(tmp_path / "x.pt") == str((tmp_path / "x.pt").resolve())
+    _, source = train_reference.config_from_args(train_reference.parse_args(["--config", str(SMOKE_CONFIG)]))
+    assert source == "recipes/config_reference_smoke.toml"
