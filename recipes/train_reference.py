@@ -44,8 +44,10 @@ import dataclasses
 import functools
 import json
 import math
+import signal
 import sys
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterator, Mapping, Sequence
@@ -1032,7 +1034,7 @@ class LearnerProcess:
     def close(self) -> None:
         """Stops the worker (waiting for an update still running)."""
         if self._process.is_alive():
-            with contextlib.suppress(BrokenPipeError, EOFError, RuntimeError):
+            with contextlib.suppress(OSError, EOFError, RuntimeError):  # a worker that failed has closed its end
                 if self._pending:
                     self._receive("update")
                 self._call("close")
@@ -1044,10 +1046,7 @@ class LearnerProcess:
 
 def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_size: int,
                     action_low: list[float], action_high: list[float]) -> None:
-    """:class:`LearnerProcess`'s worker: answers ``load``, ``update``, ``state`` and ``close`` requests."""
-    import signal
-    import traceback
-
+    """:class:`LearnerProcess`'s worker: answers ``load``, ``buffer``, ``update``, ``state`` and ``close`` requests."""
     # Ctrl-C reaches the whole process group: the training process stops the learner itself.
     for sig in GracefulShutdown.SIGNALS:
         signal.signal(sig, signal.SIG_IGN)

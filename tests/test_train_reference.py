@@ -7,6 +7,7 @@ import csv
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
 import signal
 import sys
@@ -792,3 +793,16 @@ def test_checkpoints_record_repo_relative_paths(tmp_path):
     assert _common.repo_relative(tmp_path / "x.pt") == str((tmp_path / "x.pt").resolve())
     _, source = train_reference.config_from_args(train_reference.parse_args(["--config", str(SMOKE_CONFIG)]))
     assert source == "recipes/config_reference_smoke.toml"
+
+
+def test_learner_process_errors_name_the_request_and_stop_the_worker(tmp_path):
+    """A failure inside the learner process comes back as a RuntimeError naming the request; no worker is left."""
+    config = smoke_config(tmp_path, **{"collector.overlap_update": True})
+    spec = _common.bounded_action_spec([-1.0] * 19, [1.0] * 19)
+    models = _common.make_ppo_models(config.model, 77, spec)
+    _, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
+    not_an_rng_state = torch.zeros(3, dtype=torch.uint8)
+    with pytest.raises(RuntimeError, match=r"learner process failed during 'load'") as error:
+        train_reference.LearnerProcess(config, models, optimizer, None, 77, spec, not_an_rng_state, lambda data: data)
+    assert "set_rng_state" in str(error.value)  # the worker's traceback comes along
+    assert not [child for child in multiprocessing.active_children() if child.name == "ppo-learner"]
