@@ -93,6 +93,12 @@ def test_gait_terms_hand_computed():
     assert rewards.diagonal_contact_mismatch(pace, 0.0) == 0.0
     np.testing.assert_array_equal(rewards.diagonal_contact_mismatch(np.stack([trot, pace]), np.array([0.5, 0.5])),
                                   [0.0, 2.0])
+    standing = np.ones(4, dtype=bool)
+    assert rewards.diagonal_contact_mismatch(standing, 0.5) == 0.0  # why trot_stance exists
+    assert rewards.trot_stance(trot, 0.5) == 1.0 and rewards.trot_stance(~trot, 0.5) == 1.0
+    for other in (walk, pace, standing, ~standing):
+        assert rewards.trot_stance(other, 0.5) == 0.0
+    assert rewards.trot_stance(trot, 0.0) == 0.0
 
 
 def test_gait_clock_times_a_drop_on_real_physics():
@@ -173,6 +179,7 @@ def test_task_reward_terms_on_constructed_state(env):
     assert terms["termination"] == 0.0
     assert terms["feet_air_time"] == pytest.approx(2 * (0.3 - 0.25))
     assert terms["diagonal_contact_mismatch"] == 1.0
+    assert terms["trot_stance"] == 0.0  # three feet down
 
 
 def test_tracking_sharpness_is_configurable():

@@ -55,9 +55,11 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     "stand_still": -0.4,
     "termination": -1.0,
     # Gait timing (not in the paper, whose gait shaping has no contact-timing term): off by default, so
-    # that the shipped configs keep their MDP; config_reference_trot_warm.toml weights them.
+    # that the shipped configs keep their MDP; config_reference_trot_warm.toml and
+    # config_reference_trot_stance_warm.toml weight them.
     "feet_air_time": 0.0,
     "diagonal_contact_mismatch": 0.0,
+    "trot_stance": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -395,6 +397,7 @@ class LocomotionTask(RobotTask):
             "feet_air_time": rewards.feet_air_time(state["feet_swing_time"], state["feet_touchdown"], commands.speed,
                                                    cfg.feet_air_time_target),
             "diagonal_contact_mismatch": rewards.diagonal_contact_mismatch(state["feet_in_contact"], commands.speed),
+            "trot_stance": rewards.trot_stance(state["feet_in_contact"], commands.speed),
         }
 
     @staticmethod

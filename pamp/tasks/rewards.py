@@ -143,6 +143,18 @@ def diagonal_contact_mismatch(
     return mismatch * (np.asarray(command_speed) >= threshold)
 
 
+def trot_stance(in_contact: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED) -> np.ndarray:
+    """1 when the feet in contact are exactly one diagonal pair (FL and RR, or FR and RL), while walking.
+
+    A trot's stance phases; four feet down, a walk's three, a pace's lateral pairs and flight phases all pay 0
+    (unlike :func:`diagonal_contact_mismatch`, which standing on four feet also satisfies).
+    """
+    contact = np.asarray(in_contact, dtype=bool)
+    left_diagonal = contact[..., 0] & contact[..., 3] & ~contact[..., 1] & ~contact[..., 2]
+    right_diagonal = contact[..., 1] & contact[..., 2] & ~contact[..., 0] & ~contact[..., 3]
+    return (left_diagonal | right_diagonal) * (np.asarray(command_speed) >= threshold).astype(np.float64)
+
+
 # -------------------------------------------------------------------------------------- stage-2 specific
 
 
