@@ -30,7 +30,8 @@ Loops (``--loops``):
 * ``overlap``: the recipe's ``collector.overlap_update``: its ``LearnerProcess`` (the recipe's update in
   a worker process, float32, index minibatches) updates batch k while this process collects batch k+1
   with the weights from before that update, taken between batches only: one version stale,
-  deterministic. The minibatch, dtype and Adam levers do not apply to it.
+  deterministic. The minibatch and dtype levers do not apply to it (the Adam one does: the worker's Adam
+  takes the ``fused`` flag with the optimizer state).
 * ``multisync``: TorchRL's ``MultiSyncCollector`` of 2 worker processes, each an env of half the
   envs (seeded ``seed`` and ``seed + 1``) running its own copy of the policy; the workers collect
   one batch together and wait during the update, so the data stay on-policy, as in ``sync``.

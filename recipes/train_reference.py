@@ -369,6 +369,9 @@ class ReferenceTrainConfig:
     def __post_init__(self) -> None:
         if self.torch_num_threads < 0:
             raise ValueError(f"torch_num_threads={self.torch_num_threads} must be >= 0")
+        if self.collector.overlap_update and torch.device(self.device).type != "cpu":
+            raise ValueError(f"collector.overlap_update needs device 'cpu' (its shared-memory batch buffer and learner "
+                             f"RNG are CPU ones), got device {self.device!r}")
         if self.frames_per_batch % self.loss.num_minibatches:
             raise ValueError(f"frames per batch {self.frames_per_batch} (env.num_envs x collector.steps_per_env) "
                              f"is not divisible by loss.num_minibatches={self.loss.num_minibatches}")
@@ -670,8 +673,15 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         apply_command_ranges(counters.iterations)
         start_segment(env, collector, config.seed, counters.iterations, curriculum)
         if config.collector.overlap_update:
+            if checkpoint is not None and "learner_rng" not in checkpoint:
+                raise ValueError(f"{resume}: an overlap_update checkpoint without 'learner_rng' (truncated or edited?)")
             learner_rng = (checkpoint["learner_rng"] if checkpoint is not None
                            else torch.Generator().manual_seed(learner_seed(config.seed)).get_state())
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+        logger = make_logger(config.logger.backend, output_dir / "logs", config.logger.exp_name)
+        # Last, so that nothing above can fail with the learner process running.
+        if config.collector.overlap_update:
             learner = LearnerProcess(config, PPOModels(actor, critic, normalizer), optimizer, collector,
                                      observation_size, action_spec, learner_rng,
                                      functools.partial(learner_inputs, advantage=advantage, loss_module=loss_module))
@@ -681,9 +691,6 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         collector.shutdown()
         raise
 
-    output_dir.mkdir(parents=True, exist_ok=True)
-    (output_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
-    logger = make_logger(config.logger.backend, output_dir / "logs", config.logger.exp_name)
     commit = git_commit()
     meta_static = {
         "format": CHECKPOINT_FORMAT,
@@ -733,12 +740,15 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         with shutdown:
             iterator = iter(collector)
             collected: TensorDictBase | None = None  # the next iteration's batch, collected during this update
+            collected_in = 0.0  # how long collecting it took
             while counters.iterations < total_iterations and shutdown.requested is None:
                 collection_start = time.perf_counter()
                 if collected is None:  # on-policy: a segment's first batch, or every batch without overlap
                     apply_command_ranges(counters.iterations)
                     collected = next(iterator)
+                    collected_in = time.perf_counter() - collection_start
                 data, collected = collected, None
+                batch_collection_time = collected_in  # this batch's, wherever it was collected
                 update_start = time.perf_counter()
                 log = batch_statistics(data)
                 learner.submit(data)
@@ -751,21 +761,24 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     apply_command_ranges(following)
                     collected = next(iterator)
                 overlap_end = time.perf_counter()
+                collected_in = overlap_end - overlap_start
                 log.update(learner.result())
                 counters.network_updates += loss_cfg.ppo_epochs * loss_cfg.num_minibatches
                 end = time.perf_counter()
+                # Of this iteration's wall time: collecting (this batch or, overlapped, the next) and the update
+                # time nothing hid.
                 collection_time = (update_start - collection_start) + (overlap_end - overlap_start)
-                update_time = (end - collection_start) - collection_time  # the part of the update nothing hid
+                update_time = (end - collection_start) - collection_time
                 timings.append((collection_time, update_time))
                 counters.iterations += 1
                 counters.env_steps += data.numel()
                 counters.wall_time += end - collection_start
                 log.update({
-                    "time/collection_s": collection_time,
+                    "time/collection_s": batch_collection_time,
                     "time/update_s": update_time,
                     "time/iteration_s": end - collection_start,
                     "throughput/env_steps_per_s": data.numel() / (end - collection_start),
-                    "throughput/collection_steps_per_s": data.numel() / collection_time,
+                    "throughput/collection_steps_per_s": data.numel() / batch_collection_time,
                     "progress/iterations": counters.iterations,
                     "progress/command_curriculum": config.task.command_curriculum.progress(counters.iterations - 1),
                 })
@@ -784,8 +797,10 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     start_segment(env, collector, config.seed, counters.iterations, curriculum_states(env))
     finally:
         progress.close()
-        learner.close()
-        collector.shutdown()
+        try:
+            learner.close()
+        finally:
+            collector.shutdown()
     return TrainSummary(
         counters=counters,
         checkpoint=last_checkpoint,
@@ -951,7 +966,8 @@ class LearnerProcess:
     process's state once; after each update it sends back the statistics and the actor's weights (normalizer
     included), which the collector's actor then takes. :meth:`synchronize` copies the whole learning state
     back (for checkpoints). Its own torch RNG (minibatch permutations, the entropy estimate) keeps the
-    collection's draws, and so the run, independent of timing.
+    collection's draws, and so the run, independent of timing. Under the adaptive learning rate the KL that
+    sets it is measured from the policy before the update, not from the one-version-older collecting policy.
     """
 
     overlaps = True
@@ -985,17 +1001,28 @@ class LearnerProcess:
             raise
 
     def _call(self, command: str, payload: Any = None) -> Any:
-        self._connection.send((command, payload))
+        if self._pending:
+            raise RuntimeError(f"{command!r} while an update is running: call result() first")
+        self._send(command, payload)
         return self._receive(command)
+
+    def _send(self, command: str, payload: Any = None) -> None:
+        try:
+            self._connection.send((command, payload))
+        except OSError:
+            raise RuntimeError(f"the PPO learner process died (exit code {self._process.exitcode}) before "
+                               f"{command!r}") from None
 
     def _receive(self, command: str) -> Any:
         try:
             reply, payload = self._connection.recv()
-        except EOFError:
+        except (EOFError, OSError):
             raise RuntimeError(f"the PPO learner process died (exit code {self._process.exitcode}) during "
                                f"{command!r}") from None
         if reply == "error":
             raise RuntimeError(f"the PPO learner process failed during {command!r}:\n{payload}")
+        if reply != command:
+            raise RuntimeError(f"the PPO learner process answered {reply!r} to {command!r}")
         return payload
 
     @property
@@ -1005,17 +1032,21 @@ class LearnerProcess:
 
     def submit(self, data: TensorDictBase) -> None:
         """Starts the update on ``data`` in the worker and returns at once."""
+        if self._pending:
+            raise RuntimeError("submit() while an update is running: call result() first")
         inputs = self._select_inputs(data)
         if self._buffer is None:
             self._buffer = inputs.clone().share_memory_()
             self._call("buffer", self._buffer)
         else:  # the worker has copied the previous batch out of the buffer (its update finished)
             self._buffer.update_(inputs)
-        self._connection.send(("update", None))
+        self._send("update")
         self._pending = True
 
     def result(self) -> dict[str, float]:
         """Waits for the submitted update; the collector's actor takes the new weights."""
+        if not self._pending:
+            raise RuntimeError("result() without a submitted update")
         self._pending = False
         stats, actor_state = self._receive("update")
         self._models.actor.load_state_dict(actor_state)
@@ -1028,28 +1059,33 @@ class LearnerProcess:
         self._models.actor.load_state_dict(state["actor"])
         self._models.critic.load_state_dict(state["critic"])
         self._models.normalizer.load_state_dict(state["normalizer"])
-        self._optimizer.load_state_dict(state["optimizer"])
+        # Adam's load_state_dict keeps tensors it receives, which map the worker's memory: copy them.
+        self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         return state["rng"]
 
     def close(self) -> None:
-        """Stops the worker (waiting for an update still running)."""
-        if self._process.is_alive():
-            with contextlib.suppress(OSError, EOFError, RuntimeError):  # a worker that failed has closed its end
-                if self._pending:
-                    self._receive("update")
-                self._call("close")
-        self._process.join(timeout=30)
-        if self._process.is_alive():
-            self._process.kill()
-        self._connection.close()
+        """Stops the worker (waiting for an update still running); kills it if it does not stop."""
+        try:
+            if self._process.is_alive():
+                with contextlib.suppress(OSError, EOFError, RuntimeError):  # a worker that failed has closed its end
+                    if self._pending:
+                        self._pending = False
+                        self._receive("update")
+                    self._call("close")
+        finally:
+            self._process.join(timeout=30)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join()
+            self._connection.close()
 
 
 def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_size: int,
                     action_low: list[float], action_high: list[float]) -> None:
     """:class:`LearnerProcess`'s worker: answers ``load``, ``buffer``, ``update``, ``state`` and ``close`` requests."""
-    # Ctrl-C reaches the whole process group: the training process stops the learner itself.
-    for sig in GracefulShutdown.SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)
+    # Ctrl-C reaches the whole process group: the training process stops the learner itself (SIGTERM,
+    # which multiprocessing sends at exit, still ends it).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     command = "start"
     try:
         if config.torch_num_threads:
@@ -1075,6 +1111,12 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
             elif command == "update":
                 start = time.perf_counter()
                 data = buffer.clone()  # GAE writes into the batch; the buffer is refilled while this update runs
+                if config.optim.lr_schedule == "adaptive":
+                    # The batch's loc and scale are the collecting policy's, one version behind: the adaptive
+                    # schedule measures this update's own step from the policy before it instead. (The
+                    # importance ratio keeps the collecting policy's log-probabilities.)
+                    with torch.no_grad():
+                        data.update(actor.get_dist_params(data.select(*actor.in_keys).clone()).select(*DIST_PARAM_KEYS))
                 stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config)
                 models.normalizer.update(data["observation"])
                 stats["time/learner_update_s"] = time.perf_counter() - start

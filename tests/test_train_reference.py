@@ -740,6 +740,9 @@ def test_overlapped_update_is_deterministic_and_resumes_exactly(smoke_run, tmp_p
     assert summary.counters.iterations == 4 and summary.counters.network_updates == 4 * 2 * 2
     values = [v for _, v in read_scalar(tmp_path / "overlap", "loss/loss_objective")]
     assert len(values) == 4 and all(math.isfinite(v) for v in values)
+    # Each batch's collection time is logged with the iteration that trains on it, never ~0 (nothing collected then).
+    collection = [v for _, v in read_scalar(tmp_path / "overlap", "time/collection_s")]
+    assert len(collection) == 4 and all(v > 1e-3 for v in collection), collection
     checkpoints = tmp_path / "overlap" / "checkpoints"
     at_2, final = load_checkpoint(checkpoints / "iteration_000002.pt"), load_checkpoint(checkpoints / "latest.pt")
     assert "learner_rng" in at_2 and not torch.equal(at_2["learner_rng"], final["learner_rng"])
@@ -806,3 +809,8 @@ def test_learner_process_errors_name_the_request_and_stop_the_worker(tmp_path):
         train_reference.LearnerProcess(config, models, optimizer, None, 77, spec, not_an_rng_state, lambda data: data)
     assert "set_rng_state" in str(error.value)  # the worker's traceback comes along
     assert not [child for child in multiprocessing.active_children() if child.name == "ppo-learner"]
+
+
+def test_overlap_update_is_refused_off_the_cpu(tmp_path):
+    with pytest.raises(ValueError, match=r"overlap_update needs device 'cpu'.*'cuda'"):
+        smoke_config(tmp_path, **{"collector.overlap_update": True, "device": "cuda"})
