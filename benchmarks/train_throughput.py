@@ -94,7 +94,7 @@ from pamp.robots import layout as robot_layout
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import PPOModels, load_config, make_ppo_models
 from recipes.train_reference import (DEFAULT_CONFIG, LearnerProcess, ReferenceTrainConfig, epoch_minibatches,
-                                     learner_inputs, minibatch_source, ppo_step, with_overrides)
+                                     minibatch_source, ppo_step, with_overrides)
 
 LOOPS = ("sync", "thread", "async", "overlap", "multisync")
 MINIBATCH_LAYOUTS = ("index", "shuffle")
@@ -275,8 +275,7 @@ def overlap_loop(env: EnvBase, learner: Learner, frames: int) -> Iterator[Iterat
     config = with_overrides(learner.config, torch_num_threads=torch.get_num_threads())
     process = LearnerProcess(config, PPOModels(learner.actor, learner.critic, learner.normalizer), learner.optimizer,
                              collector, LOCOMOTION_OBSERVATION.size, env.action_spec_unbatched, torch.get_rng_state(),
-                             functools.partial(learner_inputs, advantage=learner.advantage,
-                                               loss_module=learner.loss_module))
+                             learner.advantage, learner.loss_module)
     try:
         iterator = iter(collector)
         data = next(iterator)

@@ -41,7 +41,6 @@ import argparse
 import contextlib
 import copy
 import dataclasses
-import functools
 import json
 import math
 import signal
@@ -683,8 +682,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         # Last, so that nothing above can fail with the learner process running.
         if config.collector.overlap_update:
             learner = LearnerProcess(config, PPOModels(actor, critic, normalizer), optimizer, collector,
-                                     observation_size, action_spec, learner_rng,
-                                     functools.partial(learner_inputs, advantage=advantage, loss_module=loss_module))
+                                     observation_size, action_spec, learner_rng, advantage, loss_module)
         else:
             learner = InProcessLearner(config, advantage, loss_module, optimizer, normalizer, collector)
     except BaseException:
@@ -974,14 +972,15 @@ class LearnerProcess:
 
     def __init__(self, config: ReferenceTrainConfig, models: PPOModels, optimizer: torch.optim.Optimizer,
                  collector: Collector, observation_size: int, action_spec: Bounded, rng: torch.Tensor,
-                 select_inputs: Callable[[TensorDictBase], TensorDictBase]) -> None:
+                 advantage: GAE, loss_module: ClipPPOLoss) -> None:
         """Starts the worker and loads ``models`` and ``optimizer`` (the training process's) and ``rng`` into it.
 
-        ``select_inputs`` picks what the update reads from a batch (:func:`learner_inputs`): it travels
-        through one shared-memory buffer, which the worker copies before updating.
+        ``advantage`` and ``loss_module`` (the training process's) name what the update reads from a batch
+        (:func:`learner_inputs`): that travels through one shared-memory buffer, which the worker copies
+        before updating.
         """
         self._models, self._optimizer, self._collector = models, optimizer, collector
-        self._select_inputs = select_inputs
+        self._advantage, self._loss_module = advantage, loss_module
         self._buffer: TensorDictBase | None = None
         context = torch.multiprocessing.get_context("spawn")  # forking a process with MuJoCo and torch threads is unsafe
         self._connection, child = context.Pipe()
@@ -1034,7 +1033,7 @@ class LearnerProcess:
         """Starts the update on ``data`` in the worker and returns at once."""
         if self._pending:
             raise RuntimeError("submit() while an update is running: call result() first")
-        inputs = self._select_inputs(data)
+        inputs = learner_inputs(data, self._advantage, self._loss_module)
         if self._buffer is None:
             self._buffer = inputs.clone().share_memory_()
             self._call("buffer", self._buffer)

@@ -803,10 +803,10 @@ def test_learner_process_errors_name_the_request_and_stop_the_worker(tmp_path):
     config = smoke_config(tmp_path, **{"collector.overlap_update": True})
     spec = _common.bounded_action_spec([-1.0] * 19, [1.0] * 19)
     models = _common.make_ppo_models(config.model, 77, spec)
-    _, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
+    advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
     not_an_rng_state = torch.zeros(3, dtype=torch.uint8)
     with pytest.raises(RuntimeError, match=r"learner process failed during 'load'") as error:
-        train_reference.LearnerProcess(config, models, optimizer, None, 77, spec, not_an_rng_state, lambda data: data)
+        train_reference.LearnerProcess(config, models, optimizer, None, 77, spec, not_an_rng_state, advantage, loss_module)
     assert "set_rng_state" in str(error.value)  # the worker's traceback comes along
     assert not [child for child in multiprocessing.active_children() if child.name == "ppo-learner"]
 
