@@ -119,6 +119,11 @@ def stand_still(leg_offsets: np.ndarray, command_speed: np.ndarray, threshold: f
     return np.sum(np.abs(leg_offsets), axis=-1) * active
 
 
+def _walking(command_speed: np.ndarray, threshold: float) -> np.ndarray:
+    """True where the commanded speed asks for walking (the gait terms pay only then)."""
+    return np.asarray(command_speed) >= threshold
+
+
 def feet_air_time(
     swing_time: np.ndarray, touchdown: np.ndarray, command_speed: np.ndarray, target: float,
     threshold: float = STILL_COMMAND_SPEED,
@@ -127,8 +132,7 @@ def feet_air_time(
 
     Rewards swing phases longer than ``target`` s and penalises shorter ones; 0 for a stand command.
     """
-    moving = np.asarray(command_speed) >= threshold
-    return np.sum((np.asarray(swing_time) - target) * touchdown, axis=-1) * moving
+    return np.sum((np.asarray(swing_time) - target) * touchdown, axis=-1) * _walking(command_speed, threshold)
 
 
 def diagonal_contact_mismatch(
@@ -140,7 +144,7 @@ def diagonal_contact_mismatch(
     """
     contact = np.asarray(in_contact, dtype=np.float64)
     mismatch = np.abs(contact[..., 0] - contact[..., 3]) + np.abs(contact[..., 1] - contact[..., 2])
-    return mismatch * (np.asarray(command_speed) >= threshold)
+    return mismatch * _walking(command_speed, threshold)
 
 
 def trot_stance(in_contact: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED) -> np.ndarray:
@@ -152,7 +156,7 @@ def trot_stance(in_contact: np.ndarray, command_speed: np.ndarray, threshold: fl
     contact = np.asarray(in_contact, dtype=bool)
     left_diagonal = contact[..., 0] & contact[..., 3] & ~contact[..., 1] & ~contact[..., 2]
     right_diagonal = contact[..., 1] & contact[..., 2] & ~contact[..., 0] & ~contact[..., 3]
-    return (left_diagonal | right_diagonal) * (np.asarray(command_speed) >= threshold).astype(np.float64)
+    return (left_diagonal | right_diagonal) * _walking(command_speed, threshold).astype(np.float64)
 
 
 # -------------------------------------------------------------------------------------- stage-2 specific
