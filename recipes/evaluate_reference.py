@@ -23,7 +23,9 @@ mean / 95 % confidence half-width / count over episodes:
   pairs' contact counts (a trot gives +1, +1 and -1).
 
 On the rough mix the envs start on every curriculum level (restored before each round of
-episodes) and the JSON lists how many episodes ran on each level.
+episodes) and the JSON lists how many episodes ran on each level, with the survival rate per level
+(``survival_by_level``) and per terrain type (``survival_by_terrain_type``: the tile type of each
+env's curriculum column), so that a low rough-mix survival shows where the robot falls.
 """
 
 from __future__ import annotations
@@ -85,8 +87,14 @@ def gait_statistics(contact: np.ndarray) -> dict[str, float]:
     return stats
 
 
-def episode_records(rollout: TensorDictBase, contact_threshold: float | None) -> list[dict[str, Any]]:
-    """One record per env: its first episode of a ``[num_envs, T]`` rollout (survival, mean metrics, gait)."""
+def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
+                    terrain_types: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """One record per env: its first episode of a ``[num_envs, T]`` rollout (survival, mean metrics, gait).
+
+    ``terrain_types`` (one per env, on the rough mix) adds each record's ``terrain_type``.
+    """
+    if terrain_types is not None and len(terrain_types) != rollout.batch_size[0]:
+        raise ValueError(f"terrain_types has {len(terrain_types)} entries for a rollout of {rollout.batch_size[0]} envs")
     nxt = rollout["next"]
     done = nxt["done"].squeeze(-1).cpu().numpy()
     terminated = nxt["terminated"].squeeze(-1).cpu().numpy()
@@ -104,6 +112,8 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None) ->
             "length": length,
             "terrain_level": int(levels[env_index, 0]),
         }
+        if terrain_types is not None:
+            record["terrain_type"] = terrain_types[env_index]
         record.update({name: float(values[env_index, :length].mean()) for name, values in metrics.items()})
         record.update({f"ee_command_correlation/{axis}": _correlation(ee_command[env_index, :length, i],
                                                                       ee_reached[env_index, :length, i])
@@ -130,14 +140,31 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
         summary["gait"] = {key: mean_ci95([r[key] for r in records]) for key in gait_keys}
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
+    summary["survival_by_level"] = _survival_by(records, "terrain_level")
+    if all("terrain_type" in r for r in records):
+        summary["survival_by_terrain_type"] = _survival_by(records, "terrain_type")
     return summary
 
 
-def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int) -> EnvBase:
-    """The stage-1 env for evaluation; on the rough mix the envs start spread over every level."""
+def _survival_by(records: Sequence[dict[str, Any]], key: str) -> dict[str, dict[str, Any]]:
+    """Survival rate (mean, 95 % CI, count) of the records grouped by ``record[key]``, in sorted key order."""
+    groups: dict[Any, list[float]] = {}
+    for record in records:
+        groups.setdefault(record[key], []).append(float(record["survived"]))
+    return {str(value): mean_ci95(groups[value]) for value in sorted(groups)}
+
+
+def eval_config(terrain: str, episode_length: float) -> LocomotionConfig:
+    """The stage-1 task config of an evaluation; on the rough mix the envs start spread over every level."""
     config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length)
     if terrain == "rough":
         config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
+    return config
+
+
+def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int) -> EnvBase:
+    """The stage-1 env for evaluation (:func:`eval_config`)."""
+    config = eval_config(terrain, episode_length)
     # Never rendered: without the visual meshes (same dynamics bit for bit, ~16 instead of ~85 MB per env).
     return make_locomotion_env(num_envs, terrain=terrain, physics=physics, config=config, seed=seed, render_meshes=False)
 
@@ -161,11 +188,15 @@ def evaluate_terrain(
     # Two control steps of slack: the composer time limit may land one step after the nominal count.
     steps = math.ceil(episode_length / pamp_physics.CONTROL_TIMESTEP) + 2
     initial_curriculum = curriculum_states(env)
+    terrain_types = None
+    if terrain == "rough":  # every task's curriculum holds all envs' columns; env i is index i
+        column_types = eval_config(terrain, episode_length).terrain.column_types
+        terrain_types = [column_types[state["columns"][i]] for i, state in enumerate(initial_curriculum)]
     records: list[dict[str, Any]] = []
     while len(records) < num_episodes:
         load_curriculum_states(env, initial_curriculum, source=f"{terrain} evaluation start")
         rollout = env.rollout(steps, policy, break_when_any_done=False)
-        records.extend(episode_records(rollout, contact_threshold if gait_available else None))
+        records.extend(episode_records(rollout, contact_threshold if gait_available else None, terrain_types))
     env.close()
     records = records[:num_episodes]
     unfinished = sum(not r["finished"] for r in records)
@@ -253,6 +284,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         print(f"  EE command correlation: {correlations}")
         if result["gait"] is None:
             print(f"  gait: unavailable ({result['gait_unavailable']})")
+        for key, label in (("survival_by_level", "level"), ("survival_by_terrain_type", "terrain type")):
+            if key in result and len(result[key]) > 1:
+                rates = ", ".join(f"{group} {_format(stat, 100)} ({stat['n']})" for group, stat in result[key].items())
+                print(f"  survival % by {label}: {rates}")
     print(f"wrote {output}")
     return report
 

@@ -186,6 +186,7 @@ class TaskSection:
 
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
+    feet_air_time_target: float  # s of swing the feet_air_time term pays above (legged_gym: 0.5)
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
     reward_weight_overrides: dict[str, float]
     commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
@@ -194,6 +195,9 @@ class TaskSection:
     def __post_init__(self) -> None:
         if not (self.lin_vel_tracking_sharpness > 0 and self.yaw_rate_tracking_sharpness > 0):
             raise ValueError(f"task tracking sharpness must be positive, got {self}")
+        if isinstance(self.feet_air_time_target, bool) or not isinstance(self.feet_air_time_target, (int, float)) \
+                or not 0 < self.feet_air_time_target < math.inf:
+            raise ValueError(f"task.feet_air_time_target={self.feet_air_time_target!r} must be a positive number of seconds")
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -222,7 +226,8 @@ class TaskSection:
                      "track_yaw_rate": self.yaw_rate_tracking_sharpness}
         weights = {**LOCOMOTION_REWARD_WEIGHTS, **{k: float(v) for k, v in self.reward_weight_overrides.items()}}
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
-                                reward_weights=weights, commands=self.commands_at(0))
+                                reward_weights=weights, commands=self.commands_at(0),
+                                feet_air_time_target=float(self.feet_air_time_target))
 
 
 @dataclass(frozen=True)
@@ -400,6 +405,7 @@ _PAPER_COMMANDS = config_to_dict(CommandSection(**{f.name: getattr(CommandConfig
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
+             "feet_air_time_target": LocomotionConfig().feet_air_time_target,  # before session 10: not settable
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},

@@ -27,7 +27,7 @@ from losses import ReferenceProvenance, ReferenceTransitions
 from pamp.arenas import TerrainConfig, TerrainCurriculum
 from pamp.robots import layout
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS
+from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, LocomotionConfig
 from recipes import _common, collect_reference, evaluate_reference, train_reference
 from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
 
@@ -293,10 +293,12 @@ def test_every_shipped_stage1_config_loads(path):
 
 def test_reward_weight_overrides_reach_the_training_envs(tmp_path):
     """``[task.reward_weight_overrides]`` replaces those weights in every env; the others keep their defaults."""
-    config = smoke_config(tmp_path, **{"task.reward_weight_overrides": {"track_ee_pos": 60.0}})
+    config = smoke_config(tmp_path, **{"task.reward_weight_overrides": {"track_ee_pos": 60.0},
+                                        "task.feet_air_time_target": 0.4})
     env = train_reference.make_train_env(config)
     try:
         for task in _common.get_tasks(env):
+            assert task._config.feet_air_time_target == 0.4
             weights = task._config.reward_weights
             assert weights["track_ee_pos"] == 60.0
             assert {k: v for k, v in weights.items() if k != "track_ee_pos"} == {
@@ -439,7 +441,9 @@ def test_episode_records_take_each_envs_first_episode():
         "next": {"done": done, "terminated": terminated, "robot": {"foot_contact_force": forces, "ee_pos": ee_reached},
                  "commands": {"ee_pos": ee_command}, "metrics": {name: metric for name in TRACKING_METRICS}},
     }, [2, steps])
-    first, second = evaluate_reference.episode_records(rollout, contact_threshold=1.0)
+    first, second = evaluate_reference.episode_records(rollout, contact_threshold=1.0,
+                                                       terrain_types=["stairs_up", "slope"])
+    assert (first["terrain_type"], second["terrain_type"]) == ("stairs_up", "slope")
     assert (first["survived"], first["length"], first["lin_vel_error"]) == (False, 3, pytest.approx(1.0))
     assert (second["survived"], second["length"], second["lin_vel_error"]) == (True, 6, pytest.approx(8.5))
     assert first["duty_factor/FL"] == 1.0 and first["duty_factor/FR"] == 0.0 and first["terrain_level"] == 3
@@ -451,14 +455,24 @@ def test_episode_records_take_each_envs_first_episode():
     assert summary["ee_command_correlation"]["x"] == {"mean": pytest.approx(1.0), "ci95": None, "n": 1}
     assert summary["survival_rate"]["mean"] == 0.5 and summary["survival_rate"]["n"] == 2
     assert summary["terrain_levels"] == {"3": 2}
+    assert summary["survival_by_level"] == {"3": {"mean": 0.5, "ci95": pytest.approx(0.98, abs=0.01), "n": 2}}
+    assert summary["survival_by_terrain_type"] == {"slope": {"mean": 1.0, "ci95": None, "n": 1},
+                                                   "stairs_up": {"mean": 0.0, "ci95": None, "n": 1}}
+    with pytest.raises(ValueError, match="terrain_types has 1 entries for a rollout of 2 envs"):
+        evaluate_reference.episode_records(rollout, contact_threshold=1.0, terrain_types=["slope"])
+
+
+def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: int, num_envs: int) -> dict:
+    """``evaluate_reference.py`` on the smoke run's latest checkpoint, 0.25 s episodes: the terrain's results."""
+    run_dir, _ = smoke_run
+    output = tmp_path / "eval.json"
+    evaluate_reference.main([str(run_dir / "checkpoints" / "latest.pt"), "--episodes", str(episodes), "--num-envs",
+                             str(num_envs), "--episode-length", "0.25", "--terrains", terrain, "--output", str(output)])
+    return json.loads(output.read_text())["results"][terrain]
 
 
 def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
-    run_dir, _ = smoke_run
-    output = tmp_path / "eval.json"
-    evaluate_reference.main([str(run_dir / "checkpoints" / "latest.pt"), "--episodes", "3", "--num-envs", "2",
-                             "--episode-length", "0.25", "--terrains", "flat", "--output", str(output)])
-    flat = json.loads(output.read_text())["results"]["flat"]
+    flat = _evaluate_smoke_run(smoke_run, tmp_path, "flat", episodes=3, num_envs=2)
     assert flat["episodes"] == 3
     assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
     assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
@@ -470,6 +484,18 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
         assert "foot_contact_force" in flat["gait_unavailable"]
     else:
         assert 0.0 <= flat["gait"]["duty_factor/FL"]["mean"] <= 1.0
+
+
+def test_evaluate_reports_survival_by_level_and_terrain_type_on_the_rough_mix(smoke_run, tmp_path):
+    rough = _evaluate_smoke_run(smoke_run, tmp_path, "rough", episodes=4, num_envs=4)
+    by_type, by_level = rough["survival_by_terrain_type"], rough["survival_by_level"]
+    # Env i runs the column floor(i * num_columns / num_envs) of the curriculum: 4 envs spread over the mix.
+    columns = LocomotionConfig().terrain.column_types
+    expected_types = {columns[(i * len(columns)) // 4] for i in range(4)}
+    assert set(by_type) == expected_types
+    assert sum(stat["n"] for stat in by_type.values()) == 4 == sum(stat["n"] for stat in by_level.values())
+    assert {level: stat["n"] for level, stat in by_level.items()} == rough["terrain_levels"]
+    assert all(0.0 <= stat["mean"] <= 1.0 for stat in (*by_type.values(), *by_level.values()))
 
 
 def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run, tmp_path):
@@ -567,6 +593,8 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
      r"bad\.toml.*reward_weight_overrides must map terms to finite numbers, got \{'track_ee_pos': nan\}"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\nreward_weight_overrides = 5\n', TypeError,
      r"bad\.toml.*task\.reward_weight_overrides must be a table, got 5"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\nfeet_air_time_target = 0\n', ValueError,
+     r"bad\.toml.*task\.feet_air_time_target=0\.0 must be a positive number of seconds"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = inf\n', ValueError,
      r"bad\.toml: \[model\] model\.arm_init_std_factor=inf must be positive and finite"),
 ]
@@ -589,6 +617,7 @@ def test_command_ranges_reach_the_env_and_old_checkpoints_get_the_papers(tmp_pat
     assert current.task.locomotion_config(20.0).commands == CommandConfig()  # the paper's table
     saved = _common.config_to_dict(current)
     del saved["task"]["commands"], saved["env"]["num_workers"]  # as written before session 3
+    del saved["task"]["feet_air_time_target"]  # before session 10
     filled = train_reference.with_legacy_defaults(saved)
     assert filled == _common.config_to_dict(current)
 
