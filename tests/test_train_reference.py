@@ -245,11 +245,9 @@ def test_session1_checkpoint_resumes_only_with_its_own_config():
     current = load_config(RECIPES / "config_reference.toml", train_reference.ReferenceTrainConfig)
     with pytest.raises(ValueError, match=r"policy.pt.*task.lin_vel_tracking_sharpness: checkpoint 16.0 vs 4.0"):
         train_reference.check_resume_config(saved, _common.config_to_dict(current), checkpoint=shipped, source="current")
-    # It predates the leg-action bound: it acted over the whole box, and load_policy rebuilds that box.
+    # It predates the leg-action bound: it acted over the whole box (the parametrized test below checks
+    # that load_policy rebuilds each shipped policy's box from its bound).
     assert saved["model"]["leg_action_bound"] == [1.0, 1.0, 1.0]
-    policy_box = load_policy(shipped).actor.spec["action"].space
-    assert torch.equal(policy_box.low, -torch.ones(layout.NUM_ACTIONS))
-    assert torch.equal(policy_box.high, torch.ones(layout.NUM_ACTIONS))
 
 
 def _policy_box_high(leg_action_bound) -> torch.Tensor:
