@@ -17,6 +17,10 @@ mean / 95 % confidence half-width / count over episodes:
   commanded and the reached EE position over an episode's steps. It tells an arm that follows
   its commands (near 1) from one that holds a pose (near 0): both can have similar errors,
   since an arm held at the centre of the command box is 0.26 m from a uniform command on average;
+* ``speed_by_command``: the measured forward speed (mean and standard deviation over steps, pooled over
+  episodes) in bins of the commanded speed (``SPEED_BIN_EDGES``), leaving out the first second after each
+  episode start and command change. It tells a policy that walks at the commanded speed from one that
+  stands for slow commands and overshoots fast ones, which can have the same mean lin-vel error;
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
   of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
@@ -57,6 +61,11 @@ from recipes._common import curriculum_states, load_checkpoint, load_curriculum_
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
+SPEED_COMMAND_KEY, SPEED_KEY = ("commands", "lin_vel"), ("robot", "base_lin_vel")  # x: forward
+#: Edges (m/s) of the commanded-speed bins of ``speed_by_command``: standing, then the paper's 0.1-1.0 m/s.
+SPEED_BIN_EDGES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.85, 1.0)
+#: Steps after an episode start or a command change that ``speed_by_command`` leaves out (1 s at 60 Hz).
+SPEED_SETTLE_STEPS = round(1.0 / pamp_physics.CONTROL_TIMESTEP)
 TERRAINS = ("flat", "rough")
 #: Diagonal leg pairs of a trot, as indices into ``pamp.robots.layout.FOOT_NAMES`` (FL, FR, RL, RR).
 DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RR")),
@@ -101,6 +110,9 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
     metrics = {name: nxt["metrics", name].squeeze(-1).cpu().numpy() for name in TRACKING_METRICS}
     ee_command, ee_reached = (nxt[key].cpu().numpy() for key in (EE_COMMAND_KEY, EE_POSITION_KEY))
     levels = rollout["terrain_level"].squeeze(-1).cpu().numpy()
+    speeds = None
+    if SPEED_COMMAND_KEY in nxt.keys(True) and SPEED_KEY in nxt.keys(True):
+        speeds = (nxt[SPEED_COMMAND_KEY][..., 0].cpu().numpy(), nxt[SPEED_KEY][..., 0].cpu().numpy())
     forces = nxt[FOOT_CONTACT_KEY].cpu().numpy() if contact_threshold is not None else None
     records = []
     for env_index in range(done.shape[0]):
@@ -120,8 +132,44 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
                        for i, axis in enumerate("xyz")})
         if forces is not None:
             record.update(gait_statistics(forces[env_index, :length] > contact_threshold))
+        if speeds is not None:
+            record["speed_bins"] = speed_bin_sums(speeds[0][env_index, :length], speeds[1][env_index, :length])
         records.append(record)
     return records
+
+
+def speed_bin_sums(command: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """Per ``SPEED_BIN_EDGES`` bin of one episode's settled steps: (count, sum of commands, of speeds, of speed^2).
+
+    A step is settled ``SPEED_SETTLE_STEPS`` steps after the episode start and after every command change.
+    """
+    command, speed = np.asarray(command, dtype=np.float64), np.asarray(speed, dtype=np.float64)
+    if command.shape != speed.shape or command.ndim != 1:
+        raise ValueError(f"command {command.shape} and speed {speed.shape} must be equal-length 1-d arrays")
+    changes = np.flatnonzero(np.diff(command) != 0) + 1
+    settled = np.ones(command.shape, dtype=bool)
+    for start in (0, *changes.tolist()):
+        settled[start:start + SPEED_SETTLE_STEPS] = False
+    bins = np.searchsorted(np.asarray(SPEED_BIN_EDGES[1:-1]), command, side="right")
+    sums = np.zeros((len(SPEED_BIN_EDGES) - 1, 4))
+    for column, values in enumerate((np.ones_like(speed), command, speed, speed * speed)):
+        np.add.at(sums[:, column], bins[settled], values[settled])
+    return sums
+
+
+def _speed_by_command(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Commanded and measured forward speed per commanded-speed bin, pooled over the records' settled steps."""
+    sums = np.sum([r["speed_bins"] for r in records], axis=0)
+    table = {}
+    for (low, high), (count, command, speed, square) in zip(zip(SPEED_BIN_EDGES, SPEED_BIN_EDGES[1:]), sums):
+        mean = speed / count if count else None
+        table[f"{low:.2f}-{high:.2f}"] = {
+            "steps": int(count),
+            "command_mean": command / count if count else None,
+            "speed_mean": mean,
+            "speed_std": math.sqrt(max(square / count - mean * mean, 0.0)) if count else None,
+        }
+    return table
 
 
 def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[str, Any]:
@@ -141,6 +189,8 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
     summary["survival_by_level"] = _survival_by(records, "terrain_level")
+    if records and all("speed_bins" in r for r in records):
+        summary["speed_by_command"] = _speed_by_command(records)
     if all("terrain_type" in r for r in records):
         summary["survival_by_terrain_type"] = _survival_by(records, "terrain_type")
     return summary
@@ -284,6 +334,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         print(f"  EE command correlation: {correlations}")
         if result["gait"] is None:
             print(f"  gait: unavailable ({result['gait_unavailable']})")
+        if "speed_by_command" in result:
+            rows = ", ".join(f"{command_bin} {stat['speed_mean']:.2f} +- {stat['speed_std']:.2f}"
+                             for command_bin, stat in result["speed_by_command"].items() if stat["steps"])
+            print(f"  forward speed (m/s, mean +- std over steps) by commanded speed: {rows}")
         for key, label in (("survival_by_level", "level"), ("survival_by_terrain_type", "terrain type")):
             if key in result and len(result[key]) > 1:
                 rates = ", ".join(f"{group} {_format(stat, 100)} ({stat['n']})" for group, stat in result[key].items())

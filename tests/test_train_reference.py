@@ -460,6 +460,27 @@ def test_episode_records_take_each_envs_first_episode():
         evaluate_reference.episode_records(rollout, contact_threshold=1.0, terrain_types=["slope"])
 
 
+def test_speed_bins_leave_out_the_second_after_each_command_change():
+    settle = evaluate_reference.SPEED_SETTLE_STEPS
+    # 0.2 m/s for 2 s (walked at 0.1 and 0.3 alternately), then 0.9 m/s for 1.5 s (walked at 1.2).
+    command = np.r_[np.full(2 * settle, 0.2), np.full(3 * settle // 2, 0.9)]
+    speed = np.r_[np.tile([0.1, 0.3], settle), np.full(3 * settle // 2, 1.2)]
+    speed[:settle] = 5.0  # the settling steps: left out
+    speed[2 * settle:3 * settle] = -5.0
+    sums = evaluate_reference.speed_bin_sums(command, speed)
+    np.testing.assert_allclose(sums[1], [settle, 0.2 * settle, 0.2 * settle, 0.05 * settle])  # bin 0.10-0.30
+    np.testing.assert_allclose(sums[6 - 1], [settle // 2, 0.9 * (settle // 2), 1.2 * (settle // 2), 1.44 * (settle // 2)])
+    assert sums[[0, 2, 3, 4]].sum() == 0
+    table = evaluate_reference._speed_by_command([{"speed_bins": sums}, {"speed_bins": sums}])
+    assert list(table) == ["0.00-0.10", "0.10-0.30", "0.30-0.50", "0.50-0.70", "0.70-0.85", "0.85-1.00"]
+    assert table["0.10-0.30"] == {"steps": 2 * settle, "command_mean": pytest.approx(0.2),
+                                  "speed_mean": pytest.approx(0.2), "speed_std": pytest.approx(0.1)}
+    assert table["0.85-1.00"]["speed_mean"] == pytest.approx(1.2) and table["0.85-1.00"]["speed_std"] == pytest.approx(0.0, abs=1e-6)
+    assert table["0.30-0.50"] == {"steps": 0, "command_mean": None, "speed_mean": None, "speed_std": None}
+    with pytest.raises(ValueError, match=r"command \(3,\) and speed \(2,\)"):
+        evaluate_reference.speed_bin_sums(np.zeros(3), np.zeros(2))
+
+
 def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: int, num_envs: int) -> dict:
     """``evaluate_reference.py`` on the smoke run's latest checkpoint, 0.25 s episodes: the terrain's results."""
     run_dir, _ = smoke_run
@@ -471,6 +492,8 @@ def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: in
 
 def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
     flat = _evaluate_smoke_run(smoke_run, tmp_path, "flat", episodes=3, num_envs=2)
+    # 0.25 s episodes end within the settling second: every speed bin is empty.
+    assert [stat["steps"] for stat in flat["speed_by_command"].values()] == [0] * 6
     assert flat["episodes"] == 3
     assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
     assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
