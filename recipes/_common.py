@@ -633,6 +633,15 @@ def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:
     return [state for worker in call_with_tasks(env, _curriculum_state_dicts) for state in worker]
 
 
+def terrain_types(env: EnvBase) -> list[str]:
+    """``task.terrain_type`` of every sub-env (also inside ``ParallelEnv`` workers), in batch order."""
+    return [terrain_type for worker in call_with_tasks(env, _terrain_types) for terrain_type in worker]
+
+
+def _terrain_types(indices: Sequence[int], tasks: Sequence[Any]) -> list[str]:
+    return [task.terrain_type for task in tasks]
+
+
 def load_curriculum_states(env: EnvBase, states: Sequence[Mapping[str, Any]], *, source: str) -> None:
     """Restores :func:`curriculum_states`; ``source`` (e.g. the checkpoint file) is named in errors."""
     num_tasks = env.batch_size.numel()  # one task per sub-env, however the env batches them
@@ -704,6 +713,27 @@ class GracefulShutdown:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous.clear()
+
+
+def proportion_ci95(outcomes: Sequence[bool] | np.ndarray) -> dict[str, Any]:
+    """:func:`mean_ci95` of 0/1 outcomes (e.g. survival) plus ``wilson95``, the Wilson score interval [low, high].
+
+    The normal approximation's half-width is 0 at a rate of 0 or 1 and undefined for one outcome; the Wilson
+    interval stays inside [0, 1] and is honest for small groups (a survival rate per terrain level).
+    """
+    array = np.asarray(outcomes)
+    if array.ndim != 1 or not np.isin(array, (0, 1)).all():
+        raise ValueError(f"outcomes must be a 1-d sequence of 0/1 or bool values, got {array!r}")
+    summary: dict[str, Any] = dict(mean_ci95(array.astype(np.float64)))
+    n = array.size
+    if n == 0:
+        summary["wilson95"] = None
+        return summary
+    z, rate = 1.96, float(array.mean())
+    centre = (rate + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(rate * (1 - rate) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    summary["wilson95"] = [max(centre - half, 0.0), min(centre + half, 1.0)]
+    return summary
 
 
 def mean_ci95(values: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:

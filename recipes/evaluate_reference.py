@@ -9,7 +9,8 @@ observation noise on (the training MDP), in pamp's ``evaluation`` physics unless
 says otherwise; the policy acts with its mean action. Per terrain the JSON reports, as
 mean / 95 % confidence half-width / count over episodes:
 
-* ``survival_rate``: share of episodes that reach the time limit without a termination;
+* ``survival_rate``: share of episodes that reach the time limit without a termination (with the normal
+  approximation's ``ci95`` and the Wilson interval ``wilson95``);
 * the paper's tracking errors (``pamp.tasks.locomotion.TRACKING_METRICS``): linear-velocity,
   yaw-rate (``ang_vel_error``), heading, end-effector position and orientation errors, each the
   per-episode mean over its steps;
@@ -26,10 +27,12 @@ mean / 95 % confidence half-width / count over episodes:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
   pairs' contact counts (a trot gives +1, +1 and -1).
 
-On the rough mix the envs start on every curriculum level (restored before each round of
-episodes) and the JSON lists how many episodes ran on each level, with the survival rate per level
-(``survival_by_level``) and per terrain type (``survival_by_terrain_type``: the tile type of each
-env's curriculum column), so that a low rough-mix survival shows where the robot falls.
+On the rough mix each env starts on a curriculum level drawn uniformly from all of them, and every
+round of episodes starts from the same levels (the envs are reset before the draw is restored, so the
+curriculum update that a reset makes for an unfinished episode cannot move them). The JSON lists how
+many episodes ran on each level, with the survival rate per level (``survival_by_level``) and per
+terrain type (``survival_by_terrain_type``: ``LocomotionTask.terrain_type``, the tile type of each env's
+curriculum column), so that a low rough-mix survival shows where the robot falls.
 """
 
 from __future__ import annotations
@@ -57,13 +60,17 @@ from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
-from recipes._common import curriculum_states, load_checkpoint, load_curriculum_states, load_policy, mean_ci95
+from recipes._common import (curriculum_states, load_checkpoint, load_curriculum_states, load_policy, mean_ci95,
+                             proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
 SPEED_COMMAND_KEY, SPEED_KEY = ("commands", "lin_vel"), ("robot", "base_lin_vel")  # x: forward
-#: Edges (m/s) of the commanded-speed bins of ``speed_by_command``: standing, then the paper's 0.1-1.0 m/s.
+#: Edges (m/s) of the commanded-speed bins of ``speed_by_command``. The commands are 0 (stand) or within the
+#: paper's 0.1-1.0 m/s, so the first bin holds the stand commands only.
 SPEED_BIN_EDGES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.85, 1.0)
+#: Decimals commands are rounded to before binning: a float32 0.7 (0.69999999) belongs to the 0.70 bin.
+_SPEED_COMMAND_DECIMALS = 5
 #: Steps after an episode start or a command change that ``speed_by_command`` leaves out (1 s at 60 Hz).
 SPEED_SETTLE_STEPS = round(1.0 / pamp_physics.CONTROL_TIMESTEP)
 TERRAINS = ("flat", "rough")
@@ -110,9 +117,7 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
     metrics = {name: nxt["metrics", name].squeeze(-1).cpu().numpy() for name in TRACKING_METRICS}
     ee_command, ee_reached = (nxt[key].cpu().numpy() for key in (EE_COMMAND_KEY, EE_POSITION_KEY))
     levels = rollout["terrain_level"].squeeze(-1).cpu().numpy()
-    speeds = None
-    if SPEED_COMMAND_KEY in nxt.keys(True) and SPEED_KEY in nxt.keys(True):
-        speeds = (nxt[SPEED_COMMAND_KEY][..., 0].cpu().numpy(), nxt[SPEED_KEY][..., 0].cpu().numpy())
+    speed_command, speed = (nxt[key][..., 0].cpu().numpy() for key in (SPEED_COMMAND_KEY, SPEED_KEY))
     forces = nxt[FOOT_CONTACT_KEY].cpu().numpy() if contact_threshold is not None else None
     records = []
     for env_index in range(done.shape[0]):
@@ -132,8 +137,7 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
                        for i, axis in enumerate("xyz")})
         if forces is not None:
             record.update(gait_statistics(forces[env_index, :length] > contact_threshold))
-        if speeds is not None:
-            record["speed_bins"] = speed_bin_sums(speeds[0][env_index, :length], speeds[1][env_index, :length])
+        record["speed_bins"] = speed_bin_sums(speed_command[env_index, :length], speed[env_index, :length])
         records.append(record)
     return records
 
@@ -146,6 +150,14 @@ def speed_bin_sums(command: np.ndarray, speed: np.ndarray) -> np.ndarray:
     command, speed = np.asarray(command, dtype=np.float64), np.asarray(speed, dtype=np.float64)
     if command.shape != speed.shape or command.ndim != 1:
         raise ValueError(f"command {command.shape} and speed {speed.shape} must be equal-length 1-d arrays")
+    if not (np.isfinite(command).all() and np.isfinite(speed).all()):
+        raise ValueError("command and speed must be finite; non-finite entries at steps "
+                         f"{np.flatnonzero(~(np.isfinite(command) & np.isfinite(speed))).tolist()}")
+    command = np.round(command, _SPEED_COMMAND_DECIMALS)
+    outside = (command < SPEED_BIN_EDGES[0]) | (command > SPEED_BIN_EDGES[-1])
+    if outside.any():
+        raise ValueError(f"commanded speeds {np.unique(command[outside]).tolist()} lie outside the bins "
+                         f"[{SPEED_BIN_EDGES[0]}, {SPEED_BIN_EDGES[-1]}] m/s")
     changes = np.flatnonzero(np.diff(command) != 0) + 1
     settled = np.ones(command.shape, dtype=bool)
     for start in (0, *changes.tolist()):
@@ -163,7 +175,7 @@ def _speed_by_command(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, 
     table = {}
     for (low, high), (count, command, speed, square) in zip(zip(SPEED_BIN_EDGES, SPEED_BIN_EDGES[1:]), sums):
         mean = speed / count if count else None
-        table[f"{low:.2f}-{high:.2f}"] = {
+        table["stand" if low == 0.0 else f"{low:.2f}-{high:.2f}"] = {
             "steps": int(count),
             "command_mean": command / count if count else None,
             "speed_mean": mean,
@@ -176,7 +188,7 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     """Means with 95 % confidence intervals over episode records."""
     summary: dict[str, Any] = {
         "episodes": len(records),
-        "survival_rate": mean_ci95([float(r["survived"]) for r in records]),
+        "survival_rate": proportion_ci95([r["survived"] for r in records]),
         "episode_length_steps": mean_ci95([r["length"] for r in records]),
     }
     for name in TRACKING_METRICS:
@@ -188,20 +200,20 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
         summary["gait"] = {key: mean_ci95([r[key] for r in records]) for key in gait_keys}
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
-    summary["survival_by_level"] = _survival_by(records, "terrain_level")
-    if records and all("speed_bins" in r for r in records):
-        summary["speed_by_command"] = _speed_by_command(records)
+    summary["speed_by_command"] = _speed_by_command(records)
+    if len(levels) > 1:  # the rough mix (flat ground has one level: the overall survival again)
+        summary["survival_by_level"] = _survival_by(records, "terrain_level")
     if all("terrain_type" in r for r in records):
         summary["survival_by_terrain_type"] = _survival_by(records, "terrain_type")
     return summary
 
 
 def _survival_by(records: Sequence[dict[str, Any]], key: str) -> dict[str, dict[str, Any]]:
-    """Survival rate (mean, 95 % CI, count) of the records grouped by ``record[key]``, in sorted key order."""
-    groups: dict[Any, list[float]] = {}
+    """Survival rate (:func:`proportion_ci95`) of the records grouped by ``record[key]``, in sorted key order."""
+    groups: dict[Any, list[bool]] = {}
     for record in records:
-        groups.setdefault(record[key], []).append(float(record["survived"]))
-    return {str(value): mean_ci95(groups[value]) for value in sorted(groups)}
+        groups.setdefault(record[key], []).append(record["survived"])
+    return {str(value): proportion_ci95(groups[value]) for value in sorted(groups)}
 
 
 def eval_config(terrain: str, episode_length: float) -> LocomotionConfig:
@@ -238,15 +250,15 @@ def evaluate_terrain(
     # Two control steps of slack: the composer time limit may land one step after the nominal count.
     steps = math.ceil(episode_length / pamp_physics.CONTROL_TIMESTEP) + 2
     initial_curriculum = curriculum_states(env)
-    terrain_types = None
-    if terrain == "rough":  # every task's curriculum holds all envs' columns; env i is index i
-        column_types = eval_config(terrain, episode_length).terrain.column_types
-        terrain_types = [column_types[state["columns"][i]] for i, state in enumerate(initial_curriculum)]
+    types = terrain_types(env) if terrain == "rough" else None
     records: list[dict[str, Any]] = []
     while len(records) < num_episodes:
+        # The reset ends the running episodes (and moves their envs between levels); the restore undoes
+        # that, and the rollout's own reset follows a zero-step episode, which leaves the levels alone.
+        env.reset()
         load_curriculum_states(env, initial_curriculum, source=f"{terrain} evaluation start")
         rollout = env.rollout(steps, policy, break_when_any_done=False)
-        records.extend(episode_records(rollout, contact_threshold if gait_available else None, terrain_types))
+        records.extend(episode_records(rollout, contact_threshold if gait_available else None, types))
     env.close()
     records = records[:num_episodes]
     unfinished = sum(not r["finished"] for r in records)
@@ -334,10 +346,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         print(f"  EE command correlation: {correlations}")
         if result["gait"] is None:
             print(f"  gait: unavailable ({result['gait_unavailable']})")
-        if "speed_by_command" in result:
-            rows = ", ".join(f"{command_bin} {stat['speed_mean']:.2f} +- {stat['speed_std']:.2f}"
-                             for command_bin, stat in result["speed_by_command"].items() if stat["steps"])
-            print(f"  forward speed (m/s, mean +- std over steps) by commanded speed: {rows}")
+        rows = ", ".join(f"{command_bin} {stat['speed_mean']:.2f} +- {stat['speed_std']:.2f}"
+                         for command_bin, stat in result["speed_by_command"].items() if stat["steps"])
+        if rows:
+            print(f"  forward speed (m/s, mean +- std over settled steps) by commanded speed: {rows}")
         for key, label in (("survival_by_level", "level"), ("survival_by_terrain_type", "terrain type")):
             if key in result and len(result[key]) > 1:
                 rates = ", ".join(f"{group} {_format(stat, 100)} ({stat['n']})" for group, stat in result[key].items())

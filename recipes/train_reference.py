@@ -405,7 +405,7 @@ _PAPER_COMMANDS = config_to_dict(CommandSection(**{f.name: getattr(CommandConfig
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
-             "feet_air_time_target": LocomotionConfig().feet_air_time_target,  # before session 10: not settable
+             "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},

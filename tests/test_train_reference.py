@@ -419,7 +419,8 @@ def test_correlation_of_a_float32_constant_is_nan_without_a_warning():
         assert evaluate_reference._correlation(moving, 2 * moving) == pytest.approx(1.0)
 
 
-def test_episode_records_take_each_envs_first_episode():
+def test_episode_records_take_each_envs_first_episode(monkeypatch):
+    monkeypatch.setattr(evaluate_reference, "SPEED_SETTLE_STEPS", 1)  # speed bins from the second step on
     steps = 6
     done = torch.zeros(2, steps, 1, dtype=torch.bool)
     terminated = torch.zeros_like(done)
@@ -434,17 +435,28 @@ def test_episode_records_take_each_envs_first_episode():
     ee_reached = ee_command.clone()
     ee_reached[0, :, 1] = 0.8 - 0.5 * ee_command[0, :, 1]  # moves the other way: correlation -1
     ee_reached[0, :, 2] = 0.3
+    # Env 1 is commanded 0.4 m/s forward and walks at 0.5 m/s with 0.05 m/s of side drift.
+    lin_vel_command = torch.zeros(2, steps, 2)
+    lin_vel_command[1, :, 0] = 0.4
+    base_lin_vel = torch.zeros(2, steps, 3)
+    base_lin_vel[1, :, 0], base_lin_vel[1, :, 1] = 0.5, 0.05
     rollout = TensorDict({
-        "terrain_level": torch.full((2, steps, 1), 3.0),
-        "next": {"done": done, "terminated": terminated, "robot": {"foot_contact_force": forces, "ee_pos": ee_reached},
-                 "commands": {"ee_pos": ee_command}, "metrics": {name: metric for name in TRACKING_METRICS}},
+        "terrain_level": torch.tensor([3.0, 5.0])[:, None, None].expand(2, steps, 1),
+        "next": {"done": done, "terminated": terminated,
+                 "robot": {"foot_contact_force": forces, "ee_pos": ee_reached, "base_lin_vel": base_lin_vel},
+                 "commands": {"ee_pos": ee_command, "lin_vel": lin_vel_command},
+                 "metrics": {name: metric for name in TRACKING_METRICS}},
     }, [2, steps])
     first, second = evaluate_reference.episode_records(rollout, contact_threshold=1.0,
-                                                       terrain_types=["stairs_up", "slope"])
-    assert (first["terrain_type"], second["terrain_type"]) == ("stairs_up", "slope")
+                                                       terrain_types=["grid_boxes", "pyramids"])
+    assert (first["terrain_type"], second["terrain_type"]) == ("grid_boxes", "pyramids")
+    np.testing.assert_allclose(second["speed_bins"][2], [5, 5 * 0.4, 5 * 0.5, 5 * 0.25])  # bin 0.30-0.50
+    np.testing.assert_allclose(first["speed_bins"][0], [2, 0, 0, 0])  # stand, steps 2-3 of its 3
+    assert second["speed_bins"].sum() == pytest.approx(5 + 2.0 + 2.5 + 1.25)
     assert (first["survived"], first["length"], first["lin_vel_error"]) == (False, 3, pytest.approx(1.0))
     assert (second["survived"], second["length"], second["lin_vel_error"]) == (True, 6, pytest.approx(8.5))
-    assert first["duty_factor/FL"] == 1.0 and first["duty_factor/FR"] == 0.0 and first["terrain_level"] == 3
+    assert first["duty_factor/FL"] == 1.0 and first["duty_factor/FR"] == 0.0
+    assert (first["terrain_level"], second["terrain_level"]) == (3, 5)
     assert first["ee_command_correlation/x"] == pytest.approx(1.0)
     assert first["ee_command_correlation/y"] == pytest.approx(-1.0)
     assert math.isnan(first["ee_command_correlation/z"])  # a still arm: undefined
@@ -452,12 +464,25 @@ def test_episode_records_take_each_envs_first_episode():
     summary = evaluate_reference.summarize([first, second], gait_available=True)
     assert summary["ee_command_correlation"]["x"] == {"mean": pytest.approx(1.0), "ci95": None, "n": 1}
     assert summary["survival_rate"]["mean"] == 0.5 and summary["survival_rate"]["n"] == 2
-    assert summary["terrain_levels"] == {"3": 2}
-    assert summary["survival_by_level"] == {"3": {"mean": 0.5, "ci95": pytest.approx(0.98, abs=0.01), "n": 2}}
-    assert summary["survival_by_terrain_type"] == {"slope": {"mean": 1.0, "ci95": None, "n": 1},
-                                                   "stairs_up": {"mean": 0.0, "ci95": None, "n": 1}}
+    assert summary["survival_rate"]["ci95"] == pytest.approx(0.98, abs=0.01)
+    low, high = summary["survival_rate"]["wilson95"]
+    assert low == pytest.approx(0.0945, abs=1e-3) and high == pytest.approx(0.9055, abs=1e-3)  # Wilson, 1 of 2
+    assert summary["terrain_levels"] == {"3": 1, "5": 1}
+    assert summary["survival_by_level"]["3"]["mean"] == 0.0 and summary["survival_by_level"]["5"]["mean"] == 1.0
+    assert summary["survival_by_level"]["5"]["wilson95"] == [pytest.approx(0.2065, abs=1e-3), 1.0]  # 1 of 1
+    assert {t: (stat["mean"], stat["n"]) for t, stat in summary["survival_by_terrain_type"].items()} == {
+        "grid_boxes": (0.0, 1), "pyramids": (1.0, 1)}
+    assert summary["speed_by_command"]["0.30-0.50"] == {"steps": 5, "command_mean": pytest.approx(0.4),
+                                                        "speed_mean": pytest.approx(0.5), "speed_std": pytest.approx(0.0, abs=1e-6)}
     with pytest.raises(ValueError, match="terrain_types has 1 entries for a rollout of 2 envs"):
         evaluate_reference.episode_records(rollout, contact_threshold=1.0, terrain_types=["slope"])
+
+
+def test_proportion_ci95_rejects_values_other_than_0_and_1():
+    assert _common.proportion_ci95([]) == {"mean": None, "ci95": None, "n": 0, "wilson95": None}
+    assert _common.proportion_ci95([True] * 10)["wilson95"][0] == pytest.approx(0.722, abs=1e-3)
+    with pytest.raises(ValueError, match=r"outcomes must be a 1-d sequence of 0/1 or bool values, got array\(\[0\. , 0\.5\]\)"):
+        _common.proportion_ci95([0.0, 0.5])
 
 
 def test_speed_bins_leave_out_the_second_after_each_command_change():
@@ -472,13 +497,21 @@ def test_speed_bins_leave_out_the_second_after_each_command_change():
     np.testing.assert_allclose(sums[6 - 1], [settle // 2, 0.9 * (settle // 2), 1.2 * (settle // 2), 1.44 * (settle // 2)])
     assert sums[[0, 2, 3, 4]].sum() == 0
     table = evaluate_reference._speed_by_command([{"speed_bins": sums}, {"speed_bins": sums}])
-    assert list(table) == ["0.00-0.10", "0.10-0.30", "0.30-0.50", "0.50-0.70", "0.70-0.85", "0.85-1.00"]
+    assert list(table) == ["stand", "0.10-0.30", "0.30-0.50", "0.50-0.70", "0.70-0.85", "0.85-1.00"]
     assert table["0.10-0.30"] == {"steps": 2 * settle, "command_mean": pytest.approx(0.2),
                                   "speed_mean": pytest.approx(0.2), "speed_std": pytest.approx(0.1)}
     assert table["0.85-1.00"]["speed_mean"] == pytest.approx(1.2) and table["0.85-1.00"]["speed_std"] == pytest.approx(0.0, abs=1e-6)
     assert table["0.30-0.50"] == {"steps": 0, "command_mean": None, "speed_mean": None, "speed_std": None}
     with pytest.raises(ValueError, match=r"command \(3,\) and speed \(2,\)"):
         evaluate_reference.speed_bin_sums(np.zeros(3), np.zeros(2))
+    # Bin edges belong to the bin above them, also as float32 (0.7 is 0.69999999 there); 1.0 to the last bin.
+    edges = np.array([0.0, 0.1, 0.3, 0.5, 0.7, 0.85, 1.0], dtype=np.float32)
+    per_edge = [evaluate_reference.speed_bin_sums(np.full(settle + 1, edge), np.zeros(settle + 1))[:, 0] for edge in edges]
+    assert [int(np.flatnonzero(counts)[0]) for counts in per_edge] == [0, 1, 2, 3, 4, 5, 5]
+    with pytest.raises(ValueError, match=r"commanded speeds \[1\.2\] lie outside the bins \[0\.0, 1\.0\]"):
+        evaluate_reference.speed_bin_sums(np.full(3, 1.2), np.zeros(3))
+    with pytest.raises(ValueError, match=r"non-finite entries at steps \[1\]"):
+        evaluate_reference.speed_bin_sums(np.zeros(3), np.array([0.0, np.nan, 0.0]))
 
 
 def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: int, num_envs: int) -> dict:
@@ -494,6 +527,7 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
     flat = _evaluate_smoke_run(smoke_run, tmp_path, "flat", episodes=3, num_envs=2)
     # 0.25 s episodes end within the settling second: every speed bin is empty.
     assert [stat["steps"] for stat in flat["speed_by_command"].values()] == [0] * 6
+    assert "survival_by_level" not in flat and "survival_by_terrain_type" not in flat  # one level, no tile types
     assert flat["episodes"] == 3
     assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
     assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
@@ -513,10 +547,25 @@ def test_evaluate_reports_survival_by_level_and_terrain_type_on_the_rough_mix(sm
     # Env i runs the column floor(i * num_columns / num_envs) of the curriculum: 4 envs spread over the mix.
     columns = LocomotionConfig().terrain.column_types
     expected_types = {columns[(i * len(columns)) // 4] for i in range(4)}
-    assert set(by_type) == expected_types
+    assert set(by_type) == expected_types and len(expected_types) == 3
     assert sum(stat["n"] for stat in by_type.values()) == 4 == sum(stat["n"] for stat in by_level.values())
     assert {level: stat["n"] for level, stat in by_level.items()} == rough["terrain_levels"]
     assert all(0.0 <= stat["mean"] <= 1.0 for stat in (*by_type.values(), *by_level.values()))
+
+
+def test_every_rough_round_starts_from_the_same_levels(smoke_run, monkeypatch):
+    """Each round restores the initial draw; a reset mid-episode would otherwise move the envs between levels."""
+    run_dir, _ = smoke_run
+    captured = []
+    original = evaluate_reference.episode_records
+    monkeypatch.setattr(evaluate_reference, "episode_records",
+                        lambda rollout, *args: captured.append(rollout["terrain_level"][:, 0, 0].tolist())
+                        or original(rollout, *args))
+    policy = load_policy(run_dir / "checkpoints" / "latest.pt")
+    evaluate_reference.evaluate_terrain(policy, "rough", num_episodes=24, num_envs=8, episode_length=0.25,
+                                        physics="training", seed=3, contact_threshold=1.0)
+    assert len(captured) == 3 and len(set(captured[0])) > 1  # the draw spreads over levels
+    assert captured[1] == captured[0] and captured[2] == captured[0]
 
 
 def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run, tmp_path):
@@ -639,6 +688,7 @@ def test_command_ranges_reach_the_env_and_old_checkpoints_get_the_papers(tmp_pat
     saved = _common.config_to_dict(current)
     del saved["task"]["commands"], saved["env"]["num_workers"]  # as written before session 3
     del saved["task"]["feet_air_time_target"]  # before session 10
+    assert current.task.feet_air_time_target == 0.25  # what the legacy default fills in
     filled = train_reference.with_legacy_defaults(saved)
     assert filled == _common.config_to_dict(current)
 

@@ -211,6 +211,13 @@ class LocomotionTask(RobotTask):
         return self._terrain
 
     @property
+    def terrain_type(self) -> str:
+        """Tile type of this env's curriculum column (fixed per env), e.g. ``"grid_boxes"``; ``"flat"`` on flat ground."""
+        if self._config.terrain.flat:
+            return "flat"
+        return self._terrain.terrain_type(self._curriculum.tile(self._env_index)[1])
+
+    @property
     def randomizer(self) -> DomainRandomizer:
         """The domain randomizer (``randomizer.last`` holds this episode's draw)."""
         return self._randomizer
