@@ -25,7 +25,8 @@ mean / 95 % confidence half-width / count over episodes:
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
   of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
-  pairs' contact counts (a trot gives +1, +1 and -1).
+  pairs' contact counts (a trot gives +1, +1 and -1); and the lateral pairs' correlations, FL with RL
+  and FR with RR (a pace, which moves the legs of one side together, gives +1 and +1).
 
 On the rough mix each env starts on a curriculum level drawn uniformly from all of them, and every
 round of episodes starts from the same levels (the envs are reset before the draw is restored, so the
@@ -77,6 +78,9 @@ TERRAINS = ("flat", "rough")
 #: Diagonal leg pairs of a trot, as indices into ``pamp.robots.layout.FOOT_NAMES`` (FL, FR, RL, RR).
 DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RR")),
                   (robot_layout.FOOT_NAMES.index("FR"), robot_layout.FOOT_NAMES.index("RL")))
+#: Lateral leg pairs (one side each), which a pace moves together.
+LATERAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RL")),
+                 (robot_layout.FOOT_NAMES.index("FR"), robot_layout.FOOT_NAMES.index("RR")))
 
 
 def _correlation(a: np.ndarray, b: np.ndarray) -> float:
@@ -96,7 +100,7 @@ def gait_statistics(contact: np.ndarray) -> dict[str, float]:
     signal = contact.astype(np.float64)
     stats = {f"duty_factor/{foot}": float(signal[:, i].mean()) for i, foot in enumerate(robot_layout.FOOT_NAMES)}
     names = robot_layout.FOOT_NAMES
-    for i, j in DIAGONAL_PAIRS:
+    for i, j in (*DIAGONAL_PAIRS, *LATERAL_PAIRS):
         stats[f"correlation/{names[i]}_{names[j]}"] = _correlation(signal[:, i], signal[:, j])
     (a, b), (c, d) = DIAGONAL_PAIRS
     stats["correlation/diagonal_pairs"] = _correlation(signal[:, a] + signal[:, b], signal[:, c] + signal[:, d])

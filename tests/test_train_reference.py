@@ -394,7 +394,7 @@ def test_graceful_shutdown_flags_the_first_signal_and_restores_handlers():
 # ------------------------------------------------------------------------------------- evaluation
 
 
-def test_gait_statistics_of_a_trot_and_of_standing():
+def test_gait_statistics_of_a_trot_a_pace_and_of_standing():
     period = np.arange(200) % 20 < 10  # 10 steps down, 10 up
     trot = np.stack([period, ~period, ~period, period], axis=1)  # FL, FR, RL, RR: FL+RR vs FR+RL
     stats = evaluate_reference.gait_statistics(trot)
@@ -403,6 +403,10 @@ def test_gait_statistics_of_a_trot_and_of_standing():
     assert stats["correlation/FL_RR"] == pytest.approx(1.0)
     assert stats["correlation/FR_RL"] == pytest.approx(1.0)
     assert stats["correlation/diagonal_pairs"] == pytest.approx(-1.0)
+    assert stats["correlation/FL_RL"] == pytest.approx(-1.0) and stats["correlation/FR_RR"] == pytest.approx(-1.0)
+    pace = evaluate_reference.gait_statistics(np.stack([period, ~period, period, ~period], axis=1))  # left vs right
+    assert pace["correlation/FL_RL"] == pytest.approx(1.0) and pace["correlation/FR_RR"] == pytest.approx(1.0)
+    assert pace["correlation/FL_RR"] == pytest.approx(-1.0) and math.isnan(pace["correlation/diagonal_pairs"])
     standing = evaluate_reference.gait_statistics(np.ones((50, 4), dtype=bool))
     assert standing["duty_factor/FL"] == 1.0 and math.isnan(standing["correlation/FL_RR"])
     with pytest.raises(ValueError, match="bool array"):
