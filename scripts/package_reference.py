@@ -46,6 +46,20 @@ def merge_evaluations(reports: Sequence[dict[str, Any]], checkpoint: Path) -> di
     return merged
 
 
+def _kept_init_from(card_path: Path, recorded: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The warm-start record of an existing card when it describes the checkpoint's own source, else ``recorded``.
+
+    A card's record may have been corrected after training (e.g. the source moved when a new policy shipped);
+    re-packaging with new evaluations keeps that correction instead of the path stored in the checkpoint.
+    """
+    if recorded is None or not card_path.exists():
+        return recorded
+    previous = json.loads(card_path.read_text()).get("init_from")
+    same_source = previous is not None and all(
+        previous.get(key) == recorded.get(key) for key in ("git_commit", "iterations", "env_steps"))
+    return previous if same_source else recorded
+
+
 def package(
     checkpoint: Path,
     evaluations: Sequence[Path],
@@ -73,7 +87,10 @@ def package(
                              f"but {checkpoint} is iteration {meta['iterations']}")
     out.mkdir(parents=True, exist_ok=True)
     shipped = out / "policy.pt"
-    if not (shipped.exists() and shipped.samefile(checkpoint)):  # re-packaging with new evaluations
+    init_from = meta.get("init_from")
+    if shipped.exists() and shipped.samefile(checkpoint):  # re-packaging with new evaluations
+        init_from = _kept_init_from(out / "policy.json", init_from)
+    else:
         shutil.copyfile(checkpoint, shipped)
     evaluation = merge_evaluations(reports, shipped)
     (out / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
@@ -93,7 +110,7 @@ def package(
         "git_commit": meta["git_commit"],
         "iterations": meta["iterations"],
         "env_steps": meta["env_steps"],  # of this run; a warm start's source is in init_from
-        "init_from": meta.get("init_from"),
+        "init_from": init_from,
         "wall_time_s": round(meta["wall_time"], 1),
         "saved_at": meta["saved_at"],
         "resume": (f"python recipes/train_reference.py --config {resume_config or meta['config_source']} "

@@ -586,9 +586,16 @@ def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run,
     assert "--episodes 2" in card["evaluation"]["commands"][0]
     assert card["evaluation"]["results_mean_ci95"]["flat"]["episodes"] == 2
     assert_same_training_state(torch.load(out / "policy.pt", weights_only=False), torch.load(interval, weights_only=False))
+    # A corrected warm-start record on the card (here a made-up one of the same source) survives re-packaging.
+    card["init_from"] = {"path": "moved/policy.pt", "git_commit": "abc", "iterations": 7, "env_steps": 70}
+    (out / "policy.json").write_text(json.dumps(card))
+    checkpoint = torch.load(out / "policy.pt", weights_only=False)
+    checkpoint["meta"]["init_from"] = {"path": "/old/policy.pt", "git_commit": "abc", "iterations": 7, "env_steps": 70}
+    torch.save(checkpoint, out / "policy.pt")
     repackaged = package_reference.package(out / "policy.pt", [report], out / "logs", out, "again",
                                            resume_config="recipes/other.toml", additional_evaluations=[report])
     assert repackaged["iterations"] == 2 and "recipes/other.toml" in repackaged["resume"]
+    assert repackaged["init_from"]["path"] == "moved/policy.pt"
     assert repackaged["additional_evaluation"]["results_mean_ci95"]["flat"]["episodes"] == 2
     assert (out / "logs" / "scalars").is_dir() and (out / "evaluation_additional.json").is_file()
     with pytest.raises(ValueError, match="latest.pt is not an interval checkpoint"):
