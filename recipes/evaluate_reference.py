@@ -356,8 +356,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             print(f"  forward speed (m/s, mean +- std over settled steps) by commanded speed: {rows}")
         for key, label in (("survival_by_level", "level"), ("survival_by_terrain_type", "terrain type")):
             if key in result and len(result[key]) > 1:
-                rates = ", ".join(f"{group} {_format(stat, 100)} ({stat['n']})" for group, stat in result[key].items())
-                print(f"  survival % by {label}: {rates}")
+                rates = ", ".join(f"{group} {100 * stat['mean']:.1f} [{100 * stat['wilson95'][0]:.1f}, "
+                                  f"{100 * stat['wilson95'][1]:.1f}] ({stat['n']})" for group, stat in result[key].items())
+                print(f"  survival % [Wilson 95 %] (episodes) by {label}: {rates}")
     print(f"wrote {output}")
     return report
 
