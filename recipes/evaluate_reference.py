@@ -220,17 +220,11 @@ def _survival_by(records: Sequence[dict[str, Any]], key: str) -> dict[str, dict[
     return {str(value): proportion_ci95(groups[value]) for value in sorted(groups)}
 
 
-def eval_config(terrain: str, episode_length: float) -> LocomotionConfig:
-    """The stage-1 task config of an evaluation; on the rough mix the envs start spread over every level."""
+def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int) -> EnvBase:
+    """The stage-1 env for evaluation; on the rough mix the envs start spread over every level."""
     config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length)
     if terrain == "rough":
         config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
-    return config
-
-
-def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int) -> EnvBase:
-    """The stage-1 env for evaluation (:func:`eval_config`)."""
-    config = eval_config(terrain, episode_length)
     # Never rendered: without the visual meshes (same dynamics bit for bit, ~16 instead of ~85 MB per env).
     return make_locomotion_env(num_envs, terrain=terrain, physics=physics, config=config, seed=seed, render_meshes=False)
 
