@@ -44,7 +44,13 @@ from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
+from pamp.tasks.locomotion import GaitClockConfig
+from pamp.tasks.observation_layout import (
+    LOCOMOTION_OBSERVATION,
+    LOCOMOTION_OBSERVATION_SIZES,
+    ObservationLayout,
+    locomotion_observation,
+)
 from transforms import AMPStateLayout
 
 __all__ = [
@@ -52,6 +58,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "DIST_PARAM_KEYS",
     "DeterministicPolicy",
+    "GAIT_CLOCK_LEGACY_DEFAULTS",
     "LOGGER_BACKENDS",
     "GracefulShutdown",
     "MODEL_LEGACY_DEFAULTS",
@@ -62,10 +69,14 @@ __all__ = [
     "RunningMeanStd",
     "amp_state_layout",
     "bounded_action_spec",
+    "checkpoint_gait_clock",
+    "checkpoint_observation_layout",
     "config_from_dict",
     "config_to_dict",
     "curriculum_states",
+    "extend_observation_inputs",
     "flatten_config",
+    "gait_clock_config",
     "get_tasks",
     "git_commit",
     "repo_relative",
@@ -428,7 +439,7 @@ def saved_model_config(meta: Mapping[str, Any]) -> dict[str, Any]:
 def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> DeterministicPolicy:
     """The checkpoint's actor with its frozen observation normalizer, acting deterministically.
 
-    Reads ``"observation"`` (the 77-d policy input) and writes ``"action"`` (19, in [-1, 1]).
+    Reads ``"observation"`` (the 77-d policy input, 79 with a gait clock) and writes ``"action"`` (19, in [-1, 1]).
     """
     checkpoint = load_checkpoint(checkpoint_path)
     meta = checkpoint["meta"]
@@ -461,10 +472,14 @@ def save_checkpoint(path: str | Path, checkpoint: Mapping[str, Any]) -> Path:
 def load_checkpoint(
     path: str | Path,
     *,
-    observation_size: int = LOCOMOTION_OBSERVATION.size,
+    observation_size: int | None = None,
     action_size: int = robot_layout.NUM_ACTIONS,
 ) -> dict[str, Any]:
-    """Loads a :func:`save_checkpoint` file (``weights_only``) and checks its format and sizes against the env's."""
+    """Loads a :func:`save_checkpoint` file (``weights_only``) and checks its format and sizes against the env's.
+
+    ``observation_size`` None accepts either stage-1 layout (:data:`LOCOMOTION_OBSERVATION_SIZES`); the
+    size that goes with the checkpoint's config is checked by :func:`checkpoint_observation_layout`.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
@@ -477,8 +492,11 @@ def load_checkpoint(
     meta = checkpoint["meta"]
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path}: format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+    if observation_size is None and meta.get("observation_size") not in LOCOMOTION_OBSERVATION_SIZES:
+        raise ValueError(f"checkpoint {path}: meta.observation_size={meta.get('observation_size')!r}, not one of the "
+                         f"stage-1 layouts' sizes {list(LOCOMOTION_OBSERVATION_SIZES)}")
     for key, expected in (("observation_size", observation_size), ("action_size", action_size)):
-        if meta.get(key) != expected:
+        if expected is not None and meta.get(key) != expected:
             raise ValueError(f"checkpoint {path}: meta.{key}={meta.get(key)!r}, but the env has {expected}")
     for key in ("model", "action_low", "action_high"):
         if key not in meta:
@@ -486,6 +504,69 @@ def load_checkpoint(
     if "actor" not in checkpoint:
         raise KeyError(f"checkpoint {path} has no 'actor' weights")
     return checkpoint
+
+
+#: A ``[task]`` without gait-clock settings (every checkpoint before session 11) ran without a clock.
+GAIT_CLOCK_LEGACY_DEFAULTS: dict[str, float] = {"gait_clock_frequency": 0.0, "gait_duty_factor": 0.5}
+
+
+def gait_clock_config(frequency: float, duty_factor: float) -> GaitClockConfig | None:
+    """The ``[task]`` gait-clock settings as a :class:`GaitClockConfig`; frequency 0 means no clock (None)."""
+    if isinstance(frequency, bool) or not isinstance(frequency, (int, float)) or frequency < 0:
+        raise ValueError(f"task.gait_clock_frequency={frequency!r} must be 0 (no clock) or a positive number of Hz")
+    if frequency == 0:
+        return None
+    try:
+        return GaitClockConfig(frequency=float(frequency), duty_factor=duty_factor)
+    except ValueError as err:
+        raise ValueError(f"task.gait_clock_frequency / task.gait_duty_factor: {err}") from None
+
+
+def checkpoint_gait_clock(meta: Mapping[str, Any]) -> GaitClockConfig | None:
+    """The gait clock a train_reference checkpoint's policy was trained with (None for the paper's 77-d policy)."""
+    task = {**GAIT_CLOCK_LEGACY_DEFAULTS, **meta.get("config", {}).get("task", {})}
+    return gait_clock_config(task["gait_clock_frequency"], task["gait_duty_factor"])
+
+
+def checkpoint_observation_layout(meta: Mapping[str, Any], *, source: str) -> ObservationLayout:
+    """The observation layout of a checkpoint's policy, checked against its recorded ``observation_size``."""
+    layout = locomotion_observation(checkpoint_gait_clock(meta) is not None)
+    if meta.get("observation_size") != layout.size:
+        raise ValueError(f"checkpoint {source}: meta.observation_size={meta.get('observation_size')!r}, but its "
+                         f"config's layout {list(layout.names)} has {layout.size} entries")
+    return layout
+
+
+#: Initial statistics of an input a warm start appends: the gait clock's sine and cosine of a uniform
+#: phase have mean 0 and variance 1/2.
+APPENDED_INPUT_MEAN, APPENDED_INPUT_VAR = 0.0, 0.5
+
+
+def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: ObservationLayout,
+                              target: ObservationLayout) -> dict[str, torch.Tensor]:
+    """A PPO module's state dict (actor, critic or normalizer) for ``target``, a layout that appends inputs to ``source``.
+
+    The first layer's weights get zero columns for the new inputs, so the networks compute exactly what
+    they did until training moves them; the normalizer's statistics get :data:`APPENDED_INPUT_MEAN`
+    and :data:`APPENDED_INPUT_VAR` (its sample count is shared, so the new entries adapt slowly).
+    """
+    if target.components[:len(source.components)] != source.components:
+        raise ValueError(f"layout {list(target.names)} does not extend {list(source.names)}")
+    old, extra = source.size, target.size - source.size
+    if extra == 0:
+        return dict(state)
+    extended, first_layers = {}, 0
+    for name, value in state.items():
+        if value.ndim == 2 and value.shape[1] == old:  # an MLP's input layer (out, in)
+            value = torch.cat([value, value.new_zeros(value.shape[0], extra)], dim=1)
+            first_layers += 1
+        elif value.ndim == 1 and value.shape[0] == old and name.rsplit(".", 1)[-1] in ("mean", "var"):
+            fill = APPENDED_INPUT_MEAN if name.endswith("mean") else APPENDED_INPUT_VAR
+            value = torch.cat([value, value.new_full((extra,), fill)])
+        extended[name] = value
+    if first_layers > 1:
+        raise ValueError(f"{first_layers} weight matrices take {old} inputs; expected at most one (the input layer)")
+    return extended
 
 
 def rng_states() -> dict[str, Any]:

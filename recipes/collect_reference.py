@@ -34,7 +34,8 @@ from losses import ReferenceProvenance, ReferenceTransitions, check_projection_s
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.tasks.locomotion import LocomotionConfig
-from recipes._common import amp_state_layout, load_checkpoint, load_policy
+from recipes._common import (amp_state_layout, checkpoint_gait_clock, checkpoint_observation_layout, load_checkpoint,
+                             load_policy)
 from transforms import StateProjection
 
 PROJECTIONS = ("partial", "full")
@@ -87,10 +88,11 @@ def collect(
     for name, projection in modules.items():
         check_output_directory(output / name, projection)
     meta = load_checkpoint(checkpoint)["meta"]
+    checkpoint_observation_layout(meta, source=str(checkpoint))
     policy = load_policy(checkpoint)
 
     start = time.perf_counter()
-    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(), seed=seed,
+    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(gait_clock=checkpoint_gait_clock(meta)), seed=seed,
                               render_meshes=False)  # never rendered; same dynamics bit for bit
     env.append_transform(StepCounter())
     steps_per_batch = min(steps_per_batch, steps_per_env)

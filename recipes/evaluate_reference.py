@@ -59,10 +59,10 @@ from torchrl.envs import EnvBase
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
-from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
+from pamp.tasks.locomotion import TRACKING_METRICS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
-from recipes._common import (curriculum_states, load_checkpoint, load_curriculum_states, load_policy, mean_ci95,
-                             proportion_ci95, terrain_types)
+from recipes._common import (checkpoint_gait_clock, checkpoint_observation_layout, curriculum_states, load_checkpoint,
+                             load_curriculum_states, load_policy, mean_ci95, proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
@@ -220,9 +220,10 @@ def _survival_by(records: Sequence[dict[str, Any]], key: str) -> dict[str, dict[
     return {str(value): proportion_ci95(groups[value]) for value in sorted(groups)}
 
 
-def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int) -> EnvBase:
-    """The stage-1 env for evaluation; on the rough mix the envs start spread over every level."""
-    config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length)
+def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int,
+                  gait_clock: GaitClockConfig | None = None) -> EnvBase:
+    """The stage-1 env for evaluation (with the policy's ``gait_clock``); on the rough mix the envs start spread over every level."""
+    config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length, gait_clock=gait_clock)
     if terrain == "rough":
         config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
     # Never rendered: without the visual meshes (same dynamics bit for bit, ~16 instead of ~85 MB per env).
@@ -240,10 +241,11 @@ def evaluate_terrain(
     physics: str,
     seed: int,
     contact_threshold: float,
+    gait_clock: GaitClockConfig | None = None,
 ) -> dict[str, Any]:
-    """Runs ``num_episodes`` episodes on one terrain and summarizes them."""
+    """Runs ``num_episodes`` episodes on one terrain (observing ``gait_clock``, the policy's) and summarizes them."""
     start = time.perf_counter()
-    env = make_eval_env(terrain, num_envs, episode_length, physics, seed)
+    env = make_eval_env(terrain, num_envs, episode_length, physics, seed, gait_clock)
     gait_available = FOOT_CONTACT_KEY in env.observation_spec.keys(True, True)
     # Two control steps of slack: the composer time limit may land one step after the nominal count.
     steps = math.ceil(episode_length / pamp_physics.CONTROL_TIMESTEP) + 2
@@ -290,6 +292,8 @@ def evaluate(
         raise ValueError(f"num_episodes={num_episodes}, num_envs={num_envs} and episode_length={episode_length} "
                          "must be positive")
     meta = load_checkpoint(checkpoint)["meta"]
+    checkpoint_observation_layout(meta, source=str(checkpoint))
+    gait_clock = checkpoint_gait_clock(meta)
     policy = load_policy(checkpoint)
     report = {
         "checkpoint": str(checkpoint),
@@ -302,7 +306,7 @@ def evaluate(
     for terrain in terrains:
         report["results"][terrain] = evaluate_terrain(
             policy, terrain, num_episodes=num_episodes, num_envs=num_envs, episode_length=episode_length,
-            physics=physics, seed=seed, contact_threshold=contact_threshold,
+            physics=physics, seed=seed, contact_threshold=contact_threshold, gait_clock=gait_clock,
         )
     return report
 

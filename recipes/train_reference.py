@@ -68,11 +68,12 @@ from torchrl.objectives.value import GAE
 from pamp.envs import make_locomotion_env
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig
-from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
+from pamp.tasks.observation_layout import ObservationLayout
 from recipes._common import (
     ACTION_STD_PARAMETER,
     CHECKPOINT_FORMAT,
     DIST_PARAM_KEYS,
+    GAIT_CLOCK_LEGACY_DEFAULTS,
     LOGGER_BACKENDS,
     GracefulShutdown,
     MODEL_LEGACY_DEFAULTS,
@@ -80,10 +81,13 @@ from recipes._common import (
     PPOModels,
     bounded_action_spec,
     call_with_tasks,
+    checkpoint_observation_layout,
     config_from_dict,
     config_to_dict,
     curriculum_states,
+    extend_observation_inputs,
     flatten_config,
+    gait_clock_config,
     git_commit,
     load_checkpoint,
     load_config,
@@ -187,6 +191,8 @@ class TaskSection:
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
     feet_air_time_target: float  # s of swing the feet_air_time term pays above (legged_gym: 0.5)
+    gait_clock_frequency: float  # Hz of the trot clock in the observation (GaitClockConfig); 0: no clock, 77-d
+    gait_duty_factor: float  # share of the clock's cycle each foot is scheduled to stand
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
     reward_weight_overrides: dict[str, float]
     commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
@@ -198,6 +204,7 @@ class TaskSection:
         if isinstance(self.feet_air_time_target, bool) or not isinstance(self.feet_air_time_target, (int, float)) \
                 or not 0 < self.feet_air_time_target < math.inf:
             raise ValueError(f"task.feet_air_time_target={self.feet_air_time_target!r} must be a positive number of seconds")
+        gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -227,7 +234,8 @@ class TaskSection:
         weights = {**LOCOMOTION_REWARD_WEIGHTS, **{k: float(v) for k, v in self.reward_weight_overrides.items()}}
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
                                 reward_weights=weights, commands=self.commands_at(0),
-                                feet_air_time_target=float(self.feet_air_time_target))
+                                feet_air_time_target=float(self.feet_air_time_target),
+                                gait_clock=gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor))
 
 
 @dataclass(frozen=True)
@@ -406,6 +414,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
+             **GAIT_CLOCK_LEGACY_DEFAULTS,  # before session 11: no gait clock
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
@@ -572,6 +581,7 @@ class InitialWeights:
     action_high: list[float]
     provenance: dict[str, Any]  # recorded in the new run's checkpoints as meta.init_from
     reset_action_std: bool  # the new run's config sets another initial std: start from it, not the learned one
+    observation_layout: ObservationLayout  # the source's; the new run's may append components (the gait clock)
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
@@ -591,6 +601,11 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> Init
     """
     path = Path(path)
     checkpoint = load_checkpoint(path)  # checks the format and the observation and action sizes
+    source_layout = checkpoint_observation_layout(checkpoint["meta"], source=str(path))
+    target_layout = config.task.locomotion_config(config.env.episode_length).observation_layout
+    if target_layout.components[:len(source_layout.components)] != source_layout.components:
+        raise ValueError(f"init_from {path}: its observation layout {list(source_layout.names)} is not the start of "
+                         f"this config's {list(target_layout.names)} (a warm start can only append inputs)")
     meta = checkpoint["meta"]
     if meta.get("recipe") != "train_reference":
         raise ValueError(f"init_from {path}: written by recipe {meta.get('recipe')!r}, not 'train_reference'")
@@ -606,8 +621,12 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> Init
     provenance = {"path": repo_relative(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
                   "init_from": meta.get("init_from"), "action_std_reset": std_changes}
+    appended = list(target_layout.names[len(source_layout.components):])
+    if appended:
+        provenance["observation_appended"] = appended
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
-                          list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes))
+                          list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
+                          source_layout)
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -619,8 +638,9 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     np.random.seed(config.seed)
     env = make_train_env(config)
     observation_size = env.observation_spec["observation"].shape[-1]
-    if observation_size != LOCOMOTION_OBSERVATION.size:
-        raise ValueError(f"env observation has size {observation_size}, the stage-1 layout {LOCOMOTION_OBSERVATION.size}")
+    layout = config.task.locomotion_config(config.env.episode_length).observation_layout
+    if observation_size != layout.size:
+        raise ValueError(f"env observation has size {observation_size}, the config's stage-1 layout {layout.size}")
     action_spec = env.action_spec_unbatched.to(device)
     actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec)
     actor, critic = actor.to(device), critic.to(device)
@@ -643,13 +663,15 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             if (initial.action_low, initial.action_high) != box:
                 raise ValueError(f"init_from {initial.provenance['path']}: action box low {initial.action_low}, high "
                                  f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
-            actor_state = dict(initial.state["actor"])
+            state = {name: extend_observation_inputs(initial.state[name], initial.observation_layout, layout)
+                     for name in ("actor", "critic", "normalizer")}
+            actor_state = state["actor"]
             if initial.reset_action_std:  # keep this config's freshly initialized std
                 actor_state.update({name: value for name, value in actor.state_dict().items()
                                     if name.endswith(ACTION_STD_PARAMETER)})
             actor.load_state_dict(actor_state)
-            critic.load_state_dict(initial.state["critic"])
-            normalizer.load_state_dict(initial.state["normalizer"])
+            critic.load_state_dict(state["critic"])
+            normalizer.load_state_dict(state["normalizer"])
             collector.update_policy_weights_()
             initialized_from = initial.provenance
         if checkpoint is not None:

@@ -27,7 +27,7 @@ from losses import ReferenceProvenance, ReferenceTransitions
 from pamp.arenas import TerrainConfig, TerrainCurriculum
 from pamp.robots import layout
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, LocomotionConfig
+from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, GaitClockConfig, LocomotionConfig
 from recipes import _common, collect_reference, evaluate_reference, train_reference
 from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
 
@@ -678,6 +678,10 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
      r"bad\.toml.*task\.feet_air_time_target=0\.0 must be a positive number of seconds"),
     (f'base = "{SMOKE_CONFIG}"\n[model]\narm_init_std_factor = inf\n', ValueError,
      r"bad\.toml: \[model\] model\.arm_init_std_factor=inf must be positive and finite"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = -2.0\n', ValueError,
+     r"bad\.toml.*task\.gait_clock_frequency=-2\.0 must be 0 \(no clock\) or a positive number of Hz"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_duty_factor = 1.2\n', ValueError,
+     r"bad\.toml.*task\.gait_clock_frequency / task\.gait_duty_factor: .*duty_factor=1\.2 must lie in \(0, 1\)"),
 ]
 
 
@@ -699,6 +703,7 @@ def test_command_ranges_reach_the_env_and_old_checkpoints_get_the_papers(tmp_pat
     saved = _common.config_to_dict(current)
     del saved["task"]["commands"], saved["env"]["num_workers"]  # as written before session 3
     del saved["task"]["feet_air_time_target"]  # before session 10
+    del saved["task"]["gait_clock_frequency"], saved["task"]["gait_duty_factor"]  # before session 11
     assert current.task.feet_air_time_target == 0.25  # what the legacy default fills in
     filled = train_reference.with_legacy_defaults(saved)
     assert filled == _common.config_to_dict(current)
@@ -827,6 +832,41 @@ def test_init_from_refuses_other_networks_and_a_resume(smoke_run, tmp_path):
     torch.save(other_box, tmp_path / "box.pt")
     with pytest.raises(ValueError, match=r"init_from .*box\.pt: action box low \[-2\.0, .*the env's: low \[-1\.0"):
         train_reference.train(smoke_config(tmp_path / "out"), init_from=tmp_path / "box.pt")
+
+
+def test_init_from_appends_the_gait_clock_inputs_and_evaluates_with_the_clock(smoke_run, tmp_path, monkeypatch):
+    """A 77-d policy warm-starts a gait-clock run (79 inputs, the clock's weights 0); the tools read its layout."""
+    run_dir, _ = smoke_run
+    source_path = run_dir / "checkpoints" / "latest.pt"
+    source = load_checkpoint(source_path)
+    monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
+    config = smoke_config(tmp_path / "clock", **{"task.gait_clock_frequency": 2.0, "collector.total_frames": 32,
+                                                 "task.reward_weight_overrides": {"gait_schedule": -40.0}})
+    summary = train_reference.train(config, init_from=source_path)
+    warm = load_checkpoint(summary.checkpoint)
+    assert warm["meta"]["observation_size"] == 79
+    assert warm["meta"]["init_from"]["observation_appended"] == ["gait_clock"]
+    assert _common.checkpoint_gait_clock(warm["meta"]) == GaitClockConfig(2.0, 0.5)
+    inputs = [name for name, value in source["actor"].items() if value.ndim == 2 and value.shape[1] == 77]
+    assert len(inputs) == 1
+    weight = warm["actor"][inputs[0]]
+    assert torch.equal(weight[:, :77], source["actor"][inputs[0]]) and torch.equal(weight[:, 77:], torch.zeros(512, 2))
+    logged = read_scalar(tmp_path / "clock", "train/reward_terms/gait_schedule")
+    assert logged and 0.0 < logged[-1][1] <= 1.0
+    # The evaluation builds the env the policy was trained on: 79 inputs.
+    monkeypatch.undo()
+    output = tmp_path / "eval.json"
+    evaluate_reference.main([str(summary.checkpoint), "--episodes", "2", "--num-envs", "2", "--episode-length",
+                             "0.25", "--terrains", "flat", "--output", str(output)])
+    assert json.loads(output.read_text())["results"]["flat"]["episodes"] == 2
+    # A clock policy cannot warm-start the paper's 77-d layout (inputs can be appended, not dropped).
+    with pytest.raises(ValueError, match=r"init_from .*\.pt: its observation layout .*'gait_clock'\] is not the start"):
+        train_reference.train(smoke_config(tmp_path / "back"), init_from=summary.checkpoint)
+    # meta.observation_size must fit the checkpoint's config.
+    edited = dict(warm, meta={**warm["meta"], "observation_size": 77})
+    torch.save(edited, tmp_path / "edited.pt")
+    with pytest.raises(ValueError, match=r"edited\.pt: meta\.observation_size=77, but its config's layout"):
+        evaluate_reference.evaluate(tmp_path / "edited.pt", terrains=["flat"], num_episodes=1, num_envs=1)
 
 
 def test_epoch_minibatches_split_a_permutation_into_equal_parts():

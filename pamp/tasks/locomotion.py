@@ -23,7 +23,7 @@ from pamp.tasks import rewards
 from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, contact_between, set_ground_collision
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
-from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout
+from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout, locomotion_observation
 from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
 
 #: Stage-1 reward weights. Tracking, action-rate, torque, joint-acceleration, joint-velocity,
@@ -60,6 +60,8 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     "feet_air_time": 0.0,
     "diagonal_contact_mismatch": 0.0,
     "trot_stance": 0.0,
+    # The gait clock's contact schedule (LocomotionConfig.gait_clock; 0 without a clock).
+    "gait_schedule": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -76,6 +78,26 @@ class TerminationConfig:
     def __post_init__(self) -> None:
         if self.min_base_height <= 0 or not 0 < self.max_tilt < np.pi:
             raise ValueError(f"termination thresholds invalid: {self}")
+
+
+@dataclass(frozen=True)
+class GaitClockConfig:
+    """A trot clock: its phase is observed (sine, cosine) and sets each foot's scheduled contact.
+
+    Not in the paper (whose reference gait emerges from its rewards). Our warm-started policies kept a
+    pace through every contact-timing term without a clock (docs/stage1_training_notes.md, sessions
+    9-10); a clock in the observation with a contact schedule in the reward (Walk These Ways, Margolis &
+    Agrawal 2022) tells the policy which feet to put down when.
+    """
+
+    frequency: float = 2.0  # Hz; the shipped pace steps at ~2 Hz (swings just under 0.25 s)
+    duty_factor: float = 0.5  # share of a cycle each foot stands
+
+    def __post_init__(self) -> None:
+        if isinstance(self.frequency, bool) or not (isinstance(self.frequency, (int, float)) and 0 < self.frequency < 10):
+            raise ValueError(f"gait clock frequency={self.frequency!r} must be a number of Hz in (0, 10)")
+        if isinstance(self.duty_factor, bool) or not (isinstance(self.duty_factor, (int, float)) and 0 < self.duty_factor < 1):
+            raise ValueError(f"gait clock duty_factor={self.duty_factor!r} must lie in (0, 1)")
 
 
 @dataclass(frozen=True)
@@ -107,6 +129,9 @@ class LocomotionConfig:
     #: Swing time (s) above which a touchdown earns the feet-air-time term: legged_gym's 0.5 s is for
     #: ANYmal's ~0.5 m legs; the Go2's ~0.2 m thigh and calf swing in about half that at a trot.
     feet_air_time_target: float = 0.25
+    #: A trot clock in the observation (79 entries instead of 77) and the reward's contact schedule;
+    #: None: the paper's 77-d observation, ``gait_schedule`` is 0.
+    gait_clock: GaitClockConfig | None = None
 
     def __post_init__(self) -> None:
         if self.episode_length <= 0:
@@ -125,11 +150,19 @@ class LocomotionConfig:
             raise ValueError(f"tracking_sharpness must be positive, got {bad}")
         if not 0 < self.soft_joint_limit <= 1:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
+        if self.gait_clock is not None and not isinstance(self.gait_clock, GaitClockConfig):
+            raise TypeError(f"gait_clock must be a GaitClockConfig or None, got {self.gait_clock!r}")
+
+    @property
+    def observation_layout(self) -> ObservationLayout:
+        """The policy observation this MDP produces (:func:`locomotion_observation`)."""
+        return locomotion_observation(self.gait_clock is not None)
 
 
 class LocomotionTask(RobotTask):
     """The stage-1 composer task (one environment; batch several with :func:`make_locomotion_env`)."""
 
+    #: The paper's 77 entries; an instance with a gait clock has :data:`LOCOMOTION_CLOCK_OBSERVATION`'s 79.
     observation_layout: ObservationLayout = LOCOMOTION_OBSERVATION
 
     def __init__(
@@ -147,6 +180,8 @@ class LocomotionTask(RobotTask):
             raise ValueError(f"env_index={env_index} must lie in [0, num_envs={num_envs})")
         self._env_index = env_index
         self._config = config if config is not None else LocomotionConfig()
+        self.observation_layout = self._config.observation_layout
+        self._gait_phase = 0.0  # cycles in [0, 1); advanced only with a gait clock
         arena = TerrainArena(config=self._config.terrain, seed=terrain_seed)
         set_ground_collision(arena.ground_geoms)
         super().__init__(arena=arena, physics_config=physics_config, render_meshes=render_meshes)
@@ -280,6 +315,8 @@ class LocomotionTask(RobotTask):
         self._steps_in_episode = 0
         self._last_base_xy = self._spawn_xy.copy()
         self._feet_air_time = np.zeros(len(layout.FOOT_NAMES))
+        if self._config.gait_clock is not None:  # drawn last, so that a clock leaves the other draws alone
+            self._gait_phase = random_state.uniform(0.0, 1.0)
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
         """Resamples commands when due, then sets the PD targets."""
@@ -314,7 +351,8 @@ class LocomotionTask(RobotTask):
         self._time += dt
         self._commanded_distance += self._command.speed * dt
         state = self._state(physics)
-        state.update({name: value[0] for name, value in self._advance_gait_clocks([self], state["foot_forces"][None]).items()})
+        clocks = self._advance_gait_clocks([self], state["foot_forces"][None], np.array([state["yaw_rate_cmd"]]))
+        state.update({name: value[0] for name, value in clocks.items()})
         self._terminated = self._check_termination(physics, state)
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action, dt=dt)
         self._metrics = self._tracking_metrics(state)
@@ -405,15 +443,34 @@ class LocomotionTask(RobotTask):
                                                    cfg.feet_air_time_target),
             "diagonal_contact_mismatch": rewards.diagonal_contact_mismatch(state["feet_in_contact"], commands.speed),
             "trot_stance": rewards.trot_stance(state["feet_in_contact"], commands.speed),
+            "gait_schedule": rewards.gait_schedule_mismatch(state["scheduled_contact"], state["foot_forces"])
+            if cfg.gait_clock is not None else np.zeros(len(tasks)),
         }
 
     @staticmethod
-    def _advance_gait_clocks(tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray) -> dict[str, np.ndarray]:
-        """One control step of every task's per-foot air-time clock, from (N, 4) net foot forces.
+    def _advance_gait_clocks(
+        tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray, yaw_rate_cmd: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """One control step of every task's per-foot air-time clock and gait-clock phase, from (N, 4) net foot forces.
 
-        Returns (N, 4) ``feet_in_contact``, ``feet_touchdown`` (in contact now, in the air before) and
-        ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere).
+        Returns (N, 4) ``feet_in_contact``, ``feet_touchdown`` (in contact now, in the air before),
+        ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere) and
+        ``scheduled_contact`` (the gait clock's desired contact per foot: all four down for a stand
+        command, i.e. below :data:`rewards.STILL_COMMAND_SPEED` and :data:`STILL_YAW_RATE_COMMAND`;
+        all ones without a clock). Tasks batched together share one config.
         """
+        clock = tasks[0]._config.gait_clock
+        if clock is None:
+            scheduled = np.ones((len(tasks), len(layout.FOOT_NAMES)))
+        else:
+            phase = np.array([task._gait_phase for task in tasks])
+            dt = np.array([task.control_timestep for task in tasks])
+            phase = np.mod(phase + clock.frequency * dt, 1.0)
+            for task, value in zip(tasks, phase.tolist()):
+                task._gait_phase = value
+            speed = planar_speed(np.stack([task._command.lin_vel for task in tasks]))
+            still = (speed < rewards.STILL_COMMAND_SPEED) & (np.abs(yaw_rate_cmd) < STILL_YAW_RATE_COMMAND)
+            scheduled = np.where(still[:, None], 1.0, rewards.scheduled_foot_contact(phase, clock.duty_factor))
         in_contact = np.asarray(foot_forces) > rewards.FOOT_CONTACT_THRESHOLD
         air_time = np.stack([task._feet_air_time for task in tasks])
         dt = np.array([task.control_timestep for task in tasks])[:, None]
@@ -422,7 +479,7 @@ class LocomotionTask(RobotTask):
         for task, clock in zip(tasks, np.where(in_contact, 0.0, elapsed)):
             task._feet_air_time = clock
         return {"feet_in_contact": in_contact, "feet_touchdown": touchdown,
-                "feet_swing_time": np.where(touchdown, elapsed, 0.0)}
+                "feet_swing_time": np.where(touchdown, elapsed, 0.0), "scheduled_contact": scheduled}
 
     @staticmethod
     def _tracking_batch(state: Mapping[str, np.ndarray], commands: "_CommandBatch") -> "TrackingBatch":
@@ -490,7 +547,7 @@ class LocomotionTask(RobotTask):
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
-        """Noise-free components of the 77-d observation, by layout name."""
+        """Noise-free components of the policy observation (77-d, 79 with a gait clock), by layout name."""
         robot = LeggedManipulator.read_batch([self._robot], [physics])
         return {name: value[0] for name, value in self._policy_observation_parts_batch([self], robot).items()}
 
@@ -517,7 +574,16 @@ class LocomotionTask(RobotTask):
             "heading_cmd": np.stack([np.sin(heading_error), np.cos(heading_error)], axis=-1),
             "ee_pos_cmd": commands.ee_pos,
             "ee_quat_cmd": commands.ee_quat,
+            **LocomotionTask._gait_clock_parts(tasks),
         }
+
+    @staticmethod
+    def _gait_clock_parts(tasks: Sequence["LocomotionTask"]) -> dict[str, np.ndarray]:
+        """``{"gait_clock": (N, 2) sine and cosine of the phase}`` with a gait clock, else nothing."""
+        if tasks[0]._config.gait_clock is None:
+            return {}
+        angle = 2.0 * np.pi * np.array([task._gait_phase for task in tasks])
+        return {"gait_clock": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
 
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
         robot = LeggedManipulator.read_batch([self._robot], [physics])
@@ -545,7 +611,7 @@ class LocomotionTask(RobotTask):
             task._time += dt
             task._commanded_distance += speed * dt
         state = cls._state_batch(tasks, physics, commands)
-        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"]))
+        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], state["yaw_rate_cmd"]))
         terminated = cls._termination_batch(tasks, physics, state)
         action = np.stack([task._last_action for task in tasks])
         previous_action = np.stack([task._previous_action for task in tasks])
@@ -581,7 +647,9 @@ class LocomotionTask(RobotTask):
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
                "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
-_GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time")
+_GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "scheduled_contact")
+#: |yaw-rate command| (rad/s) below which, with a stand speed command, the gait clock schedules all feet down.
+STILL_YAW_RATE_COMMAND = 0.1
 _ACTUATED = np.array(layout.ACTUATED_INDICES)
 _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)

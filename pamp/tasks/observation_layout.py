@@ -117,3 +117,18 @@ LOCOMOTION_OBSERVATION = ObservationLayout(
     )
 )
 assert LOCOMOTION_OBSERVATION.size == 77, LOCOMOTION_OBSERVATION.size
+
+#: The gait clock's observation: sine and cosine of the trot phase (:class:`pamp.tasks.locomotion.GaitClockConfig`).
+#: Not in the paper. Appended at the end, so every index range above (the AMP projections' too) stays valid.
+GAIT_CLOCK_COMPONENT = ObservationComponent("gait_clock", 2, 0.0)
+#: The stage-1 observation of a policy trained with a gait clock, 79 entries.
+LOCOMOTION_CLOCK_OBSERVATION = LOCOMOTION_OBSERVATION.extend(GAIT_CLOCK_COMPONENT)
+
+
+def locomotion_observation(gait_clock: bool) -> ObservationLayout:
+    """The stage-1 layout: the paper's 77 entries, plus the gait clock's two when ``gait_clock``."""
+    return LOCOMOTION_CLOCK_OBSERVATION if gait_clock else LOCOMOTION_OBSERVATION
+
+
+#: Every stage-1 observation size a checkpoint may have (77 without, 79 with the gait clock).
+LOCOMOTION_OBSERVATION_SIZES: tuple[int, ...] = (LOCOMOTION_OBSERVATION.size, LOCOMOTION_CLOCK_OBSERVATION.size)

@@ -159,6 +159,47 @@ def trot_stance(in_contact: np.ndarray, command_speed: np.ndarray, threshold: fl
     return (left_diagonal | right_diagonal) * _walking(command_speed, threshold).astype(np.float64)
 
 
+#: Each foot's phase offset in a trot (feet ordered FL, FR, RL, RR): the diagonal pairs FL-RR and FR-RL
+#: move together, half a cycle apart.
+TROT_PHASE_OFFSETS = np.array([0.0, 0.5, 0.5, 0.0])
+#: Width (in cycles) of the smooth step between a scheduled swing and stance: a logistic with this scale
+#: is within 0.015 of Walk These Ways' normal-CDF smoothing (sigma 0.07 cycles; Margolis & Agrawal 2022).
+GAIT_SCHEDULE_SMOOTHING = 0.04
+#: Squared net force (N^2) at which a foot counts as 63 % in contact (Walk These Ways' gait_force_sigma).
+GAIT_FORCE_SIGMA = 100.0
+
+
+def _smooth_step(x: np.ndarray, width: float) -> np.ndarray:
+    """A logistic step from 0 (x << 0) to 1 (x >> 0) over ~``width``."""
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(x) / width))
+
+
+def scheduled_foot_contact(
+    phase: np.ndarray, duty_factor: float, offsets: np.ndarray = TROT_PHASE_OFFSETS,
+    width: float = GAIT_SCHEDULE_SMOOTHING,
+) -> np.ndarray:
+    """Each foot's desired contact in [0, 1] at gait phase ``phase`` (cycles, shape (...)): shape (..., 4).
+
+    A foot stands during the first ``duty_factor`` of its own cycle (phase + its offset, mod 1) and
+    swings for the rest, with smooth steps between (so that the reward has a gradient in time).
+    """
+    foot_phase = np.mod(np.asarray(phase)[..., None] + offsets, 1.0)
+    # The stance of this cycle, and the start of the next one's (foot phase near 1).
+    this_cycle = _smooth_step(foot_phase, width) * (1.0 - _smooth_step(foot_phase - duty_factor, width))
+    next_cycle = _smooth_step(foot_phase - 1.0, width) * (1.0 - _smooth_step(foot_phase - 1.0 - duty_factor, width))
+    return this_cycle + next_cycle
+
+
+def gait_schedule_mismatch(desired_contact: np.ndarray, foot_forces: np.ndarray, sigma: float = GAIT_FORCE_SIGMA) -> np.ndarray:
+    """Mean over the feet of |desired contact - soft measured contact| in [0, 1], soft contact 1 - exp(-f^2/sigma).
+
+    Walk These Ways' two contact-schedule terms in one: force on a foot that should swing, and no force
+    on a foot that should stand, both cost. 0 for a foot pattern that follows the schedule exactly.
+    """
+    soft_contact = 1.0 - np.exp(-np.square(np.asarray(foot_forces)) / sigma)
+    return np.mean(np.abs(np.asarray(desired_contact) - soft_contact), axis=-1)
+
+
 # -------------------------------------------------------------------------------------- stage-2 specific
 
 
