@@ -75,6 +75,11 @@ _SPEED_COMMAND_DECIMALS = 5
 #: Steps after an episode start or a command change that ``speed_by_command`` leaves out (1 s at 60 Hz).
 SPEED_SETTLE_STEPS = round(1.0 / pamp_physics.CONTROL_TIMESTEP)
 TERRAINS = ("flat", "rough")
+#: Commanded speed (m/s) from which ``gait_walking`` counts a settled step as walking: the gait of a
+#: whole episode mixes in the standing and the slow commands, which a trot and a pace both stand for.
+WALKING_GAIT_SPEED = 0.5
+#: Fewest walking steps (1 s) an episode needs for its ``gait_walking`` statistics.
+WALKING_GAIT_MIN_STEPS = round(1.0 / pamp_physics.CONTROL_TIMESTEP)
 #: Diagonal leg pairs of a trot, as indices into ``pamp.robots.layout.FOOT_NAMES`` (FL, FR, RL, RR).
 DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RR")),
                   (robot_layout.FOOT_NAMES.index("FR"), robot_layout.FOOT_NAMES.index("RL")))
@@ -140,10 +145,30 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
                                                                       ee_reached[env_index, :length, i])
                        for i, axis in enumerate("xyz")})
         if forces is not None:
-            record.update(gait_statistics(forces[env_index, :length] > contact_threshold))
+            contact = forces[env_index, :length] > contact_threshold
+            record.update(gait_statistics(contact))
+            walking = walking_steps(speed_command[env_index, :length])
+            walking_gait = gait_statistics(contact[walking]) if walking.sum() >= WALKING_GAIT_MIN_STEPS else {
+                key: float("nan") for key in gait_statistics(contact)}
+            record.update({f"walking/{key}": value for key, value in walking_gait.items()})
         record["speed_bins"] = speed_bin_sums(speed_command[env_index, :length], speed[env_index, :length])
         records.append(record)
     return records
+
+
+def settled_steps(command: np.ndarray) -> np.ndarray:
+    """Which steps of one episode's commanded speeds lie ``SPEED_SETTLE_STEPS`` past its start and every command change."""
+    changes = np.flatnonzero(np.diff(command) != 0) + 1
+    settled = np.ones(command.shape, dtype=bool)
+    for start in (0, *changes.tolist()):
+        settled[start:start + SPEED_SETTLE_STEPS] = False
+    return settled
+
+
+def walking_steps(command: np.ndarray) -> np.ndarray:
+    """The settled steps of one episode whose commanded forward speed is at least ``WALKING_GAIT_SPEED``."""
+    command = np.round(np.asarray(command, dtype=np.float64), _SPEED_COMMAND_DECIMALS)
+    return settled_steps(command) & (command >= WALKING_GAIT_SPEED)
 
 
 def speed_bin_sums(command: np.ndarray, speed: np.ndarray) -> np.ndarray:
@@ -162,10 +187,7 @@ def speed_bin_sums(command: np.ndarray, speed: np.ndarray) -> np.ndarray:
     if outside.any():
         raise ValueError(f"commanded speeds {np.unique(command[outside]).tolist()} lie outside the bins "
                          f"[{SPEED_BIN_EDGES[0]}, {SPEED_BIN_EDGES[-1]}] m/s")
-    changes = np.flatnonzero(np.diff(command) != 0) + 1
-    settled = np.ones(command.shape, dtype=bool)
-    for start in (0, *changes.tolist()):
-        settled[start:start + SPEED_SETTLE_STEPS] = False
+    settled = settled_steps(command)
     bins = np.searchsorted(np.asarray(SPEED_BIN_EDGES[1:-1]), command, side="right")
     sums = np.zeros((len(SPEED_BIN_EDGES) - 1, 4))
     for column, values in enumerate((np.ones_like(speed), command, speed, speed * speed)):
@@ -202,6 +224,8 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     if gait_available:
         gait_keys = sorted(k for k in records[0] if k.startswith(("duty_factor/", "correlation/")))
         summary["gait"] = {key: mean_ci95([r[key] for r in records]) for key in gait_keys}
+        # The same over the walking steps only (commands >= WALKING_GAIT_SPEED); n counts the episodes with 1 s of them.
+        summary["gait_walking"] = {key: mean_ci95([r[f"walking/{key}"] for r in records]) for key in gait_keys}
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
     summary["speed_by_command"] = _speed_by_command(records)
@@ -267,7 +291,7 @@ def evaluate_terrain(
     if unfinished:
         summary["unfinished_episodes"] = unfinished
     if not gait_available:
-        summary["gait"] = None
+        summary["gait"] = summary["gait_walking"] = None
         summary["gait_unavailable"] = (f"the env does not output {FOOT_CONTACT_KEY}: the robot has the observable, "
                                        "but pamp's LocomotionTask does not enable it")
     return summary
@@ -348,6 +372,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         print(f"  EE command correlation: {correlations}")
         if result["gait"] is None:
             print(f"  gait: unavailable ({result['gait_unavailable']})")
+        else:
+            for key, label in (("gait", "whole episodes"), ("gait_walking", f"commands >= {WALKING_GAIT_SPEED} m/s")):
+                stats = ", ".join(f"{name.split('/')[-1]} {_format(stat)}" for name, stat in result[key].items()
+                                  if stat["mean"] is not None and name.startswith(("duty_factor/", "correlation/")))
+                print(f"  gait ({label}; duty factors, contact correlations): {stats or 'no episode qualifies'}")
         rows = ", ".join(f"{command_bin} {stat['speed_mean']:.2f} +- {stat['speed_std']:.2f}"
                          for command_bin, stat in result["speed_by_command"].items() if stat["steps"])
         if rows:

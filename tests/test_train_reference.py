@@ -413,6 +413,42 @@ def test_gait_statistics_of_a_trot_a_pace_and_of_standing():
         evaluate_reference.gait_statistics(np.ones((50, 3), dtype=bool))
 
 
+def test_walking_gait_leaves_out_standing_slow_and_settling_steps():
+    """``gait_walking``: the contacts of the settled steps commanded >= 0.5 m/s only (a trot here, four feet down else)."""
+    settle, minimum = evaluate_reference.SPEED_SETTLE_STEPS, evaluate_reference.WALKING_GAIT_MIN_STEPS
+    command = np.r_[np.zeros(2 * settle), np.full(settle + 2 * minimum, 0.6), np.full(2 * settle, 0.3)]
+    np.testing.assert_array_equal(np.flatnonzero(evaluate_reference.walking_steps(command)),
+                                  np.arange(3 * settle, 3 * settle + 2 * minimum))
+    steps = command.size
+    period = np.arange(steps) % 20 < 10
+    contact = np.ones((steps, 4), dtype=bool)
+    walking = evaluate_reference.walking_steps(command)
+    contact[walking] = np.stack([period, ~period, ~period, period], axis=1)[walking]  # a trot while walking
+    contact[~walking] = np.stack([period, ~period, period, ~period], axis=1)[~walking]  # a pace elsewhere
+    forces = torch.as_tensor(contact, dtype=torch.float32)[None] * 50.0
+    lin_vel_command = torch.zeros(1, steps, 2)
+    lin_vel_command[0, :, 0] = torch.as_tensor(command, dtype=torch.float32)
+    zeros = torch.zeros(1, steps, 1)
+    rollout = TensorDict({
+        "terrain_level": zeros,
+        "next": {"done": zeros.bool(), "terminated": zeros.bool(),
+                 "robot": {"foot_contact_force": forces, "ee_pos": torch.zeros(1, steps, 3),
+                           "base_lin_vel": torch.zeros(1, steps, 3)},
+                 "commands": {"ee_pos": torch.zeros(1, steps, 3), "lin_vel": lin_vel_command},
+                 "metrics": {name: zeros for name in TRACKING_METRICS}},
+    }, [1, steps])
+    (record,) = evaluate_reference.episode_records(rollout, contact_threshold=1.0)
+    assert record["walking/correlation/FL_RR"] == pytest.approx(1.0)  # the trot
+    assert record["walking/correlation/FL_RL"] == pytest.approx(-1.0)
+    assert record["correlation/FL_RL"] > 0.3  # the whole episode is mostly the pace
+    summary = evaluate_reference.summarize([record], gait_available=True)
+    assert summary["gait_walking"]["correlation/FR_RL"]["mean"] == pytest.approx(1.0)
+    # Too few walking steps: no walking statistics for that episode (left out of the means).
+    (short,) = evaluate_reference.episode_records(rollout[:, :3 * settle + minimum - 1], contact_threshold=1.0)
+    assert math.isnan(short["walking/duty_factor/FL"])
+    assert evaluate_reference.summarize([short], gait_available=True)["gait_walking"]["duty_factor/FL"]["n"] == 0
+
+
 def test_correlation_of_a_float32_constant_is_nan_without_a_warning():
     held = np.full(7, 0.1, dtype=np.float32)
     assert held.std() != 0  # float32 rounding: the case np.corrcoef turns into 0/0
