@@ -543,13 +543,20 @@ APPENDED_INPUT_MEAN, APPENDED_INPUT_VAR = 0.0, 0.5
 
 
 def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: ObservationLayout,
-                              target: ObservationLayout) -> dict[str, torch.Tensor]:
+                              target: ObservationLayout, *, init_scale: float = 0.0,
+                              generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """A PPO module's state dict (actor, critic or normalizer) for ``target``, a layout that appends inputs to ``source``.
 
-    The first layer's weights get zero columns for the new inputs, so the networks compute exactly what
-    they did until training moves them; the normalizer's statistics get :data:`APPENDED_INPUT_MEAN`
-    and :data:`APPENDED_INPUT_VAR` (its sample count is shared, so the new entries adapt slowly).
+    The first layer's weights get new columns for the new inputs: ``init_scale`` times PyTorch's default
+    ``nn.Linear`` initialization (uniform in +-1/sqrt(inputs), drawn from ``generator``). At 0 (the default)
+    the networks compute exactly what they did until training moves them; but a column grows only as fast
+    as the learning rate lets it (session 11: ~5 % of a trained column's norm in 0.6 M steps), so a policy
+    that should act on the new inputs starts from a random dependence on them instead. The normalizer's
+    statistics get :data:`APPENDED_INPUT_MEAN` and :data:`APPENDED_INPUT_VAR` (its sample count is
+    shared, so the new entries adapt slowly).
     """
+    if not (init_scale >= 0 and math.isfinite(init_scale)):
+        raise ValueError(f"init_scale={init_scale!r} must be a finite number >= 0")
     if target.components[:len(source.components)] != source.components:
         raise ValueError(f"layout {list(target.names)} does not extend {list(source.names)}")
     old, extra = source.size, target.size - source.size
@@ -558,7 +565,9 @@ def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: Observa
     extended, first_layers = {}, 0
     for name, value in state.items():
         if value.ndim == 2 and value.shape[1] == old:  # an MLP's input layer (out, in)
-            value = torch.cat([value, value.new_zeros(value.shape[0], extra)], dim=1)
+            bound = init_scale / math.sqrt(target.size)
+            columns = torch.rand(value.shape[0], extra, generator=generator, dtype=value.dtype) * 2 - 1
+            value = torch.cat([value, bound * columns], dim=1)
             first_layers += 1
         elif value.ndim == 1 and value.shape[0] == old and name.rsplit(".", 1)[-1] in ("mean", "var"):
             fill = APPENDED_INPUT_MEAN if name.endswith("mean") else APPENDED_INPUT_VAR

@@ -546,15 +546,20 @@ def batch_statistics(data: TensorDictBase) -> dict[str, float]:
 
 
 def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, config_source: str = "config",
-          init_from: str | Path | None = None) -> TrainSummary:
+          init_from: str | Path | None = None, appended_input_scale: float = 0.0) -> TrainSummary:
     """Runs (or resumes) PPO training; see the module docstring.
 
     ``init_from`` starts a new run from another run's actor, critic and normalizer (see
-    :func:`load_initial_weights`); its optimizer, counters, curriculum and RNG start afresh.
+    :func:`load_initial_weights`); its optimizer, counters, curriculum and RNG start afresh. When this
+    config's observation appends inputs to the source's (the gait clock), the actor's weights on them start
+    at ``appended_input_scale`` times PyTorch's default initialization (0: the source's actions exactly;
+    the critic's start at 0 either way; see :func:`extend_observation_inputs`).
     """
     if init_from is not None and resume is not None:
         raise ValueError(f"init_from={str(init_from)!r} and resume={str(resume)!r}: a resumed run already "
                          f"has its weights; give one of them")
+    if appended_input_scale and init_from is None:
+        raise ValueError(f"appended_input_scale={appended_input_scale} applies to a warm start only (give init_from)")
     checkpoint = None
     if resume is not None:
         resume = Path(resume)
@@ -562,7 +567,7 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
         saved_config = with_legacy_defaults(checkpoint["meta"]["config"])
         check_resume_config(saved_config, config_to_dict(config), checkpoint=resume, source=config_source)
     # Checked before any env exists: a bad file fails fast and leaves no worker processes behind.
-    initial = load_initial_weights(init_from, config) if init_from is not None else None
+    initial = load_initial_weights(init_from, config, appended_input_scale) if init_from is not None else None
     previous_threads = torch.get_num_threads()
     if config.torch_num_threads:
         torch.set_num_threads(config.torch_num_threads)
@@ -582,6 +587,7 @@ class InitialWeights:
     provenance: dict[str, Any]  # recorded in the new run's checkpoints as meta.init_from
     reset_action_std: bool  # the new run's config sets another initial std: start from it, not the learned one
     observation_layout: ObservationLayout  # the source's; the new run's may append components (the gait clock)
+    appended_input_scale: float = 0.0  # the actor's initial weights on appended inputs (extend_observation_inputs)
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
@@ -590,7 +596,7 @@ class InitialWeights:
 EXPLORATION_STD_SETTINGS: tuple[str, ...] = ("model.init_action_std", "model.arm_init_std_factor")
 
 
-def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> InitialWeights:
+def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appended_input_scale: float = 0.0) -> InitialWeights:
     """The actor, critic and normalizer of a train_reference checkpoint, for a new run under ``config``.
 
     The checkpoint must come from this recipe, with the same ``[model]`` settings, and lie outside
@@ -624,9 +630,10 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig) -> Init
     appended = list(target_layout.names[len(source_layout.components):])
     if appended:
         provenance["observation_appended"] = appended
+        provenance["appended_input_scale"] = float(appended_input_scale)
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
-                          source_layout)
+                          source_layout, float(appended_input_scale))
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -663,7 +670,11 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             if (initial.action_low, initial.action_high) != box:
                 raise ValueError(f"init_from {initial.provenance['path']}: action box low {initial.action_low}, high "
                                  f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
-            state = {name: extend_observation_inputs(initial.state[name], initial.observation_layout, layout)
+            # The actor's new input weights from their own seeded generator: the global RNG stays as it was.
+            generator = torch.Generator().manual_seed(config.seed)
+            state = {name: extend_observation_inputs(initial.state[name], initial.observation_layout, layout,
+                                                     init_scale=initial.appended_input_scale if name == "actor" else 0.0,
+                                                     generator=generator)
                      for name in ("actor", "critic", "normalizer")}
             actor_state = state["actor"]
             if initial.reset_action_std:  # keep this config's freshly initialized std
@@ -1188,6 +1199,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="start a new run from this checkpoint's actor, critic and normalizer (same [model] "
                              "settings but the initial std, which then resets the actor's std; fresh optimizer, "
                              "counters and curriculum)")
+    parser.add_argument("--appended-input-scale", type=float, default=0.0,
+                        help="with --init-from onto a layout with more inputs (the gait clock): the actor's initial "
+                             "weights on them, as a multiple of PyTorch's default init (default 0: the source's "
+                             "actions exactly)")
     parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
     parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
     parser.add_argument("--num-workers", type=int, default=None,
@@ -1215,7 +1230,8 @@ def main(argv: Sequence[str] | None = None) -> TrainSummary:
     """Entry point: parses options, trains, prints a summary."""
     args = parse_args(argv)
     config, source = config_from_args(args)
-    summary = train(config, resume=args.resume, config_source=source, init_from=args.init_from)
+    summary = train(config, resume=args.resume, config_source=source, init_from=args.init_from,
+                    appended_input_scale=args.appended_input_scale)
     status = "interrupted" if summary.interrupted else "done"
     print(f"{status}: {summary.counters.iterations} iterations, {summary.counters.env_steps} env steps, "
           f"{summary.seconds_per_iteration:.2f} s/iteration, {summary.env_steps_per_second:.0f} env steps/s "

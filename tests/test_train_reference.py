@@ -27,6 +27,7 @@ from losses import ReferenceProvenance, ReferenceTransitions
 from pamp.arenas import TerrainConfig, TerrainCurriculum
 from pamp.robots import layout
 from pamp.tasks.commands import CommandConfig
+from pamp.tasks.observation_layout import LOCOMOTION_CLOCK_OBSERVATION, LOCOMOTION_OBSERVATION
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, GaitClockConfig, LocomotionConfig
 from recipes import _common, collect_reference, evaluate_reference, train_reference
 from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
@@ -887,6 +888,21 @@ def test_init_from_appends_the_gait_clock_inputs_and_evaluates_with_the_clock(sm
     assert len(inputs) == 1
     weight = warm["actor"][inputs[0]]
     assert torch.equal(weight[:, :77], source["actor"][inputs[0]]) and torch.equal(weight[:, 77:], torch.zeros(512, 2))
+    assert warm["meta"]["init_from"]["appended_input_scale"] == 0.0
+    # With an init scale the actor starts with a random dependence on the clock, the critic without one.
+    scaled = load_checkpoint(train_reference.train(train_reference.with_overrides(config, output_dir=str(tmp_path / "s")),
+                                                   init_from=source_path, appended_input_scale=1.0).checkpoint)
+    clock_weights = scaled["actor"][inputs[0]][:, 77:]
+    assert 0 < clock_weights.abs().max() <= 1 / math.sqrt(79) and clock_weights.std() > 0.5 / math.sqrt(3 * 79)
+    (critic_input,) = [name for name, value in scaled["critic"].items() if value.ndim == 2 and value.shape[1] == 79]
+    assert torch.equal(scaled["critic"][critic_input][:, 77:], torch.zeros(512, 2))
+    assert torch.equal(scaled["actor"][inputs[0]][:, :77], source["actor"][inputs[0]])
+    assert scaled["meta"]["init_from"]["appended_input_scale"] == 1.0
+    with pytest.raises(ValueError, match=r"appended_input_scale=1\.0 applies to a warm start only"):
+        train_reference.train(config, appended_input_scale=1.0)
+    with pytest.raises(ValueError, match=r"init_scale=-1\.0 must be a finite number >= 0"):
+        _common.extend_observation_inputs(source["actor"], LOCOMOTION_OBSERVATION, LOCOMOTION_CLOCK_OBSERVATION,
+                                          init_scale=-1.0)
     logged = read_scalar(tmp_path / "clock", "train/reward_terms/gait_schedule")
     assert logged and 0.0 < logged[-1][1] <= 1.0
     # The evaluation builds the env the policy was trained on: 79 inputs.
