@@ -507,7 +507,8 @@ def load_checkpoint(
 
 
 #: A ``[task]`` without gait-clock settings (every checkpoint before session 11) ran without a clock.
-GAIT_CLOCK_LEGACY_DEFAULTS: dict[str, float] = {"gait_clock_frequency": 0.0, "gait_duty_factor": 0.5}
+GAIT_CLOCK_LEGACY_DEFAULTS: dict[str, Any] = {"gait_clock_frequency": 0.0, "gait_duty_factor": 0.5,
+                                              "gait_swing_lift": 0.0, "gait_swing_lift_iterations": [0, 0]}
 
 
 def gait_clock_config(frequency: float, duty_factor: float) -> GaitClockConfig | None:
@@ -716,6 +717,13 @@ def set_command_config(indices: Sequence[int], tasks: Sequence[Any], commands: C
     if not isinstance(commands, CommandConfig):
         raise TypeError(f"commands={commands!r} must be a CommandConfig")
     LocomotionTask.set_command_config(tasks, commands)
+
+
+def set_swing_lift(indices: Sequence[int], tasks: Sequence[Any], swing_lift: float) -> None:
+    """``call_with_tasks`` function: the stage-1 tasks' gait clocks lift the swinging feet by ``swing_lift`` rad."""
+    from pamp.tasks.locomotion import LocomotionTask
+
+    LocomotionTask.set_swing_lift(tasks, swing_lift)
 
 
 def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:

@@ -67,7 +67,7 @@ from torchrl.objectives.value import GAE
 
 from pamp.envs import make_locomotion_env
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig
+from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.observation_layout import ObservationLayout
 from recipes._common import (
     ACTION_STD_PARAMETER,
@@ -100,6 +100,7 @@ from recipes._common import (
     save_checkpoint,
     saved_model_config,
     set_command_config,
+    set_swing_lift,
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "config_reference.toml"
@@ -193,6 +194,10 @@ class TaskSection:
     feet_air_time_target: float  # s of swing the feet_air_time term pays above (legged_gym: 0.5)
     gait_clock_frequency: float  # Hz of the trot clock in the observation (GaitClockConfig); 0: no clock, 77-d
     gait_duty_factor: float  # share of the clock's cycle each foot is scheduled to stand
+    #: The clock's training scaffold (GaitClockConfig.swing_lift): rad of calf lift on the swinging feet's
+    #: targets, in full until the first of ``gait_swing_lift_iterations``, then linearly down to 0 at the last.
+    gait_swing_lift: float
+    gait_swing_lift_iterations: tuple[int, int]
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
     reward_weight_overrides: dict[str, float]
     commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
@@ -204,7 +209,17 @@ class TaskSection:
         if isinstance(self.feet_air_time_target, bool) or not isinstance(self.feet_air_time_target, (int, float)) \
                 or not 0 < self.feet_air_time_target < math.inf:
             raise ValueError(f"task.feet_air_time_target={self.feet_air_time_target!r} must be a positive number of seconds")
-        gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
+        clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
+        if isinstance(self.gait_swing_lift, bool) or not isinstance(self.gait_swing_lift, (int, float)) \
+                or not 0 <= self.gait_swing_lift <= 1:
+            raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift!r} must be a number of rad in [0, 1]")
+        if self.gait_swing_lift and clock is None:
+            raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} needs a gait clock "
+                             f"(task.gait_clock_frequency is 0)")
+        first, last = self.gait_swing_lift_iterations
+        if not 0 <= first <= last:
+            raise ValueError(f"task.gait_swing_lift_iterations={list(self.gait_swing_lift_iterations)} must be "
+                             f"0 <= first <= last")
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -226,6 +241,15 @@ class TaskSection:
             for f in dataclasses.fields(CommandSection)
         })
 
+    def swing_lift_at(self, iteration: int) -> float:
+        """The gait clock's swing lift (rad) of PPO iteration ``iteration``: annealed as ``gait_swing_lift_iterations`` say."""
+        first, last = self.gait_swing_lift_iterations
+        if iteration <= first:
+            return float(self.gait_swing_lift)
+        if iteration >= last:
+            return 0.0
+        return float(self.gait_swing_lift) * (last - iteration) / (last - first)
+
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
         """The ``LocomotionConfig`` these settings describe, with the command ranges of iteration 0."""
         # Terms left out keep the paper's sharpness (LocomotionConfig.tracking_sharpness).
@@ -235,7 +259,12 @@ class TaskSection:
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
                                 reward_weights=weights, commands=self.commands_at(0),
                                 feet_air_time_target=float(self.feet_air_time_target),
-                                gait_clock=gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor))
+                                gait_clock=self.gait_clock_at(0))
+
+    def gait_clock_at(self, iteration: int) -> GaitClockConfig | None:
+        """The gait clock of PPO iteration ``iteration`` (its swing lift annealed), or None without one."""
+        clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)
+        return None if clock is None else dataclasses.replace(clock, swing_lift=self.swing_lift_at(iteration))
 
 
 @dataclass(frozen=True)
@@ -698,17 +727,23 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         else:
             curriculum = curriculum_states(env)
         applied_commands: CommandConfig | None = None
+        applied_swing_lift = config.task.swing_lift_at(0)  # what the envs were built with
 
-        def apply_command_ranges(iteration: int) -> None:
-            # Before every collection and segment reset, so that a resumed run samples what the
-            # uninterrupted one did; only changes reach the (worker processes') tasks.
-            nonlocal applied_commands
+        def apply_curricula(iteration: int) -> None:
+            # The command ranges and the gait clock's swing lift of ``iteration``. Before every collection
+            # and segment reset, so that a resumed run samples what the uninterrupted one did; only
+            # changes reach the (worker processes') tasks.
+            nonlocal applied_commands, applied_swing_lift
             commands = config.task.commands_at(iteration)
             if commands != applied_commands:
                 call_with_tasks(env, set_command_config, commands)
                 applied_commands = commands
+            swing_lift = config.task.swing_lift_at(iteration)
+            if swing_lift != applied_swing_lift:
+                call_with_tasks(env, set_swing_lift, swing_lift)
+                applied_swing_lift = swing_lift
 
-        apply_command_ranges(counters.iterations)
+        apply_curricula(counters.iterations)
         start_segment(env, collector, config.seed, counters.iterations, curriculum)
         if config.collector.overlap_update:
             if checkpoint is not None and "learner_rng" not in checkpoint:
@@ -781,7 +816,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             while counters.iterations < total_iterations and shutdown.requested is None:
                 collection_start = time.perf_counter()
                 if collected is None:  # on-policy: a segment's first batch, or every batch without overlap
-                    apply_command_ranges(counters.iterations)
+                    apply_curricula(counters.iterations)
                     collected = next(iterator)
                     collected_in = time.perf_counter() - collection_start
                 data, collected = collected, None
@@ -795,7 +830,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                         and shutdown.requested is None):
                     # During the update: the next batch, with the weights from before it (one version stale).
                     # Never across a segment boundary, where a resumed run starts from the updated weights.
-                    apply_command_ranges(following)
+                    apply_curricula(following)
                     collected = next(iterator)
                 overlap_end = time.perf_counter()
                 collected_in = overlap_end - overlap_start
@@ -818,6 +853,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     "throughput/collection_steps_per_s": data.numel() / batch_collection_time,
                     "progress/iterations": counters.iterations,
                     "progress/command_curriculum": config.task.command_curriculum.progress(counters.iterations - 1),
+                    "progress/gait_swing_lift": config.task.swing_lift_at(counters.iterations - 1),
                 })
                 for name, value in log.items():
                     logger.log_scalar(name, value, step=counters.env_steps)
@@ -830,7 +866,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                         "final" if counters.iterations == total_iterations else "interval")
                     last_checkpoint = write_checkpoint(reason)
                 if at_boundary and counters.iterations < total_iterations and shutdown.requested is None:
-                    apply_command_ranges(counters.iterations)
+                    apply_curricula(counters.iterations)
                     start_segment(env, collector, config.seed, counters.iterations, curriculum_states(env))
     finally:
         progress.close()

@@ -196,3 +196,50 @@ def test_extended_networks_act_and_value_as_before_on_the_old_inputs():
                                rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="does not extend"):
         extend_observation_inputs(target.actor.state_dict(), LOCOMOTION_CLOCK_OBSERVATION, LOCOMOTION_OBSERVATION)
+
+
+# ------------------------------------------------------------------------------------ the swing-lift scaffold
+
+
+def test_swing_lift_bends_the_scheduled_swing_calves_on_real_physics():
+    lift = 0.3
+    config = _flat_config(gait_clock=dataclasses.replace(CLOCK, swing_lift=lift), observation_noise=False,
+                          randomization=RandomizationConfig(enabled=False))
+    env = composer.Environment(LocomotionTask(config), time_limit=5.0, strip_singleton_obs_buffer_dim=True,
+                               random_state=np.random.RandomState(0))
+    env.reset()
+    task: LocomotionTask = env.task
+    task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
+                                       ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    action = layout.default_action()
+    plain = layout.action_to_joint_targets(action)
+    actuators = task.robot._indices(env.physics).actuators
+    env.step(action)  # the first step of an episode lifts nothing (no schedule yet)
+    np.testing.assert_allclose(env.physics.data.ctrl[actuators], plain)
+    for _ in range(10):
+        swing = 1.0 - task._scheduled_contact.copy()
+        env.step(action)
+        ctrl = env.physics.data.ctrl[actuators]
+        np.testing.assert_allclose(ctrl[list(layout.CALF_ACTUATORS)], plain[list(layout.CALF_ACTUATORS)] - lift * swing)
+        others = np.setdiff1d(np.arange(layout.NUM_ACTIONS), layout.CALF_ACTUATORS)
+        np.testing.assert_allclose(ctrl[others], plain[others])
+    # Annealed to 0 (the recipe's set_swing_lift): the plain targets again.
+    LocomotionTask.set_swing_lift([task], 0.0)
+    env.step(action)
+    np.testing.assert_allclose(env.physics.data.ctrl[actuators], plain)
+    with pytest.raises(ValueError, match="no gait clock"):
+        LocomotionTask.set_swing_lift([LocomotionTask(_flat_config())], 0.2)
+    with pytest.raises(ValueError, match=r"swing_lift=1\.5 must be a number of rad in \[0, 1\]"):
+        GaitClockConfig(swing_lift=1.5)
+
+
+def test_batched_swing_lift_matches_per_env_composer_steps():
+    from tests.test_batched_env import _actions, _assert_identical, _rollout, _rollout_batched_hooks, _serial_env
+
+    config = dataclasses.replace(LocomotionConfig(), episode_length=1.0,
+                                 gait_clock=dataclasses.replace(CLOCK, swing_lift=0.3))
+    actions = _actions(60, 2)
+    reference = _rollout(_serial_env(lambda i: LocomotionTask(config, env_index=i, num_envs=2), 2, 1.0), actions)
+    env = make_locomotion_env(2, config=config, seed=5)
+    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
+    env.close()

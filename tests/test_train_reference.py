@@ -717,6 +717,10 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
      r"bad\.toml: \[model\] model\.arm_init_std_factor=inf must be positive and finite"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = -2.0\n', ValueError,
      r"bad\.toml.*task\.gait_clock_frequency=-2\.0 must be 0 \(no clock\) or a positive number of Hz"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_swing_lift = 0.3\n', ValueError,
+     r"bad\.toml.*task\.gait_swing_lift=0\.3 needs a gait clock \(task\.gait_clock_frequency is 0\)"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift_iterations = [5, 2]\n',
+     ValueError, r"bad\.toml.*task\.gait_swing_lift_iterations=\[5, 2\] must be 0 <= first <= last"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_duty_factor = 1.2\n', ValueError,
      r"bad\.toml.*task\.gait_clock_frequency / task\.gait_duty_factor: .*duty_factor=1\.2 must lie in \(0, 1\)"),
 ]
@@ -740,7 +744,8 @@ def test_command_ranges_reach_the_env_and_old_checkpoints_get_the_papers(tmp_pat
     saved = _common.config_to_dict(current)
     del saved["task"]["commands"], saved["env"]["num_workers"]  # as written before session 3
     del saved["task"]["feet_air_time_target"]  # before session 10
-    del saved["task"]["gait_clock_frequency"], saved["task"]["gait_duty_factor"]  # before session 11
+    for key in ("gait_clock_frequency", "gait_duty_factor", "gait_swing_lift", "gait_swing_lift_iterations"):
+        del saved["task"][key]  # before session 11
     assert current.task.feet_air_time_target == 0.25  # what the legacy default fills in
     filled = train_reference.with_legacy_defaults(saved)
     assert filled == _common.config_to_dict(current)
@@ -919,6 +924,28 @@ def test_init_from_appends_the_gait_clock_inputs_and_evaluates_with_the_clock(sm
     torch.save(edited, tmp_path / "edited.pt")
     with pytest.raises(ValueError, match=r"edited\.pt: meta\.observation_size=77, but its config's layout"):
         evaluate_reference.evaluate(tmp_path / "edited.pt", terrains=["flat"], num_episodes=1, num_envs=1)
+
+
+def test_swing_lift_anneals_with_the_iteration_and_reaches_the_envs(tmp_path, monkeypatch):
+    config = smoke_config(tmp_path / "lift", **{"task.gait_clock_frequency": 2.0, "task.gait_swing_lift": 0.3,
+                                                "task.gait_swing_lift_iterations": [1, 3]})
+    assert [config.task.swing_lift_at(i) for i in range(5)] == [0.3, 0.3, pytest.approx(0.15), 0.0, 0.0]
+    assert config.task.locomotion_config(20.0).gait_clock.swing_lift == 0.3
+    applied = []
+
+    def recording(indices, tasks, swing_lift):
+        applied.append(swing_lift)
+        _common.set_swing_lift(indices, tasks, swing_lift)
+        assert {task.config.gait_clock.swing_lift for task in tasks} == {swing_lift}
+
+    monkeypatch.setattr(train_reference, "set_swing_lift", recording)
+    train_reference.train(config)
+    assert applied == [pytest.approx(0.15)]  # iteration 2's (the smoke run's 3 iterations: 0.3, 0.3, 0.15)
+    assert [value for _, value in read_scalar(tmp_path / "lift", "progress/gait_swing_lift")] == \
+        [0.3, 0.3, pytest.approx(0.15)]
+    # A checkpoint's clock for evaluation never lifts.
+    meta = load_checkpoint(tmp_path / "lift" / "checkpoints" / "latest.pt")["meta"]
+    assert _common.checkpoint_gait_clock(meta) == GaitClockConfig(2.0, 0.5, swing_lift=0.0)
 
 
 def test_epoch_minibatches_split_a_permutation_into_equal_parts():

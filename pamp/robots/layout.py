@@ -48,6 +48,9 @@ ARM_INDICES: tuple[int, ...] = tuple(JOINT_NAMES.index(n) for n in ARM_JOINT_NAM
 GRIPPER_INDEX: int = JOINT_NAMES.index(GRIPPER_JOINT_NAME)
 #: Position of each actuated joint inside JOINT_NAMES.
 ACTUATED_INDICES: tuple[int, ...] = tuple(JOINT_NAMES.index(n) for n in ACTUATED_JOINT_NAMES)
+#: Positions of the calf joints' PD targets among the actuators (order of :data:`LEG_PREFIXES`).
+CALF_ACTUATORS: tuple[int, ...] = tuple(ACTUATED_INDICES.index(JOINT_NAMES.index(f"{leg}_calf_joint"))
+                                        for leg in LEG_PREFIXES)
 
 #: Nominal standing base height of the paper's base-height reward (m).
 NOMINAL_BASE_HEIGHT = 0.31

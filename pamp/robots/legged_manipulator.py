@@ -268,20 +268,24 @@ class LeggedManipulator(composer.Entity):
             physics.forward()
         return physics.data.ptr
 
-    def apply_action(self, physics: mjcf.Physics, action: np.ndarray, random_state=None) -> None:
-        """Sets PD targets from a normalized action of shape (19,), with validation."""
+    def apply_action(self, physics: mjcf.Physics, action: np.ndarray, random_state=None,
+                     target_offsets: np.ndarray | None = None) -> None:
+        """Sets PD targets from a normalized action of shape (19,), with validation, plus ``target_offsets`` (19,) rad."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (layout.NUM_ACTIONS,):
             raise ValueError(f"action has shape {action.shape}, expected ({layout.NUM_ACTIONS},)")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action has non-finite entries at indices {np.flatnonzero(~np.isfinite(action)).tolist()}")
         targets = layout.action_to_joint_targets(np.clip(action, -1.0, 1.0))
+        if target_offsets is not None:
+            targets = targets + target_offsets
         physics.data.ptr.ctrl[self._indices(physics).actuators] = targets
         physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
 
     @staticmethod
-    def apply_action_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]", actions: np.ndarray) -> None:
-        """:meth:`apply_action` for several robots; ``actions`` is (N, 19) float64, row k for robot k."""
+    def apply_action_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]", actions: np.ndarray,
+                           target_offsets: np.ndarray | None = None) -> None:
+        """:meth:`apply_action` for several robots; ``actions`` (and ``target_offsets``) are (N, 19) float64, row k for robot k."""
         if actions.shape != (len(robots), layout.NUM_ACTIONS):
             raise ValueError(f"actions have shape {actions.shape}, expected ({len(robots)}, {layout.NUM_ACTIONS})")
         finite = np.isfinite(actions)
@@ -291,6 +295,8 @@ class LeggedManipulator(composer.Entity):
                 f"action of env {env} has non-finite entries at indices {np.flatnonzero(~finite[env]).tolist()}"
             )
         targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
+        if target_offsets is not None:
+            targets = targets + target_offsets
         for robot, env_physics, row in zip(robots, physics, targets):
             env_physics.data.ptr.ctrl[robot._indices(env_physics).actuators] = row
             env_physics.mark_as_dirty()

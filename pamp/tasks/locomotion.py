@@ -92,12 +92,20 @@ class GaitClockConfig:
 
     frequency: float = 2.0  # Hz; the shipped pace steps at ~2 Hz (swings just under 0.25 s)
     duty_factor: float = 0.5  # share of a cycle each foot stands
+    #: Training scaffold: rad of extra calf flexion added to the PD target of each foot the schedule swings
+    #: (times how much it swings: 1 - scheduled contact, from the previous step), so that the feet lift in
+    #: the trot's order before the policy does it itself; an open-loop trajectory generator under the
+    #: policy (Iscen et al. 2018, "Policies Modulating Trajectory Generators"). The training recipe anneals
+    #: it to 0 (``[task] gait_swing_lift``); evaluation and deployment never use it.
+    swing_lift: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.frequency, bool) or not (isinstance(self.frequency, (int, float)) and 0 < self.frequency < 10):
             raise ValueError(f"gait clock frequency={self.frequency!r} must be a number of Hz in (0, 10)")
         if isinstance(self.duty_factor, bool) or not (isinstance(self.duty_factor, (int, float)) and 0 < self.duty_factor < 1):
             raise ValueError(f"gait clock duty_factor={self.duty_factor!r} must lie in (0, 1)")
+        if isinstance(self.swing_lift, bool) or not (isinstance(self.swing_lift, (int, float)) and 0 <= self.swing_lift <= 1):
+            raise ValueError(f"gait clock swing_lift={self.swing_lift!r} must be a number of rad in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -182,6 +190,7 @@ class LocomotionTask(RobotTask):
         self._config = config if config is not None else LocomotionConfig()
         self.observation_layout = self._config.observation_layout
         self._gait_phase = 0.0  # cycles in [0, 1); advanced only with a gait clock
+        self._scheduled_contact = np.ones(len(layout.FOOT_NAMES))  # the last step's, for the swing lift
         arena = TerrainArena(config=self._config.terrain, seed=terrain_seed)
         set_ground_collision(arena.ground_geoms)
         super().__init__(arena=arena, physics_config=physics_config, render_meshes=render_meshes)
@@ -273,12 +282,7 @@ class LocomotionTask(RobotTask):
 
         Tasks that shared one config share one again afterwards (the batched step hooks need that).
         """
-        replaced: dict[int, LocomotionConfig] = {}
-        for task in tasks:
-            key = id(task._config)
-            if key not in replaced:
-                replaced[key] = dataclasses.replace(task._config, commands=commands)
-            task._config = replaced[key]
+        LocomotionTask._replace_configs(tasks, lambda config: dataclasses.replace(config, commands=commands))
 
     # -- episode ------------------------------------------------------------------------------------
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
@@ -315,6 +319,7 @@ class LocomotionTask(RobotTask):
         self._steps_in_episode = 0
         self._last_base_xy = self._spawn_xy.copy()
         self._feet_air_time = np.zeros(len(layout.FOOT_NAMES))
+        self._scheduled_contact = np.ones(len(layout.FOOT_NAMES))
         if self._config.gait_clock is not None:  # drawn last, so that a clock leaves the other draws alone
             self._gait_phase = random_state.uniform(0.0, 1.0)
 
@@ -338,6 +343,35 @@ class LocomotionTask(RobotTask):
             task._resample_command_if_due(env_physics, random_state)
         cls._apply_actions_batch(tasks, physics, actions)
         return True
+
+    @staticmethod
+    def set_swing_lift(tasks: Sequence["LocomotionTask"], swing_lift: float) -> None:
+        """Gives ``tasks`` (with a gait clock) the scaffold's ``swing_lift`` (rad) from their next step on."""
+        if any(task._config.gait_clock is None for task in tasks):
+            raise ValueError(f"swing_lift={swing_lift!r}: the tasks have no gait clock")
+        LocomotionTask._replace_configs(tasks, lambda config: dataclasses.replace(
+            config, gait_clock=dataclasses.replace(config.gait_clock, swing_lift=float(swing_lift))))
+
+    @staticmethod
+    def _replace_configs(tasks: Sequence["LocomotionTask"], change) -> None:
+        """``task._config = change(task._config)``, once per shared config: tasks that shared one still do."""
+        replaced: dict[int, LocomotionConfig] = {}
+        for task in tasks:
+            key = id(task._config)
+            if key not in replaced:
+                replaced[key] = change(task._config)
+            task._config = replaced[key]
+
+    @staticmethod
+    def _target_offsets(tasks: Sequence["LocomotionTask"]) -> np.ndarray | None:
+        """The gait clock's swing lift (:attr:`GaitClockConfig.swing_lift`) on the calf targets, or None."""
+        clock = tasks[0]._config.gait_clock
+        if clock is None or clock.swing_lift == 0:
+            return None
+        offsets = np.zeros((len(tasks), layout.NUM_ACTIONS))
+        swing = 1.0 - np.stack([task._scheduled_contact for task in tasks])
+        offsets[:, list(layout.CALF_ACTUATORS)] = -clock.swing_lift * swing  # more negative: a more bent knee
+        return offsets
 
     def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._time >= self._next_resample:
@@ -471,6 +505,8 @@ class LocomotionTask(RobotTask):
             speed = planar_speed(np.stack([task._command.lin_vel for task in tasks]))
             still = (speed < rewards.STILL_COMMAND_SPEED) & (np.abs(yaw_rate_cmd) < STILL_YAW_RATE_COMMAND)
             scheduled = np.where(still[:, None], 1.0, rewards.scheduled_foot_contact(phase, clock.duty_factor))
+            for task, row in zip(tasks, scheduled):
+                task._scheduled_contact = row
         in_contact = np.asarray(foot_forces) > rewards.FOOT_CONTACT_THRESHOLD
         air_time = np.stack([task._feet_air_time for task in tasks])
         dt = np.array([task.control_timestep for task in tasks])[:, None]
