@@ -91,7 +91,6 @@ from torchrl.objectives.value import GAE
 from benchmarks._report import benchmark_parser, comma_list, format_load, load_average, run_benchmark
 from benchmarks.env_throughput import LAYOUTS, RawPhysics, ReferenceEnv, make_stage_env, measure_raw
 from pamp.robots import layout as robot_layout
-from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION
 from recipes._common import PPOModels, load_config, make_ppo_models
 from recipes.train_reference import (DEFAULT_CONFIG, LearnerProcess, ReferenceTrainConfig, epoch_minibatches,
                                      minibatch_source, ppo_step, with_overrides)
@@ -144,7 +143,8 @@ class Learner:
         if adam not in ADAM_IMPLEMENTATIONS:
             raise ValueError(f"adam {adam!r}; valid: {list(ADAM_IMPLEMENTATIONS)}")
         torch.manual_seed(config.seed)
-        actor, critic, normalizer = make_ppo_models(config.model, LOCOMOTION_OBSERVATION.size, action_spec)
+        observation_size = config.task.locomotion_config(config.env.episode_length).observation_layout.size
+        actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec)
         loss = config.loss
         advantage = GAE(gamma=loss.gamma, lmbda=loss.gae_lambda, value_network=critic, average_gae=False)
         loss_module = ClipPPOLoss(actor, critic, clip_epsilon=loss.clip_epsilon, entropy_coeff=loss.entropy_coeff,
@@ -274,7 +274,7 @@ def overlap_loop(env: EnvBase, learner: Learner, frames: int) -> Iterator[Iterat
                           auto_register_policy_transforms=False)
     config = with_overrides(learner.config, torch_num_threads=torch.get_num_threads())
     process = LearnerProcess(config, PPOModels(learner.actor, learner.critic, learner.normalizer), learner.optimizer,
-                             collector, LOCOMOTION_OBSERVATION.size, env.action_spec_unbatched, torch.get_rng_state(),
+                             collector, learner.normalizer.size, env.action_spec_unbatched, torch.get_rng_state(),
                              learner.advantage, learner.loss_module)
     try:
         iterator = iter(collector)

@@ -439,10 +439,14 @@ def saved_model_config(meta: Mapping[str, Any]) -> dict[str, Any]:
 def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> DeterministicPolicy:
     """The checkpoint's actor with its frozen observation normalizer, acting deterministically.
 
+    Its observation layout (77-d, or 79 with the gait clock :func:`checkpoint_gait_clock` names) is
+    checked against the checkpoint's config.
+
     Reads ``"observation"`` (the 77-d policy input, 79 with a gait clock) and writes ``"action"`` (19, in [-1, 1]).
     """
     checkpoint = load_checkpoint(checkpoint_path)
     meta = checkpoint["meta"]
+    checkpoint_observation_layout(meta, source=str(checkpoint_path))
     model_config = config_from_dict(saved_model_config(meta), ModelConfig, source=f"{checkpoint_path} (meta.model)")
     action_spec = bounded_action_spec(meta["action_low"], meta["action_high"])
     models = make_ppo_models(model_config, meta["observation_size"], action_spec, return_log_prob=False)
@@ -515,12 +519,12 @@ def gait_clock_config(frequency: float, duty_factor: float) -> GaitClockConfig |
     """The ``[task]`` gait-clock settings as a :class:`GaitClockConfig`; frequency 0 means no clock (None)."""
     if isinstance(frequency, bool) or not isinstance(frequency, (int, float)) or frequency < 0:
         raise ValueError(f"task.gait_clock_frequency={frequency!r} must be 0 (no clock) or a positive number of Hz")
-    if frequency == 0:
-        return None
     try:
-        return GaitClockConfig(frequency=float(frequency), duty_factor=duty_factor)
+        # Checked also without a clock: a bad duty factor is a typo either way.
+        clock = GaitClockConfig(frequency=float(frequency) or GaitClockConfig.frequency, duty_factor=duty_factor)
     except ValueError as err:
         raise ValueError(f"task.gait_clock_frequency / task.gait_duty_factor: {err}") from None
+    return clock if frequency else None
 
 
 def checkpoint_gait_clock(meta: Mapping[str, Any]) -> GaitClockConfig | None:
@@ -550,7 +554,8 @@ def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: Observa
 
     The first layer's weights get new columns for the new inputs: ``init_scale`` times PyTorch's default
     ``nn.Linear`` initialization (uniform in +-1/sqrt(inputs), drawn from ``generator``). At 0 (the default)
-    the networks compute exactly what they did until training moves them; but a column grows only as fast
+    the networks compute what they did (up to float rounding: the sums run over more terms) until
+    training moves them; but a column grows only as fast
     as the learning rate lets it (session 11: ~5 % of a trained column's norm in 0.6 M steps), so a policy
     that should act on the new inputs starts from a random dependence on them instead. The normalizer's
     statistics get :data:`APPENDED_INPUT_MEAN` and :data:`APPENDED_INPUT_VAR` (its sample count is

@@ -34,8 +34,7 @@ from losses import ReferenceProvenance, ReferenceTransitions, check_projection_s
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.tasks.locomotion import LocomotionConfig
-from recipes._common import (amp_state_layout, checkpoint_gait_clock, checkpoint_observation_layout, load_checkpoint,
-                             load_policy)
+from recipes._common import amp_state_layout, checkpoint_gait_clock, load_checkpoint, load_policy
 from transforms import StateProjection
 
 PROJECTIONS = ("partial", "full")
@@ -88,11 +87,11 @@ def collect(
     for name, projection in modules.items():
         check_output_directory(output / name, projection)
     meta = load_checkpoint(checkpoint)["meta"]
-    checkpoint_observation_layout(meta, source=str(checkpoint))
-    policy = load_policy(checkpoint)
+    gait_clock = checkpoint_gait_clock(meta)
+    policy = load_policy(checkpoint)  # checks the observation layout against the checkpoint's config
 
     start = time.perf_counter()
-    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(gait_clock=checkpoint_gait_clock(meta)), seed=seed,
+    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(gait_clock=gait_clock), seed=seed,
                               render_meshes=False)  # never rendered; same dynamics bit for bit
     env.append_transform(StepCounter())
     steps_per_batch = min(steps_per_batch, steps_per_env)
@@ -101,7 +100,8 @@ def collect(
                           auto_register_policy_transforms=False)
     provenance = ReferenceProvenance(
         source_policy=f"{checkpoint} (iteration {meta.get('iterations')}, git {meta.get('git_commit')})",
-        env=f"pamp locomotion, flat, physics={physics}",
+        env=f"pamp locomotion, flat, physics={physics}" + (
+            "" if gait_clock is None else f", gait clock {gait_clock.frequency:g} Hz duty {gait_clock.duty_factor:g}"),
         num_steps=total_frames,
         extra={"num_envs": num_envs, "warmup_steps": warmup_steps, "seed": seed, "action": "deterministic (mean)",
                "excluded": "first warmup_steps of each episode, terminating transitions"},

@@ -61,8 +61,8 @@ from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.locomotion import TRACKING_METRICS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
-from recipes._common import (checkpoint_gait_clock, checkpoint_observation_layout, curriculum_states, load_checkpoint,
-                             load_curriculum_states, load_policy, mean_ci95, proportion_ci95, terrain_types)
+from recipes._common import (checkpoint_gait_clock, curriculum_states, load_checkpoint, load_curriculum_states,
+                             load_policy, mean_ci95, proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
@@ -316,15 +316,15 @@ def evaluate(
         raise ValueError(f"num_episodes={num_episodes}, num_envs={num_envs} and episode_length={episode_length} "
                          "must be positive")
     meta = load_checkpoint(checkpoint)["meta"]
-    checkpoint_observation_layout(meta, source=str(checkpoint))
     gait_clock = checkpoint_gait_clock(meta)
-    policy = load_policy(checkpoint)
+    policy = load_policy(checkpoint)  # checks the observation layout against the checkpoint's config
     report = {
         "checkpoint": str(checkpoint),
         "checkpoint_meta": {key: meta.get(key) for key in ("iterations", "env_steps", "git_commit", "reason", "init_from")},
         "settings": {"num_episodes": num_episodes, "num_envs": num_envs, "episode_length_s": episode_length,
                      "physics": physics, "seed": seed, "contact_threshold_n": contact_threshold,
-                     "domain_randomization": True, "action": "deterministic (mean)"},
+                     "domain_randomization": True, "action": "deterministic (mean)",
+                     "gait_clock": None if gait_clock is None else dataclasses.asdict(gait_clock)},
         "results": {},
     }
     for terrain in terrains:

@@ -220,6 +220,9 @@ class TaskSection:
         if not 0 <= first <= last:
             raise ValueError(f"task.gait_swing_lift_iterations={list(self.gait_swing_lift_iterations)} must be "
                              f"0 <= first <= last")
+        if self.gait_swing_lift and last == 0:
+            raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} with gait_swing_lift_iterations="
+                             f"{list(self.gait_swing_lift_iterations)} would never lift (0 from the last iteration on)")
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -244,10 +247,10 @@ class TaskSection:
     def swing_lift_at(self, iteration: int) -> float:
         """The gait clock's swing lift (rad) of PPO iteration ``iteration``: annealed as ``gait_swing_lift_iterations`` say."""
         first, last = self.gait_swing_lift_iterations
-        if iteration <= first:
-            return float(self.gait_swing_lift)
         if iteration >= last:
             return 0.0
+        if iteration <= first:
+            return float(self.gait_swing_lift)
         return float(self.gait_swing_lift) * (last - iteration) / (last - first)
 
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
@@ -587,6 +590,8 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
     if init_from is not None and resume is not None:
         raise ValueError(f"init_from={str(init_from)!r} and resume={str(resume)!r}: a resumed run already "
                          f"has its weights; give one of them")
+    if not (isinstance(appended_input_scale, (int, float)) and 0 <= appended_input_scale < math.inf):
+        raise ValueError(f"appended_input_scale={appended_input_scale!r} must be a finite number >= 0")
     if appended_input_scale and init_from is None:
         raise ValueError(f"appended_input_scale={appended_input_scale} applies to a warm start only (give init_from)")
     checkpoint = None
@@ -657,6 +662,9 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
                   "init_from": meta.get("init_from"), "action_std_reset": std_changes}
     appended = list(target_layout.names[len(source_layout.components):])
+    if appended_input_scale and not appended:
+        raise ValueError(f"appended_input_scale={appended_input_scale}: init_from {path} has this config's observation "
+                         f"layout already ({target_layout.size} entries), no inputs are appended")
     if appended:
         provenance["observation_appended"] = appended
         provenance["appended_input_scale"] = float(appended_input_scale)

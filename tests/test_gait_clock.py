@@ -55,8 +55,13 @@ def test_trot_schedule_puts_the_diagonal_pairs_down_half_a_cycle_apart():
     # Smooth across the wrap: the step from phase 0.999 to 0 is no larger than any other step.
     steps = np.abs(np.diff(np.concatenate([schedule, schedule[:1]]), axis=0))
     assert steps[-1].max() <= steps.max() and steps.max() < 0.05
-    # A longer duty factor stands longer.
-    np.testing.assert_allclose(rewards.scheduled_foot_contact(phases, 0.7).mean(0), 0.7, atol=1e-3)
+    # A longer duty factor stands longer, and stays periodic across the wrap (a stance that spans it).
+    for duty in (0.7, 0.9):
+        long = rewards.scheduled_foot_contact(phases, duty)
+        np.testing.assert_allclose(long.mean(0), duty, atol=1e-3)
+        wrap = np.abs(rewards.scheduled_foot_contact(np.array([0.0]), duty)
+                      - rewards.scheduled_foot_contact(np.array([1.0 - 1e-9]), duty))
+        assert wrap.max() < 1e-6, duty
 
 
 def test_schedule_mismatch_of_a_trot_a_pace_and_standing():
@@ -97,6 +102,11 @@ def test_task_gait_clock_settings_map_to_the_config():
         gait_clock_config(-2, 0.5)
     with pytest.raises(ValueError, match="duty_factor=1.5"):
         gait_clock_config(2.0, 1.5)
+    with pytest.raises(ValueError, match="duty_factor=1.5"):  # a typo also without a clock
+        gait_clock_config(0.0, 1.5)
+    weights = {**LOCOMOTION_REWARD_WEIGHTS, "gait_schedule": -40.0}
+    with pytest.raises(ValueError, match=r"reward_weights\['gait_schedule'\]=-40\.0 needs a gait clock"):
+        LocomotionConfig(reward_weights=weights)
     assert checkpoint_gait_clock({"config": {"task": {}}}) is None  # written before the clock existed
     meta = {"config": {"task": {"gait_clock_frequency": 2.0, "gait_duty_factor": 0.5}}, "observation_size": 79}
     assert checkpoint_gait_clock(meta) == CLOCK
@@ -229,6 +239,8 @@ def test_swing_lift_bends_the_scheduled_swing_calves_on_real_physics():
     np.testing.assert_allclose(env.physics.data.ctrl[actuators], plain)
     with pytest.raises(ValueError, match="no gait clock"):
         LocomotionTask.set_swing_lift([LocomotionTask(_flat_config())], 0.2)
+    with pytest.raises(ValueError, match=r"target_offsets have shape \(4,\), expected \(19,\)"):
+        task.robot.apply_action(env.physics, action, target_offsets=np.zeros(4))
     with pytest.raises(ValueError, match=r"swing_lift=1\.5 must be a number of rad in \[0, 1\]"):
         GaitClockConfig(swing_lift=1.5)
 
@@ -243,3 +255,27 @@ def test_batched_swing_lift_matches_per_env_composer_steps():
     env = make_locomotion_env(2, config=config, seed=5)
     _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
     env.close()
+
+
+def test_swing_lift_unloads_the_scheduled_swing_feet():
+    """On real physics: with the lift, the feet the schedule swings carry less of the weight than without it."""
+    def swing_foot_force(lift: float) -> float:
+        config = _flat_config(gait_clock=dataclasses.replace(CLOCK, swing_lift=lift), observation_noise=False,
+                              randomization=RandomizationConfig(enabled=False))
+        env = composer.Environment(LocomotionTask(config), time_limit=5.0, strip_singleton_obs_buffer_dim=True,
+                                   random_state=np.random.RandomState(0))
+        env.reset()
+        task: LocomotionTask = env.task
+        task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
+                                           ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+        loads = []
+        for step in range(60):  # one second: two gait cycles
+            env.step(layout.default_action())
+            if step >= 15:
+                forces = task.robot.read_batch([task.robot], [env.physics]).foot_force[0]
+                swing = 1.0 - task._scheduled_contact
+                loads.append(np.sum(forces * swing) / max(np.sum(swing), 1e-9))
+        return float(np.mean(loads))
+
+    lifted, plain = swing_foot_force(0.35), swing_foot_force(0.0)
+    assert lifted < 0.7 * plain, (lifted, plain)

@@ -719,6 +719,8 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
      r"bad\.toml.*task\.gait_clock_frequency=-2\.0 must be 0 \(no clock\) or a positive number of Hz"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_swing_lift = 0.3\n', ValueError,
      r"bad\.toml.*task\.gait_swing_lift=0\.3 needs a gait clock \(task\.gait_clock_frequency is 0\)"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift = 0.3\n', ValueError,
+     r"bad\.toml.*task\.gait_swing_lift=0\.3 with gait_swing_lift_iterations=\[0, 0\] would never lift"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift_iterations = [5, 2]\n',
      ValueError, r"bad\.toml.*task\.gait_swing_lift_iterations=\[5, 2\] must be 0 <= first <= last"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_duty_factor = 1.2\n', ValueError,
@@ -905,6 +907,10 @@ def test_init_from_appends_the_gait_clock_inputs_and_evaluates_with_the_clock(sm
     assert scaled["meta"]["init_from"]["appended_input_scale"] == 1.0
     with pytest.raises(ValueError, match=r"appended_input_scale=1\.0 applies to a warm start only"):
         train_reference.train(config, appended_input_scale=1.0)
+    with pytest.raises(ValueError, match=r"appended_input_scale=nan must be a finite number >= 0"):
+        train_reference.train(config, init_from=source_path, appended_input_scale=float("nan"))
+    with pytest.raises(ValueError, match=r"appended_input_scale=1\.0: init_from .*has this config's observation layout"):
+        train_reference.train(smoke_config(tmp_path / "same"), init_from=source_path, appended_input_scale=1.0)
     with pytest.raises(ValueError, match=r"init_scale=-1\.0 must be a finite number >= 0"):
         _common.extend_observation_inputs(source["actor"], LOCOMOTION_OBSERVATION, LOCOMOTION_CLOCK_OBSERVATION,
                                           init_scale=-1.0)

@@ -278,7 +278,7 @@ class LeggedManipulator(composer.Entity):
             raise ValueError(f"action has non-finite entries at indices {np.flatnonzero(~np.isfinite(action)).tolist()}")
         targets = layout.action_to_joint_targets(np.clip(action, -1.0, 1.0))
         if target_offsets is not None:
-            targets = targets + target_offsets
+            targets = targets + _checked_offsets(target_offsets, (layout.NUM_ACTIONS,))
         physics.data.ptr.ctrl[self._indices(physics).actuators] = targets
         physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
 
@@ -296,7 +296,7 @@ class LeggedManipulator(composer.Entity):
             )
         targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
         if target_offsets is not None:
-            targets = targets + target_offsets
+            targets = targets + _checked_offsets(target_offsets, actions.shape)
         for robot, env_physics, row in zip(robots, physics, targets):
             env_physics.data.ptr.ctrl[robot._indices(env_physics).actuators] = row
             env_physics.mark_as_dirty()
@@ -547,3 +547,13 @@ class LeggedManipulatorObservables(composer.Observables):
     def proprioception(self) -> list:
         """The observables a policy may see."""
         return [self.joint_pos, self.joint_vel, self.base_ang_vel, self.projected_gravity]
+
+
+def _checked_offsets(offsets: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """PD-target offsets of exactly ``shape`` with finite entries (no silent broadcasting)."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    if offsets.shape != shape:
+        raise ValueError(f"target_offsets have shape {offsets.shape}, expected {shape}")
+    if not np.isfinite(offsets).all():
+        raise ValueError(f"target_offsets have non-finite entries at {np.argwhere(~np.isfinite(offsets)).tolist()}")
+    return offsets

@@ -160,6 +160,9 @@ class LocomotionConfig:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
         if self.gait_clock is not None and not isinstance(self.gait_clock, GaitClockConfig):
             raise TypeError(f"gait_clock must be a GaitClockConfig or None, got {self.gait_clock!r}")
+        if self.gait_clock is None and self.reward_weights.get("gait_schedule", 0.0) != 0:
+            raise ValueError(f"reward_weights['gait_schedule']={self.reward_weights['gait_schedule']} needs a gait "
+                             f"clock (gait_clock is None: the term would be 0)")
 
     @property
     def observation_layout(self) -> ObservationLayout:
@@ -320,7 +323,7 @@ class LocomotionTask(RobotTask):
         self._last_base_xy = self._spawn_xy.copy()
         self._feet_air_time = np.zeros(len(layout.FOOT_NAMES))
         self._scheduled_contact = np.ones(len(layout.FOOT_NAMES))
-        if self._config.gait_clock is not None:  # drawn last, so that a clock leaves the other draws alone
+        if self._config.gait_clock is not None:  # drawn last: this reset's other draws are those without a clock
             self._gait_phase = random_state.uniform(0.0, 1.0)
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
@@ -490,7 +493,7 @@ class LocomotionTask(RobotTask):
         Returns (N, 4) ``feet_in_contact``, ``feet_touchdown`` (in contact now, in the air before),
         ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere) and
         ``scheduled_contact`` (the gait clock's desired contact per foot: all four down for a stand
-        command, i.e. below :data:`rewards.STILL_COMMAND_SPEED` and :data:`STILL_YAW_RATE_COMMAND`;
+        command, i.e. below :data:`rewards.STILL_COMMAND_SPEED` and :data:`rewards.STILL_YAW_RATE_COMMAND`;
         all ones without a clock). Tasks batched together share one config.
         """
         clock = tasks[0]._config.gait_clock
@@ -503,7 +506,7 @@ class LocomotionTask(RobotTask):
             for task, value in zip(tasks, phase.tolist()):
                 task._gait_phase = value
             speed = planar_speed(np.stack([task._command.lin_vel for task in tasks]))
-            still = (speed < rewards.STILL_COMMAND_SPEED) & (np.abs(yaw_rate_cmd) < STILL_YAW_RATE_COMMAND)
+            still = (speed < rewards.STILL_COMMAND_SPEED) & (np.abs(yaw_rate_cmd) < rewards.STILL_YAW_RATE_COMMAND)
             scheduled = np.where(still[:, None], 1.0, rewards.scheduled_foot_contact(phase, clock.duty_factor))
             for task, row in zip(tasks, scheduled):
                 task._scheduled_contact = row
@@ -684,8 +687,6 @@ _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang
                "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
 _GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "scheduled_contact")
-#: |yaw-rate command| (rad/s) below which, with a stand speed command, the gait clock schedules all feet down.
-STILL_YAW_RATE_COMMAND = 0.1
 _ACTUATED = np.array(layout.ACTUATED_INDICES)
 _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)

@@ -109,6 +109,9 @@ def foot_contact_force(forces: np.ndarray, threshold: float = 100.0) -> np.ndarr
 
 #: Commanded speed (m/s) below which a command means "stand still" (stand-still and gait terms).
 STILL_COMMAND_SPEED = 0.1
+#: |yaw-rate command| (rad/s) below which a stand speed command means standing still for the gait clock,
+#: whose schedule then puts all four feet down (a turn on the spot needs steps).
+STILL_YAW_RATE_COMMAND = 0.1
 #: Net foot contact force (N) above which a foot counts as in contact (gait terms, feet slide, evaluation).
 FOOT_CONTACT_THRESHOLD = 1.0
 
@@ -181,13 +184,13 @@ def scheduled_foot_contact(
     """Each foot's desired contact in [0, 1] at gait phase ``phase`` (cycles, shape (...)): shape (..., 4).
 
     A foot stands during the first ``duty_factor`` of its own cycle (phase + its offset, mod 1) and
-    swings for the rest, with smooth steps between (so that the reward has a gradient in time).
+    swings for the rest, with smooth steps between (so that the reward has a gradient in time). The
+    stances of the previous, this and the next cycle are summed, so that the schedule is periodic for any
+    duty factor (with one cycle only, a long stance would end abruptly at the wrap).
     """
     foot_phase = np.mod(np.asarray(phase)[..., None] + offsets, 1.0)
-    # The stance of this cycle, and the start of the next one's (foot phase near 1).
-    this_cycle = _smooth_step(foot_phase, width) * (1.0 - _smooth_step(foot_phase - duty_factor, width))
-    next_cycle = _smooth_step(foot_phase - 1.0, width) * (1.0 - _smooth_step(foot_phase - 1.0 - duty_factor, width))
-    return this_cycle + next_cycle
+    return sum(_smooth_step(foot_phase - start, width) * (1.0 - _smooth_step(foot_phase - start - duty_factor, width))
+               for start in (-1.0, 0.0, 1.0))
 
 
 def gait_schedule_mismatch(desired_contact: np.ndarray, foot_forces: np.ndarray, sigma: float = GAIT_FORCE_SIGMA) -> np.ndarray:
