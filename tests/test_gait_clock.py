@@ -211,16 +211,22 @@ def test_extended_networks_act_and_value_as_before_on_the_old_inputs():
 # ------------------------------------------------------------------------------------ the swing-lift scaffold
 
 
-def test_swing_lift_bends_the_scheduled_swing_calves_on_real_physics():
-    lift = 0.3
-    config = _flat_config(gait_clock=dataclasses.replace(CLOCK, swing_lift=lift), observation_noise=False,
+def _walk_commanded_env(swing_lift: float) -> composer.Environment:
+    """A flat, noise-free single env with a clock lifting by ``swing_lift``, reset and commanded to walk at 0.5 m/s."""
+    config = _flat_config(gait_clock=dataclasses.replace(CLOCK, swing_lift=swing_lift), observation_noise=False,
                           randomization=RandomizationConfig(enabled=False))
     env = composer.Environment(LocomotionTask(config), time_limit=5.0, strip_singleton_obs_buffer_dim=True,
                                random_state=np.random.RandomState(0))
     env.reset()
+    env.task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
+                                           ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    return env
+
+
+def test_swing_lift_bends_the_scheduled_swing_calves_on_real_physics():
+    lift = 0.3
+    env = _walk_commanded_env(lift)
     task: LocomotionTask = env.task
-    task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
-                                       ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
     action = layout.default_action()
     plain = layout.action_to_joint_targets(action)
     actuators = task.robot._indices(env.physics).actuators
@@ -260,14 +266,8 @@ def test_batched_swing_lift_matches_per_env_composer_steps():
 def test_swing_lift_unloads_the_scheduled_swing_feet():
     """On real physics: with the lift, the feet the schedule swings carry less of the weight than without it."""
     def swing_foot_force(lift: float) -> float:
-        config = _flat_config(gait_clock=dataclasses.replace(CLOCK, swing_lift=lift), observation_noise=False,
-                              randomization=RandomizationConfig(enabled=False))
-        env = composer.Environment(LocomotionTask(config), time_limit=5.0, strip_singleton_obs_buffer_dim=True,
-                                   random_state=np.random.RandomState(0))
-        env.reset()
+        env = _walk_commanded_env(lift)
         task: LocomotionTask = env.task
-        task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
-                                           ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
         loads = []
         for step in range(60):  # one second: two gait cycles
             env.step(layout.default_action())
