@@ -84,6 +84,7 @@ __all__ = [
     "load_config",
     "load_curriculum_states",
     "load_policy",
+    "policy_from_checkpoint",
     "make_logger",
     "make_ppo_models",
     "mean_ci95",
@@ -444,16 +445,21 @@ def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu")
 
     Reads ``"observation"`` (the 77-d policy input, 79 with a gait clock) and writes ``"action"`` (19, in [-1, 1]).
     """
-    checkpoint = load_checkpoint(checkpoint_path)
+    return policy_from_checkpoint(load_checkpoint(checkpoint_path), source=str(checkpoint_path), device=device)
+
+
+def policy_from_checkpoint(checkpoint: Mapping[str, Any], *, source: str,
+                           device: str | torch.device = "cpu") -> DeterministicPolicy:
+    """:func:`load_policy` of a checkpoint already read with :func:`load_checkpoint` (``source`` names it in errors)."""
     meta = checkpoint["meta"]
-    checkpoint_observation_layout(meta, source=str(checkpoint_path))
-    model_config = config_from_dict(saved_model_config(meta), ModelConfig, source=f"{checkpoint_path} (meta.model)")
+    checkpoint_observation_layout(meta, source=source)
+    model_config = config_from_dict(saved_model_config(meta), ModelConfig, source=f"{source} (meta.model)")
     action_spec = bounded_action_spec(meta["action_low"], meta["action_high"])
     models = make_ppo_models(model_config, meta["observation_size"], action_spec, return_log_prob=False)
     try:
         models.actor.load_state_dict(checkpoint["actor"])
     except RuntimeError as err:
-        raise ValueError(f"checkpoint {checkpoint_path}: actor weights do not fit meta.model: {err}") from None
+        raise ValueError(f"checkpoint {source}: actor weights do not fit meta.model: {err}") from None
     models.normalizer.freeze()
     return DeterministicPolicy(models.actor).to(device).eval()
 

@@ -34,7 +34,7 @@ from losses import ReferenceProvenance, ReferenceTransitions, check_projection_s
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.tasks.locomotion import LocomotionConfig
-from recipes._common import amp_state_layout, checkpoint_gait_clock, load_checkpoint, load_policy
+from recipes._common import amp_state_layout, checkpoint_gait_clock, load_checkpoint, policy_from_checkpoint
 from transforms import StateProjection
 
 PROJECTIONS = ("partial", "full")
@@ -86,9 +86,10 @@ def collect(
     modules = {name: make_projection(name) for name in dict.fromkeys(projections)}
     for name, projection in modules.items():
         check_output_directory(output / name, projection)
-    meta = load_checkpoint(checkpoint)["meta"]
+    loaded = load_checkpoint(checkpoint)
+    meta = loaded["meta"]
     gait_clock = checkpoint_gait_clock(meta)
-    policy = load_policy(checkpoint)  # checks the observation layout against the checkpoint's config
+    policy = policy_from_checkpoint(loaded, source=str(checkpoint))  # checks the layout against the checkpoint's config
 
     start = time.perf_counter()
     env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(gait_clock=gait_clock), seed=seed,

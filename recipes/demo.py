@@ -35,7 +35,7 @@ from pamp.tasks.geometry import quat_from_euler, wrap_angle, yaw_from_rotation  
 from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask  # noqa: E402
 from pamp.tasks.randomization import RandomizationConfig  # noqa: E402
 from pamp.viz import render_frame, write_video  # noqa: E402
-from recipes._common import checkpoint_gait_clock, load_checkpoint, load_policy  # noqa: E402
+from recipes._common import checkpoint_gait_clock, load_checkpoint, policy_from_checkpoint  # noqa: E402
 
 DEFAULT_CHECKPOINT = REPO_ROOT / "checkpoints" / "reference" / "policy.pt"
 
@@ -74,8 +74,9 @@ def main() -> None:
         raise FileNotFoundError(
             f"checkpoint {args.checkpoint} not found; train one with recipes/train_reference.py or pass --checkpoint"
         )
-    policy = load_policy(args.checkpoint)  # checks the observation layout against the checkpoint's config
-    meta = load_checkpoint(args.checkpoint)["meta"]
+    checkpoint = load_checkpoint(args.checkpoint)
+    meta = checkpoint["meta"]
+    policy = policy_from_checkpoint(checkpoint, source=str(args.checkpoint))  # checks the layout against the config
 
     base = LocomotionConfig(gait_clock=checkpoint_gait_clock(meta))  # the policy's observation layout
     config = dataclasses.replace(

@@ -62,7 +62,7 @@ from pamp.robots import layout as robot_layout
 from pamp.tasks.locomotion import TRACKING_METRICS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
 from recipes._common import (checkpoint_gait_clock, curriculum_states, load_checkpoint, load_curriculum_states,
-                             load_policy, mean_ci95, proportion_ci95, terrain_types)
+                             mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
@@ -146,10 +146,11 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
                        for i, axis in enumerate("xyz")})
         if forces is not None:
             contact = forces[env_index, :length] > contact_threshold
-            record.update(gait_statistics(contact))
+            episode_gait = gait_statistics(contact)
+            record.update(episode_gait)
             walking = walking_steps(speed_command[env_index, :length])
             walking_gait = gait_statistics(contact[walking]) if walking.sum() >= WALKING_GAIT_MIN_STEPS else {
-                key: float("nan") for key in gait_statistics(contact)}
+                key: float("nan") for key in episode_gait}
             record.update({f"walking/{key}": value for key, value in walking_gait.items()})
         record["speed_bins"] = speed_bin_sums(speed_command[env_index, :length], speed[env_index, :length])
         records.append(record)
@@ -315,9 +316,10 @@ def evaluate(
     if num_episodes < 1 or num_envs < 1 or not episode_length > 0:
         raise ValueError(f"num_episodes={num_episodes}, num_envs={num_envs} and episode_length={episode_length} "
                          "must be positive")
-    meta = load_checkpoint(checkpoint)["meta"]
+    loaded = load_checkpoint(checkpoint)
+    meta = loaded["meta"]
     gait_clock = checkpoint_gait_clock(meta)
-    policy = load_policy(checkpoint)  # checks the observation layout against the checkpoint's config
+    policy = policy_from_checkpoint(loaded, source=str(checkpoint))  # checks the layout against the checkpoint's config
     report = {
         "checkpoint": str(checkpoint),
         "checkpoint_meta": {key: meta.get(key) for key in ("iterations", "env_steps", "git_commit", "reason", "init_from")},

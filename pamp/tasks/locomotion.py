@@ -388,7 +388,8 @@ class LocomotionTask(RobotTask):
         self._time += dt
         self._commanded_distance += self._command.speed * dt
         state = self._state(physics)
-        clocks = self._advance_gait_clocks([self], state["foot_forces"][None], np.array([state["yaw_rate_cmd"]]))
+        clocks = self._advance_gait_clocks([self], state["foot_forces"][None], np.array([self._command.speed]),
+                                           np.array([state["yaw_rate_cmd"]]))
         state.update({name: value[0] for name, value in clocks.items()})
         self._terminated = self._check_termination(physics, state)
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action, dt=dt)
@@ -486,9 +487,10 @@ class LocomotionTask(RobotTask):
 
     @staticmethod
     def _advance_gait_clocks(
-        tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray, yaw_rate_cmd: np.ndarray
+        tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray, command_speed: np.ndarray, yaw_rate_cmd: np.ndarray
     ) -> dict[str, np.ndarray]:
-        """One control step of every task's per-foot air-time clock and gait-clock phase, from (N, 4) net foot forces.
+        """One control step of every task's per-foot air-time clock and gait-clock phase, from (N, 4) net foot forces
+        and the (N,) commanded speeds and yaw rates of the step.
 
         Returns (N, 4) ``feet_in_contact``, ``feet_touchdown`` (in contact now, in the air before),
         ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere) and
@@ -496,27 +498,24 @@ class LocomotionTask(RobotTask):
         command, i.e. below :data:`rewards.STILL_COMMAND_SPEED` and :data:`rewards.STILL_YAW_RATE_COMMAND`;
         all ones without a clock). Tasks batched together share one config.
         """
-        clock = tasks[0]._config.gait_clock
-        if clock is None:
+        gait_clock = tasks[0]._config.gait_clock
+        dt = np.array([task.control_timestep for task in tasks])
+        if gait_clock is None:
             scheduled = np.ones((len(tasks), len(layout.FOOT_NAMES)))
         else:
-            phase = np.array([task._gait_phase for task in tasks])
-            dt = np.array([task.control_timestep for task in tasks])
-            phase = np.mod(phase + clock.frequency * dt, 1.0)
+            phase = np.mod(np.array([task._gait_phase for task in tasks]) + gait_clock.frequency * dt, 1.0)
             for task, value in zip(tasks, phase.tolist()):
                 task._gait_phase = value
-            speed = planar_speed(np.stack([task._command.lin_vel for task in tasks]))
-            still = (speed < rewards.STILL_COMMAND_SPEED) & (np.abs(yaw_rate_cmd) < rewards.STILL_YAW_RATE_COMMAND)
-            scheduled = np.where(still[:, None], 1.0, rewards.scheduled_foot_contact(phase, clock.duty_factor))
+            still = (command_speed < rewards.STILL_COMMAND_SPEED) & (np.abs(yaw_rate_cmd) < rewards.STILL_YAW_RATE_COMMAND)
+            scheduled = np.where(still[:, None], 1.0, rewards.scheduled_foot_contact(phase, gait_clock.duty_factor))
             for task, row in zip(tasks, scheduled):
                 task._scheduled_contact = row
         in_contact = np.asarray(foot_forces) > rewards.FOOT_CONTACT_THRESHOLD
         air_time = np.stack([task._feet_air_time for task in tasks])
-        dt = np.array([task.control_timestep for task in tasks])[:, None]
         touchdown = in_contact & (air_time > 0)
-        elapsed = air_time + dt
-        for task, clock in zip(tasks, np.where(in_contact, 0.0, elapsed)):
-            task._feet_air_time = clock
+        elapsed = air_time + dt[:, None]
+        for task, air_clock in zip(tasks, np.where(in_contact, 0.0, elapsed)):
+            task._feet_air_time = air_clock
         return {"feet_in_contact": in_contact, "feet_touchdown": touchdown,
                 "feet_swing_time": np.where(touchdown, elapsed, 0.0), "scheduled_contact": scheduled}
 
@@ -650,7 +649,7 @@ class LocomotionTask(RobotTask):
             task._time += dt
             task._commanded_distance += speed * dt
         state = cls._state_batch(tasks, physics, commands)
-        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], state["yaw_rate_cmd"]))
+        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"]))
         terminated = cls._termination_batch(tasks, physics, state)
         action = np.stack([task._last_action for task in tasks])
         previous_action = np.stack([task._previous_action for task in tasks])
