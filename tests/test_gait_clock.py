@@ -168,17 +168,22 @@ def test_gait_schedule_term_is_the_mismatch_on_real_physics_and_zero_without_a_c
     assert plain.task._terms["gait_schedule"] == 0.0
 
 
-def test_batched_clock_env_matches_per_env_composer_steps():
-    """The batched step hooks advance the clock and score the schedule bit for bit as the single-env ones."""
+def _assert_batched_matches_serial(config: LocomotionConfig, steps: int) -> None:
+    """Two rough-mix envs of ``config`` (1 s episodes) under random actions: the batched hooks give the serial env's bits."""
     from tests.test_batched_env import _actions, _assert_identical, _rollout, _rollout_batched_hooks, _serial_env
 
-    weights = {**LOCOMOTION_REWARD_WEIGHTS, "gait_schedule": -40.0}
-    config = dataclasses.replace(LocomotionConfig(), episode_length=1.0, gait_clock=CLOCK, reward_weights=weights)
-    actions = _actions(80, 2)
+    config = dataclasses.replace(config, episode_length=1.0)
+    actions = _actions(steps, 2)
     reference = _rollout(_serial_env(lambda i: LocomotionTask(config, env_index=i, num_envs=2), 2, 1.0), actions)
     env = make_locomotion_env(2, config=config, seed=5)
     _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
     env.close()
+
+
+def test_batched_clock_env_matches_per_env_composer_steps():
+    """The batched step hooks advance the clock and score the schedule bit for bit as the single-env ones."""
+    weights = {**LOCOMOTION_REWARD_WEIGHTS, "gait_schedule": -40.0}
+    _assert_batched_matches_serial(LocomotionConfig(gait_clock=CLOCK, reward_weights=weights), steps=80)
 
 
 # ------------------------------------------------------------------------------------ warm starts
@@ -252,15 +257,7 @@ def test_swing_lift_bends_the_scheduled_swing_calves_on_real_physics():
 
 
 def test_batched_swing_lift_matches_per_env_composer_steps():
-    from tests.test_batched_env import _actions, _assert_identical, _rollout, _rollout_batched_hooks, _serial_env
-
-    config = dataclasses.replace(LocomotionConfig(), episode_length=1.0,
-                                 gait_clock=dataclasses.replace(CLOCK, swing_lift=0.3))
-    actions = _actions(60, 2)
-    reference = _rollout(_serial_env(lambda i: LocomotionTask(config, env_index=i, num_envs=2), 2, 1.0), actions)
-    env = make_locomotion_env(2, config=config, seed=5)
-    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
-    env.close()
+    _assert_batched_matches_serial(LocomotionConfig(gait_clock=dataclasses.replace(CLOCK, swing_lift=0.3)), steps=60)
 
 
 def test_swing_lift_unloads_the_scheduled_swing_feet():
