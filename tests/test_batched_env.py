@@ -302,6 +302,29 @@ def _replay(model: mujoco.MjModel, state: np.ndarray, ctrl: np.ndarray | None, s
     return data
 
 
+def test_mj_step1_leaves_the_acc_stage_arrays_alone():
+    """acc_refresh=False relies on it: after ``mj_step2``, ``mj_step1`` rewrites none of the arrays the tasks read
+    (acceleration-stage sensors, actuator forces, qacc), so the last substep's solve stays readable."""
+    env = make_locomotion_env(2, config=CONFIG, seed=SEED, acc_refresh=False)
+    env.reset()
+    physics = env.base_env.composer_envs[0].physics
+    model, data = physics.model.ptr, physics.data.ptr
+    acc_sensors = np.flatnonzero(model.sensor_needstage == mujoco.mjtStage.mjSTAGE_ACC)
+    entries = sensordata_indices(model, acc_sensors)
+    assert len(acc_sensors) == 4, "the four foot contact-force sensors"
+    rng = np.random.default_rng(0)
+    for substep in range(300):
+        data.ctrl[:] = rng.uniform(model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1])
+        mujoco.mj_step2(model, data)
+        before = (data.sensordata[entries].copy(), data.actuator_force.copy(), data.qacc.copy())
+        mujoco.mj_step1(model, data)
+        for name, old, new in zip(("sensors", "actuator_force", "qacc"), before,
+                                  (data.sensordata[entries], data.actuator_force, data.qacc)):
+            np.testing.assert_array_equal(new, old, err_msg=f"substep {substep}: mj_step1 changed {name}")
+    assert data.ncon > 0  # the robot fell or stood: contacts were solved
+    env.close()
+
+
 def test_without_acc_refresh_acc_stage_is_the_last_solver_pass():
     """acc_refresh=False: every step, resets between them included, gives the raw ``mj_step`` x4 positions,
     and the contact-force sensors, actuator forces and qacc of its 4th substep's solve (not of the final state)."""
@@ -397,6 +420,17 @@ def test_without_acc_refresh_standing_feet_carry_the_weight_and_lag_one_substep(
     per_control_step = np.abs(np.diff(torques[True], axis=0))[39:]
     assert lag.max() > 0
     assert np.median(lag) < 0.5 * np.median(per_control_step), (np.median(lag), np.median(per_control_step))
+
+
+def test_step_hooks_after_the_first_reset_are_refused():
+    """The first reset decides the fast and batched paths from the hooks: a later step hook would be skipped."""
+    env = make_locomotion_env(2, config=CONFIG, seed=SEED)
+    env.reset()
+    composer_env = env.base_env.composer_envs[0]
+    composer_env.add_extra_hook("initialize_episode", lambda physics, random_state: None)  # not a step hook
+    with pytest.raises(RuntimeError, match="add_extra_hook\\('after_step', ...\\) after the first reset"):
+        composer_env.add_extra_hook("after_step", lambda physics, random_state: None)
+    env.close()
 
 
 def test_bad_acc_refresh_is_named():

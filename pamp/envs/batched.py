@@ -27,8 +27,10 @@ output TensorDict instead of in a ``DoubleToFloat`` pass.
 ``acc_refresh=False`` (opt-in, not composer-identical) skips the acceleration-stage recompute at
 the end of each control step (a full constraint solve, about a fifth of the physics cost). The
 acceleration-stage quantities the tasks read -- foot contact-force sensors, actuator
-forces, ``qacc`` -- are then those of the last substep's solver pass, captured right after its
-``mj_step2``, as IsaacGym/legged_gym report the forces of the last physics step; positions,
+forces, ``qacc`` -- are then those of the last substep's solver pass (its ``mj_step2``), as
+IsaacGym/legged_gym report the forces of the last physics step: ``mj_step1`` recomputes none of them, so
+they are still in ``data`` after it (``tests/test_batched_env.py`` checks this against the installed
+MuJoCo, since the mode relies on it); positions,
 velocities and kinematics still come from after the last ``mj_step1``, so the trajectory is the
 default mode's. ``data.efc_force`` (and ``mj_contactForce``) then no longer lines up with the contact
 list, which ``mj_step1`` rebuilt for the new positions: read contact forces from sensors.
@@ -57,7 +59,6 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, Transform
 
 from pamp.envs.composer_wrapper import ComposerWrapper
-from pamp.physics import sensordata_indices
 
 __all__ = [
     "BatchedComposerEnv", "FastComposerEnvironment", "UnpackObservations", "allocate_step_buffers", "cast_float64_specs",
@@ -68,6 +69,8 @@ _LOG = logging.getLogger(__name__)
 #: The observable settings composer's updater builds its schedule from (one C-level getter per observable).
 _OBSERVABLE_SETTINGS = operator.attrgetter("enabled", "update_interval", "delay", "buffer_size", "aggregator",
                                            "corruptor")
+#: composer hooks that the fast path's decision depends on (FastComposerEnvironment._bind_fast_path).
+_STEP_HOOKS = ("before_step", "before_substep", "after_substep", "after_step")
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
 
 
@@ -106,10 +109,10 @@ class FastComposerEnvironment(composer.Environment):
         self._sizing_observables: list[Callable[[], np.ndarray]] = []
         self._observation_names: tuple[str, ...] = ()
         self._fast = False
+        self._batchable = False
         self._divergent = False
         self._observations_stale = False
         self._acc_refresh = True
-        self._acc_capture: _AccStageCapture | None = None
         # False after a fast-path reset: composer's buffers then hold the previous episode's values.
         self._updater_current = True
         self._bound_signature: tuple | None = None  # _observables_signature() when the fast path was bound
@@ -123,7 +126,6 @@ class FastComposerEnvironment(composer.Environment):
     def acc_refresh(self, refresh: bool) -> None:
         check_acc_refresh(refresh)
         self._acc_refresh = refresh
-        self._acc_capture = None if refresh else _AccStageCapture.of(self._physics)
 
     # -- episode -----------------------------------------------------------------------------------
     @property
@@ -201,6 +203,16 @@ class FastComposerEnvironment(composer.Environment):
                                "begin_step/simulate/finish_step, or reset() it before composer's step()")
         return super().step(action)
 
+    def add_extra_hook(self, hook_name: str, hook_callable: Callable) -> None:
+        """``composer.Environment.add_extra_hook``; step and substep hooks only before the first reset.
+
+        The first reset decides whether this env takes the fast (and the batched) path from its hooks.
+        """
+        if self._bound_signature is not None and hook_name in _STEP_HOOKS:
+            raise RuntimeError(f"add_extra_hook({hook_name!r}, ...) after the first reset: add step and substep "
+                               "hooks before it, when the env decides how it steps")
+        super().add_extra_hook(hook_name, hook_callable)
+
     def _bind_fast_path(self) -> None:
         """Caches the observable callables and MuJoCo handles of the current episode."""
         enabled = self._observation_updater._enabled_structure
@@ -231,12 +243,14 @@ class FastComposerEnvironment(composer.Environment):
             and physics.legacy_step
             and physics.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
         )
+        # Decided here, with _fast: composer refreshes the entity hooks only when it recompiles (in a reset).
+        self._batchable = self._fast and not any(
+            hook.entity_hooks or hook.extra_hooks for hook in (hooks._before_step, hooks._after_step)
+        )
         self._model = physics.model.ptr
         self._data = physics.data.ptr
         self._warnings = physics.data.warning.number
         self._warnings_before = np.empty_like(self._warnings)
-        # Rebound each episode: a recompile would give a new MjData.
-        self._acc_capture = None if self._acc_refresh else _AccStageCapture.of(physics)
 
     # -- step ------------------------------------------------------------------------------------------
     def begin_step(self, action: np.ndarray) -> None:
@@ -255,8 +269,8 @@ class FastComposerEnvironment(composer.Environment):
         read would trigger (``mj_forward``, since the task's ctrl write marked the physics dirty)
         reduces to its acceleration stage: bit-identical, a third of the cost.
 
-        With :attr:`acc_refresh` off there is no refresh: the acceleration-stage quantities of the
-        last ``mj_step2`` are captured before the last ``mj_step1`` and kept (module docstring).
+        With :attr:`acc_refresh` off there is no refresh: the acceleration-stage quantities are the
+        last ``mj_step2``'s, which ``mj_step1`` leaves in place (module docstring).
         Envs on composer's own step (not :attr:`_fast`) keep composer's semantics in either mode.
         """
         self._divergent = False
@@ -265,7 +279,6 @@ class FastComposerEnvironment(composer.Environment):
             self._simulate_with_composer(action)
             return
         model, data, warnings, before = self._model, self._data, self._warnings, self._warnings_before
-        capture = self._acc_capture
         last = self._n_sub_steps - 1
         # One snapshot serves every substep's check: the loop stops at the first substep whose
         # counters rose above it, as composer's per-substep check does. The counters only grow
@@ -275,8 +288,6 @@ class FastComposerEnvironment(composer.Environment):
         try:
             for substep in range(self._n_sub_steps):
                 mujoco.mj_step2(model, data)
-                if capture is not None and substep == last:
-                    capture.capture()
                 mujoco.mj_step1(model, data)
                 if warnings.tobytes() != snapshot:
                     raise control.PhysicsError(_warning_message(warnings, before))
@@ -291,8 +302,7 @@ class FastComposerEnvironment(composer.Environment):
             self._observations_stale = substep < last
             return
         physics = self._physics
-        if capture is not None:
-            capture.restore()
+        if not self._acc_refresh:
             physics._dirty = False  # the state is final: binding reads must not recompute it
         elif physics.is_dirty:
             # No substep warned, so ``before`` and ``snapshot`` still hold the current counters.
@@ -377,9 +387,7 @@ class FastComposerEnvironment(composer.Environment):
     @property
     def batchable(self) -> bool:
         """Whether the task's step hooks may run batched with other envs' (fast path, task-only hooks)."""
-        return self._fast and not any(
-            hook.entity_hooks or hook.extra_hooks for hook in (self._hooks._before_step, self._hooks._after_step)
-        )
+        return self._batchable
 
     def count_step(self) -> None:
         """The bookkeeping ``before_step`` hooks do besides calling the task (when the task is batched)."""
@@ -387,44 +395,6 @@ class FastComposerEnvironment(composer.Environment):
         hooks._episode_step_count += 1
         if hooks._episode_step_count % composer_environment._STEPS_LOGGING_INTERVAL == 0:
             _LOG.info("The current episode has been running for %d steps.", hooks._episode_step_count)
-
-
-@dataclasses.dataclass
-class _AccStageCapture:
-    """The acceleration-stage arrays the tasks read, copied out after an ``mj_step2`` and put back later.
-
-    Touch sensors (and any other sensor of the acceleration stage), ``actuator_force`` and ``qacc``.
-    MuJoCo 4's ``mj_step1`` recomputes none of them, so putting them back changes nothing there;
-    the copy keeps this mode's meaning (last solver pass) independent of what ``mj_step1`` writes.
-    """
-
-    data: mujoco.MjData
-    sensor_ids: np.ndarray  # sensordata entries of acceleration-stage sensors
-    sensors: np.ndarray
-    actuator_force: np.ndarray
-    qacc: np.ndarray
-
-    @classmethod
-    def of(cls, physics) -> "_AccStageCapture":
-        """Buffers for ``physics``' compiled model."""
-        model, data = physics.model.ptr, physics.data.ptr
-        acc = np.flatnonzero(model.sensor_needstage == mujoco.mjtStage.mjSTAGE_ACC)
-        ids = sensordata_indices(model, acc)
-        return cls(data, ids, np.empty(len(ids)), np.empty(model.nu), np.empty(model.nv))
-
-    def capture(self) -> None:
-        """Copies the arrays out of ``data`` (call right after ``mj_step2``)."""
-        data = self.data
-        data.sensordata.take(self.sensor_ids, out=self.sensors)
-        np.copyto(self.actuator_force, data.actuator_force)
-        np.copyto(self.qacc, data.qacc)
-
-    def restore(self) -> None:
-        """Writes the captured arrays back into ``data``."""
-        data = self.data
-        data.sensordata[self.sensor_ids] = self.sensors
-        np.copyto(data.actuator_force, self.actuator_force)
-        np.copyto(data.qacc, self.qacc)
 
 
 def _nested_tensordict(group: dict, batch_size: torch.Size) -> TensorDict:

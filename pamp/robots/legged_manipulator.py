@@ -261,6 +261,18 @@ class LeggedManipulator(composer.Entity):
             self._model_indices = indices
         return indices
 
+    def _views(self, physics: mjcf.Physics) -> "_DataViews":
+        """Views of ``physics.data``'s arrays that the batched readers index, cached while the MjData lives.
+
+        An ``MjData`` never reallocates its arrays, and a recompile (a new model) brings a new ``MjData``.
+        """
+        data = physics.data.ptr
+        views = self.__dict__.get("_data_views")
+        if views is None or views.data is not data:
+            views = _DataViews.of(data, self._indices(physics))
+            self._data_views = views
+        return views
+
     @staticmethod
     def _synced(physics: mjcf.Physics):
         """``physics.data`` (the raw ``MjData``) after the recompute a binding read would trigger."""
@@ -298,7 +310,8 @@ class LeggedManipulator(composer.Entity):
         if target_offsets is not None:
             targets = targets + _checked_offsets(target_offsets, actions.shape)
         for robot, env_physics, row in zip(robots, physics, targets):
-            env_physics.data.ptr.ctrl[robot._indices(env_physics).actuators] = row
+            views = robot._views(env_physics)
+            views.ctrl[views.actuators] = row
             env_physics.mark_as_dirty()
 
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
@@ -361,15 +374,16 @@ class LeggedManipulator(composer.Entity):
         sensors = np.empty((count, _SENSOR_COLUMNS.stop))
         torque = np.empty((count, layout.NUM_ACTIONS))
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
-            indices = robot._indices(env_physics)
-            data = robot._synced(env_physics)
+            if env_physics.is_dirty:
+                env_physics.forward()  # what _synced does, before the views are read
+            views = robot._views(env_physics)
             # ndarray.take, not np.take: the same gather without numpy's Python-level dispatch.
-            data.qpos.take(indices.joint_qpos, out=qpos[k])
-            data.qvel.take(indices.joint_dof, out=qvel[k])
-            xmat[k] = data.xmat[indices.base]
-            xpos[k] = data.xpos[indices.base]
-            data.sensordata.take(indices.sensors, out=sensors[k])
-            data.actuator_force.take(indices.actuators, out=torque[k])
+            views.qpos.take(views.joint_qpos, out=qpos[k])
+            views.qvel.take(views.joint_dof, out=qvel[k])
+            xmat[k] = views.base_xmat
+            xpos[k] = views.base_xpos
+            views.sensordata.take(views.sensors, out=sensors[k])
+            views.actuator_force.take(views.actuators, out=torque[k])
         columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
         foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
         return RobotStateBatch(
@@ -468,6 +482,32 @@ class _ModelIndices:
             sensors=np.concatenate([sensors[name] for name in _SENSOR_LAYOUT]),
             **sensors,
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class _DataViews:
+    """One ``MjData``'s arrays (numpy views, always current) and the ids the batched readers take from them."""
+
+    data: object  # the ``mujoco.MjData`` viewed
+    qpos: np.ndarray
+    qvel: np.ndarray
+    ctrl: np.ndarray
+    sensordata: np.ndarray
+    actuator_force: np.ndarray
+    base_xmat: np.ndarray  # (9,) view of the trunk's row of xmat
+    base_xpos: np.ndarray  # (3,) view of the trunk's row of xpos
+    joint_qpos: np.ndarray
+    joint_dof: np.ndarray
+    actuators: np.ndarray
+    sensors: np.ndarray
+
+    @classmethod
+    def of(cls, data, indices: _ModelIndices) -> "_DataViews":
+        """The views of ``data`` for a robot with ``indices`` (ids in ``data``'s model)."""
+        return cls(data=data, qpos=data.qpos, qvel=data.qvel, ctrl=data.ctrl, sensordata=data.sensordata,
+                   actuator_force=data.actuator_force, base_xmat=data.xmat[indices.base],
+                   base_xpos=data.xpos[indices.base], joint_qpos=indices.joint_qpos, joint_dof=indices.joint_dof,
+                   actuators=indices.actuators, sensors=indices.sensors)
 
 
 def _look_at_xyaxes(position: tuple[float, float, float]) -> tuple[float, ...]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import abc
 from typing import Callable, Iterable, Mapping, Sequence
 
 import mujoco
@@ -39,17 +40,48 @@ def set_ground_collision(ground_geoms) -> None:
         geom.conaffinity = pamp_physics.ROBOT_BIT | pamp_physics.CART_BIT
 
 
-def contact_between(data: mujoco.MjData, is_a: np.ndarray, is_b: np.ndarray) -> bool:
-    """Whether an active contact of ``data`` pairs a geom flagged in ``is_a`` with one flagged in ``is_b``.
+@dataclasses.dataclass(frozen=True)
+class ContactPairs:
+    """The geom pairs a contact test looks for, as a flat lookup over (geom1, geom2) of one compiled model."""
 
-    ``is_a`` and ``is_b`` are per-geom bool lookups (``ngeom``,): two lookups per contact instead of
-    ``np.isin`` calls.
-    """
-    if data.ncon == 0:
-        return False
-    geoms = data.contact.geom  # (ncon, 2)
-    a, b = is_a[geoms], is_b[geoms]
-    return bool(((a[:, 0] & b[:, 1]) | (a[:, 1] & b[:, 0])).any())
+    table: np.ndarray  # (ngeom * ngeom,) bool: True where one geom is in each group, in either order
+    strides: np.ndarray  # [ngeom, 1]: contact.geom @ strides is the pair's index into table
+
+    @classmethod
+    def between(cls, ngeom: int, geoms_a: Iterable[int], geoms_b: Iterable[int]) -> "ContactPairs":
+        """Pairs of one geom id from ``geoms_a`` with one from ``geoms_b``, in a model of ``ngeom`` geoms."""
+        a, b = np.asarray(list(geoms_a), dtype=int), np.asarray(list(geoms_b), dtype=int)
+        table = np.zeros((ngeom, ngeom), dtype=bool)
+        table[np.ix_(a, b)] = True
+        table[np.ix_(b, a)] = True
+        return cls(table.ravel(), np.array([ngeom, 1]))
+
+    def active_in(self, data: mujoco.MjData) -> bool:
+        """Whether an active contact of ``data`` is one of these pairs (one lookup per contact)."""
+        if data.ncon == 0:
+            return False
+        return bool(self.table.take(data.contact.geom @ self.strides).any())
+
+
+class BatchRow(abc.Mapping):
+    """Row ``k`` of a name -> per-env list mapping, as a read-only name -> value mapping."""
+
+    __slots__ = ("_columns", "_row")
+
+    def __init__(self, columns: Mapping[str, Sequence], row: int) -> None:
+        self._columns, self._row = columns, row
+
+    def __getitem__(self, name: str):
+        return self._columns[name][self._row]
+
+    def __iter__(self):
+        return iter(self._columns)
+
+    def __len__(self) -> int:
+        return len(self._columns)
+
+    def __repr__(self) -> str:
+        return f"BatchRow({dict(self)!r})"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,12 +285,15 @@ class RobotTask(composer.Task):
     def _record_terms_batch(
         tasks: Sequence["RobotTask"], terms: Mapping[str, np.ndarray], metrics: Mapping[str, np.ndarray]
     ) -> None:
-        """Row k of the batched reward terms and metrics as task k's ``_terms`` and ``_metrics`` (floats)."""
+        """Row k of the batched reward terms and metrics as task k's ``_terms`` and ``_metrics`` (name -> float).
+
+        Read-only views of the batch: the batched path itself reads the arrays, so no per-env dict is built.
+        """
         term_values = {name: values.tolist() for name, values in terms.items()}
         metric_values = {name: values.tolist() for name, values in metrics.items()}
         for k, task in enumerate(tasks):
-            task._terms = {name: values[k] for name, values in term_values.items()}
-            task._metrics = {name: values[k] for name, values in metric_values.items()}
+            task._terms = BatchRow(term_values, k)
+            task._metrics = BatchRow(metric_values, k)
 
     @staticmethod
     def _batched_output(

@@ -76,7 +76,7 @@ from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
 from pamp.tasks.validation import check_interval
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, contact_between, make_floor
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, make_floor
 from pamp.tasks.geometry import quat_conjugate, quat_from_euler, quat_multiply, wrap_angle, yaw_from_rotation
 from pamp.tasks.locomotion import (
     TRACKING_METRICS,
@@ -844,10 +844,9 @@ class CartPushingTask(RobotTask):
             "foot_linvel": np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
             "finger_qadr": np.array(bind(self._finger_joints).qposadr),
         }
-        # Boolean lookups over all geoms: cheaper than np.isin on every step.
-        ngeom = physics.model.ngeom
-        self._ids["is_trunk"] = np.isin(np.arange(ngeom), self._ids["trunk"])
-        self._ids["is_ground"] = np.isin(np.arange(ngeom), self._ids["ground"])
+        # A pair lookup over all geoms: cheaper than np.isin on every step.
+        self._ids["trunk_ground_pairs"] = ContactPairs.between(
+            physics.model.ngeom, self._ids["trunk"], self._ids["ground"])
         ranges = np.array(bind(self._robot.joints).range)
         centre = ranges.mean(axis=1)
         half = 0.5 * (ranges[:, 1] - ranges[:, 0]) * self._config.soft_joint_limit
@@ -1339,7 +1338,7 @@ class CartPushingTask(RobotTask):
         return reasons
 
     def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
-        return contact_between(physics.data.ptr, self._ids["is_trunk"], self._ids["is_ground"])
+        return self._ids["trunk_ground_pairs"].active_in(physics.data.ptr)
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:

@@ -20,7 +20,7 @@ from pamp.arenas import TerrainArena, TerrainConfig, TerrainCurriculum
 from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, RobotTask, contact_between, set_ground_collision
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, set_ground_collision
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout, locomotion_observation
@@ -575,13 +575,11 @@ class LocomotionTask(RobotTask):
     def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
         model = physics.model.ptr
         if getattr(self, "_contact_lookup_model", None) is not model:
-            # Per-geom flags, so that a contact test is two lookups instead of np.isin calls.
-            self._is_trunk = np.zeros(model.ngeom, dtype=bool)
-            self._is_trunk[np.array(physics.bind(self._robot.trunk_geoms).element_id)] = True
-            self._is_ground = np.zeros(model.ngeom, dtype=bool)
-            self._is_ground[np.array(physics.bind(self._terrain.ground_geoms).element_id)] = True
+            self._trunk_ground_pairs = ContactPairs.between(
+                model.ngeom, physics.bind(self._robot.trunk_geoms).element_id,
+                physics.bind(self._terrain.ground_geoms).element_id)
             self._contact_lookup_model = model
-        return contact_between(physics.data.ptr, self._is_trunk, self._is_ground)
+        return self._trunk_ground_pairs.active_in(physics.data.ptr)
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
