@@ -1,7 +1,9 @@
 """Control steps per second of pamp's batched envs against the raw MuJoCo physics limit.
 
-Both are measured in the same run, interleaved repeat by repeat; the dev machine is shared, so
-the figures are medians over repeats and the ratio is taken within each repeat.
+Both are measured in the same run; the dev machine is shared and its speed drifts over seconds, so
+in the serial layout the env and the raw physics alternate every control step (one env step of all
+envs, then the same step of the raw copies), the other layouts alternate repeat by repeat; the
+figures are medians over repeats and the ratio is taken within each repeat.
 
 * **env**: ``env.step_and_maybe_reset`` (what a collector calls) of
   :func:`pamp.envs.make_locomotion_env` and of the stage-2 :func:`pamp.envs.make_cart_env`,
@@ -19,7 +21,7 @@ one thread: the "before" figure).
 ``--acc-refresh on,off`` measures both modes of ``BatchedComposerEnv(acc_refresh=...)`` in the
 same run (``on``: composer-identical, the acceleration-stage refresh after every step; ``off``: the
 acceleration-stage quantities of the last substep), each repeat stepping the env in every mode
-and the raw physics after each; the ``legacy`` layout exists in ``on`` only.
+with the raw physics beside it; the ``legacy`` layout exists in ``on`` only.
 
 The cost split (serial layout, microseconds per env step) comes from the batched env's phase
 timer (``BatchedComposerEnv.enable_phase_timing``) during the timed loop: the physics is the raw
@@ -192,6 +194,43 @@ def measure_env(
     return actions.shape[0] * actions.shape[1] / elapsed, resets, phases
 
 
+def measure_interleaved(
+    env: EnvBase, raw: RawPhysics, actions: torch.Tensor, targets: np.ndarray, warmup: int,
+    timed: BatchedComposerEnv | None = None,
+) -> tuple[float, float, np.ndarray, dict | None]:
+    """:func:`measure_env` and :func:`measure_raw` (one thread) alternating every control step.
+
+    Env step t, then raw step t of every env (restoring the raw envs the env reset before step t): a
+    shared machine's speed drifts over seconds, and this way the drift hits both rates alike.
+    Returns env and raw control steps per second, the resets (T, N) and the env's step phases.
+    """
+    td = env.reset()
+    for t in range(warmup):
+        td["action"] = actions[t % len(actions)]
+        _, td = env.step_and_maybe_reset(td)
+    td = env.reset()
+    raw.restore()
+    envs = range(len(raw.models))
+    timer = timed.enable_phase_timing() if timed is not None else None
+    resets = np.zeros(actions.shape[:2], dtype=bool)
+    env_time = raw_time = 0.0
+    clock = time.perf_counter
+    for t in range(len(actions)):
+        td["action"] = actions[t]
+        start = clock()
+        stepped, td = env.step_and_maybe_reset(td)
+        env_time += clock() - start
+        if t + 1 < len(actions):
+            resets[t + 1] = stepped["next", "done"].reshape(-1).numpy()
+        raw_time += _step_raw(raw, envs, targets[t:t + 1], resets[t:t + 1])
+    phases = None
+    if timed is not None:
+        timed.disable_phase_timing()
+        phases = {name: timer[name] / timer["env_steps"] for name in timer if name != "env_steps"}
+    steps = actions.shape[0] * actions.shape[1]
+    return steps / env_time, steps / raw_time, resets, phases
+
+
 def base_batched_env(env: EnvBase) -> BatchedComposerEnv:
     """The ``BatchedComposerEnv`` under an env's transforms (however deeply nested)."""
     base = env
@@ -308,7 +347,7 @@ class LayoutResult:
     layout: str
     env_steps_per_s: float
     raw_steps_per_s: float
-    ratio: float  # median over repeats of env / raw measured back to back
+    ratio: float  # median over repeats of env / raw (serial: alternating every step; else back to back)
     acc_refresh: bool = True
     speedup_vs_refresh: float | None = None  # median over repeats of env rate / the acc_refresh=True env rate
 
@@ -373,9 +412,12 @@ def run(
                         env = envs[mode]
                         if env is reference.env:
                             reference.base.acc_refresh = ACC_REFRESH_MODES[mode]
-                        timed = reference_base if layout == "serial" else None
-                        env_rate, resets, phases = measure_env(env, action_seq, warmup, timed)
-                        raw_rate = measure_raw(raw, targets, resets, processes, threads)
+                        if layout == "serial":
+                            env_rate, raw_rate, resets, phases = measure_interleaved(
+                                env, raw, action_seq, targets, warmup, reference_base)
+                        else:
+                            env_rate, resets, phases = measure_env(env, action_seq, warmup)
+                            raw_rate = measure_raw(raw, targets, resets, processes, threads)
                         record = rates[mode]
                         record["env"].append(env_rate)
                         record["raw"].append(raw_rate)
@@ -409,7 +451,7 @@ def run(
         reference_base.physics_threads = 1
         for mode, (serial_time, serial_raw_time, serial_phases) in serial.items():
             name = _split_name(stage, mode)
-            refresh = "acc-stage refresh + step glue" if mode == "on" else "step glue, capture (no refresh)"
+            refresh = "acc-stage refresh + step glue" if mode == "on" else "step glue (no refresh)"
             split = {
                 "physics (raw mj_step x4)": serial_raw_time,
                 f"{refresh} (physics phase - raw)": serial_phases["physics"] - serial_raw_time,
