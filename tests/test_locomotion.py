@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,7 @@ from tensordict.nn import TensorDictModule
 from pamp.envs import make_locomotion_env, wrap_composer_task
 from pamp.robots import layout
 from pamp.tasks import rewards
+from pamp.tasks.base import ContactPairs
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate
 from pamp.tasks.geometry import quat_from_euler
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig, LocomotionTask
@@ -337,6 +339,33 @@ def test_config_validation_names_the_field():
 
 
 # ---------------------------------------------------------------------------------- terminations
+
+
+_TWO_BOXES = """
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1"/>
+    <body name="resting" pos="0 0 0.1"><freejoint/><geom name="a" type="box" size="0.1 0.1 0.1"/></body>
+    <body name="floating" pos="0.5 0 0.5"><geom name="b" type="box" size="0.1 0.1 0.1"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_contact_pairs_find_a_pair_in_either_order_and_nothing_else():
+    model = mujoco.MjModel.from_xml_string(_TWO_BOXES)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in ("floor", "a", "b")}
+    assert data.ncon > 0 and {tuple(pair) for pair in data.contact.geom} == {(ids["floor"], ids["a"])}
+    assert ContactPairs.between(model.ngeom, [ids["a"]], [ids["floor"]]).active_in(data)
+    assert ContactPairs.between(model.ngeom, [ids["floor"]], [ids["a"]]).active_in(data)
+    assert not ContactPairs.between(model.ngeom, [ids["b"]], [ids["floor"]]).active_in(data)
+    assert not ContactPairs.between(model.ngeom, [ids["a"]], [ids["b"]]).active_in(data)
+    data.qpos[2] = 0.5  # lift the resting box: no contact left
+    mujoco.mj_forward(model, data)
+    assert data.ncon == 0
+    assert not ContactPairs.between(model.ngeom, [ids["a"]], [ids["floor"]]).active_in(data)
 
 
 def test_fall_terminates_and_timeout_truncates():
