@@ -422,14 +422,20 @@ def test_without_acc_refresh_standing_feet_carry_the_weight_and_lag_one_substep(
     assert np.median(lag) < 0.5 * np.median(per_control_step), (np.median(lag), np.median(per_control_step))
 
 
-def test_step_hooks_after_the_first_reset_are_refused():
-    """The first reset decides the fast and batched paths from the hooks: a later step hook would be skipped."""
+def test_hooks_added_after_the_first_reset_run_or_are_refused():
+    """The first reset decides the fast and batched paths from the hooks: a later step hook takes the env off the
+    batched path and runs; a later substep hook, which the fast path would skip, is refused."""
     env = make_locomotion_env(2, config=CONFIG, seed=SEED)
-    env.reset()
+    td = env.reset()
     composer_env = env.base_env.composer_envs[0]
-    composer_env.add_extra_hook("initialize_episode", lambda physics, random_state: None)  # not a step hook
-    with pytest.raises(RuntimeError, match="add_extra_hook\\('after_step', ...\\) after the first reset"):
-        composer_env.add_extra_hook("after_step", lambda physics, random_state: None)
+    assert composer_env.batchable
+    calls = []
+    composer_env.add_extra_hook("after_step", lambda physics, random_state: calls.append(1))
+    assert not composer_env.batchable
+    env.step(td.set("action", torch.zeros(2, layout.NUM_ACTIONS)))
+    assert calls == [1]
+    with pytest.raises(RuntimeError, match="add_extra_hook\\('before_substep', ...\\) after the first reset"):
+        composer_env.add_extra_hook("before_substep", lambda physics, action, random_state: None)
     env.close()
 
 

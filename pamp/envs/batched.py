@@ -69,8 +69,8 @@ _LOG = logging.getLogger(__name__)
 #: The observable settings composer's updater builds its schedule from (one C-level getter per observable).
 _OBSERVABLE_SETTINGS = operator.attrgetter("enabled", "update_interval", "delay", "buffer_size", "aggregator",
                                            "corruptor")
-#: composer hooks that the fast path's decision depends on (FastComposerEnvironment._bind_fast_path).
-_STEP_HOOKS = ("before_step", "before_substep", "after_substep", "after_step")
+#: composer hooks the fast path never calls (FastComposerEnvironment._bind_fast_path decides on them).
+_SUBSTEP_HOOKS = ("before_substep", "after_substep")
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
 
 
@@ -204,14 +204,17 @@ class FastComposerEnvironment(composer.Environment):
         return super().step(action)
 
     def add_extra_hook(self, hook_name: str, hook_callable: Callable) -> None:
-        """``composer.Environment.add_extra_hook``; step and substep hooks only before the first reset.
+        """``composer.Environment.add_extra_hook``, keeping the fast and batched paths' decisions true.
 
-        The first reset decides whether this env takes the fast (and the batched) path from its hooks.
+        A step hook takes this env off the batched path (the per-env path runs it). A substep hook is refused
+        once the first reset has put the env on the fast path, which runs no substep hooks.
         """
-        if self._bound_signature is not None and hook_name in _STEP_HOOKS:
-            raise RuntimeError(f"add_extra_hook({hook_name!r}, ...) after the first reset: add step and substep "
-                               "hooks before it, when the env decides how it steps")
+        if self._fast and hook_name in _SUBSTEP_HOOKS:
+            raise RuntimeError(f"add_extra_hook({hook_name!r}, ...) after the first reset: this env steps on the "
+                               "fast path, decided then, which runs no substep hooks; add substep hooks before it")
         super().add_extra_hook(hook_name, hook_callable)
+        if hook_name in ("before_step", "after_step"):
+            self._batchable = False  # the per-env path runs composer's hooks, this one included
 
     def _bind_fast_path(self) -> None:
         """Caches the observable callables and MuJoCo handles of the current episode."""

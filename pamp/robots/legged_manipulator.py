@@ -484,7 +484,7 @@ class _ModelIndices:
         )
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class _DataViews:
     """One ``MjData``'s arrays (numpy views, always current) and the ids the batched readers take from them."""
 

@@ -40,7 +40,7 @@ def set_ground_collision(ground_geoms) -> None:
         geom.conaffinity = pamp_physics.ROBOT_BIT | pamp_physics.CART_BIT
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class ContactPairs:
     """The geom pairs a contact test looks for, as a flat lookup over (geom1, geom2) of one compiled model."""
 
@@ -240,7 +240,7 @@ class RobotTask(composer.Task):
         """The task observables every pamp task reports, enabled, in spec order.
 
         ``"observation"`` (the policy input), ``reward_terms/NAME`` and ``metrics/NAME`` (read from
-        ``self._terms`` and ``self._metrics``, the name -> float dicts a task's ``after_step`` fills),
+        ``self._terms`` and ``self._metrics``, the name -> float mappings a task's ``after_step`` fills),
         ``commands/NAME`` for each of ``commands``, then ``extras`` under their own names. The
         robot's ``robot_observables`` (names of :class:`LeggedManipulatorObservables`) are enabled too.
         """
