@@ -169,10 +169,15 @@ def make_actions(num_steps: int, num_envs: int, mode: str, seed: int = 0) -> tor
 
 
 def measure_env(
-    env: EnvBase, actions: torch.Tensor, warmup: int, timed: BatchedComposerEnv | None = None
+    env: EnvBase, actions: torch.Tensor, warmup: int, timed: BatchedComposerEnv | None = None,
+    after_step: Callable[[int, np.ndarray], float] | None = None,
 ) -> tuple[float, np.ndarray, dict | None]:
     """Env control steps per second of a reset + ``step_and_maybe_reset`` loop, its resets (T, N),
-    and, if ``timed`` (the env's in-process base) is given, its step phases (s per env step)."""
+    and, if ``timed`` (the env's in-process base) is given, its step phases (s per env step).
+
+    ``after_step(t, resets)``, if given, runs after env step t and returns the seconds it took, which
+    the env's rate leaves out (:func:`measure_interleaved` steps the raw physics there).
+    """
     td = env.reset()
     for t in range(warmup):
         td["action"] = actions[t % len(actions)]
@@ -180,13 +185,16 @@ def measure_env(
     td = env.reset()
     timer = timed.enable_phase_timing() if timed is not None else None
     resets = np.zeros(actions.shape[:2], dtype=bool)
+    excluded = 0.0
     start = time.perf_counter()
     for t in range(len(actions)):
         td["action"] = actions[t]
         stepped, td = env.step_and_maybe_reset(td)
         if t + 1 < len(actions):
             resets[t + 1] = stepped["next", "done"].reshape(-1).numpy()
-    elapsed = time.perf_counter() - start
+        if after_step is not None:
+            excluded += after_step(t, resets)
+    elapsed = time.perf_counter() - start - excluded
     phases = None
     if timed is not None:
         timed.disable_phase_timing()
@@ -204,31 +212,16 @@ def measure_interleaved(
     shared machine's speed drifts over seconds, and this way the drift hits both rates alike.
     Returns env and raw control steps per second, the resets (T, N) and the env's step phases.
     """
-    td = env.reset()
-    for t in range(warmup):
-        td["action"] = actions[t % len(actions)]
-        _, td = env.step_and_maybe_reset(td)
-    td = env.reset()
     raw.restore()
     envs = range(len(raw.models))
-    timer = timed.enable_phase_timing() if timed is not None else None
-    resets = np.zeros(actions.shape[:2], dtype=bool)
-    env_time = raw_time = 0.0
-    clock = time.perf_counter
-    for t in range(len(actions)):
-        td["action"] = actions[t]
-        start = clock()
-        stepped, td = env.step_and_maybe_reset(td)
-        env_time += clock() - start
-        if t + 1 < len(actions):
-            resets[t + 1] = stepped["next", "done"].reshape(-1).numpy()
-        raw_time += _step_raw(raw, envs, targets[t:t + 1], resets[t:t + 1])
-    phases = None
-    if timed is not None:
-        timed.disable_phase_timing()
-        phases = {name: timer[name] / timer["env_steps"] for name in timer if name != "env_steps"}
-    steps = actions.shape[0] * actions.shape[1]
-    return steps / env_time, steps / raw_time, resets, phases
+    raw_times = []
+
+    def step_raw(t: int, resets: np.ndarray) -> float:
+        raw_times.append(_step_raw(raw, envs, targets[t:t + 1], resets[t:t + 1]))
+        return raw_times[-1]
+
+    env_rate, resets, phases = measure_env(env, actions, warmup, timed, after_step=step_raw)
+    return env_rate, actions.shape[0] * actions.shape[1] / sum(raw_times), resets, phases
 
 
 def base_batched_env(env: EnvBase) -> BatchedComposerEnv:

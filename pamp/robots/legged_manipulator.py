@@ -374,8 +374,7 @@ class LeggedManipulator(composer.Entity):
         sensors = np.empty((count, _SENSOR_COLUMNS.stop))
         torque = np.empty((count, layout.NUM_ACTIONS))
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
-            if env_physics.is_dirty:
-                env_physics.forward()  # what _synced does, before the views are read
+            robot._synced(env_physics)  # the recompute a binding read would trigger, before the views are read
             views = robot._views(env_physics)
             # ndarray.take, not np.take: the same gather without numpy's Python-level dispatch.
             views.qpos.take(views.joint_qpos, out=qpos[k])
