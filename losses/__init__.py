@@ -3,6 +3,9 @@
 * :class:`AMPDiscriminator` -- MLP D(phi(s), phi(s')) with an input normaliser fitted on reference data.
 * :class:`PartialAMPLoss` -- least-squares discriminator loss (input or parameter gradient
   penalty, output-layer weight decay), the style reward and the task/style reward combiner.
+* :class:`AdvantageMixingPPOLoss`, :class:`MultiObjectiveGAE` -- ``ClipPPOLoss`` with one ratio per action
+  group and per-objective advantages mixed across groups (advantage mixing, for a legged manipulator's
+  legs and arm).
 * :class:`ReferenceTransitions` -- a replay buffer of reference (phi(s), phi(s')) pairs saved to
   disk and loaded back memory-mapped, with its projection spec and provenance.
 
@@ -36,6 +39,7 @@ Training-loop pattern (PPO + style reward; see ``docs/partial_amp.md``)::
         log(d_out["d_policy_mean"], d_out["style_reward_mean"], ...)    # watch for saturation
 """
 
+from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE, per_dimension_log_prob
 from losses.amp import GRADIENT_PENALTY_MODES, AMPDiscriminator, PartialAMPLoss, least_squares_style_reward
 from losses.reference_storage import (
     ReferenceProvenance,
@@ -46,11 +50,14 @@ from losses.reference_storage import (
 
 __all__ = [
     "AMPDiscriminator",
+    "AdvantageMixingPPOLoss",
     "GRADIENT_PENALTY_MODES",
     "PartialAMPLoss",
     "ReferenceProvenance",
     "ReferenceTransitions",
     "check_projection_spec",
     "least_squares_style_reward",
+    "MultiObjectiveGAE",
     "normalize_projection_spec",
+    "per_dimension_log_prob",
 ]

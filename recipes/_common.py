@@ -87,6 +87,7 @@ __all__ = [
     "policy_from_checkpoint",
     "make_logger",
     "make_ppo_models",
+    "widen_value_head",
     "mean_ci95",
     "restore_rng_states",
     "rng_states",
@@ -361,13 +362,17 @@ def make_ppo_models(
     action_spec: Bounded,
     *,
     return_log_prob: bool = True,
+    value_size: int = 1,
 ) -> PPOModels:
     """A ``TanhNormal`` actor inside the env's ``action_spec`` box and a value critic, sharing one normalizer.
 
     Actor: normalizer -> MLP -> (loc, state-independent scale) -> ``TanhNormal(low, high)`` over
     ``config.policy_action_spec(action_spec)``; its deterministic action is ``tanh(loc)`` mapped into
-    that box. Critic: normalizer -> MLP -> state value.
+    that box. Critic: normalizer -> MLP -> state value (``value_size`` of them: one per objective under
+    advantage mixing).
     """
+    if isinstance(value_size, bool) or not isinstance(value_size, int) or value_size < 1:
+        raise ValueError(f"value_size={value_size!r} must be a positive int")
     if not isinstance(action_spec, Bounded):
         raise TypeError(f"the policy needs a Bounded action spec, got {type(action_spec).__name__}")
     action_spec = config.policy_action_spec(action_spec)
@@ -398,7 +403,7 @@ def make_ppo_models(
     critic = TensorDictSequential(
         normalize,
         ValueOperator(
-            MLP(in_features=observation_size, out_features=1, num_cells=list(config.critic_hidden_sizes),
+            MLP(in_features=observation_size, out_features=value_size, num_cells=list(config.critic_hidden_sizes),
                 activation_class=activation),
             in_keys=[NORMALIZED_OBSERVATION_KEY],
         ),
@@ -551,6 +556,27 @@ def checkpoint_observation_layout(meta: Mapping[str, Any], *, source: str) -> Ob
 #: Initial statistics of an input a warm start appends: the gait clock's sine and cosine of a uniform
 #: phase have mean 0 and variance 1/2.
 APPENDED_INPUT_MEAN, APPENDED_INPUT_VAR = 0.0, 0.5
+
+
+def widen_value_head(state: Mapping[str, torch.Tensor], template: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A one-value critic's state dict for the critic ``template`` (a state dict) with more value outputs.
+
+    The output layer's row and bias are kept for the first value (locomotion under advantage mixing:
+    it starts at the source's value of the whole reward) and the further values start at 0; the
+    critic re-fits both within a few iterations. Any other shape difference is a ValueError.
+    """
+    widened = {}
+    for name, value in state.items():
+        if name not in template:
+            raise ValueError(f"critic state entry {name!r} is not in the target critic")
+        target = template[name]
+        if value.shape != target.shape:
+            if value.shape[0] != 1 or value.shape[1:] != target.shape[1:]:
+                raise ValueError(f"critic entry {name!r}: shape {tuple(value.shape)} cannot become "
+                                 f"{tuple(target.shape)} (only a single value output widens)")
+            value = torch.cat([value, value.new_zeros((target.shape[0] - 1, *value.shape[1:]))])
+        widened[name] = value
+    return widened
 
 
 def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: ObservationLayout,

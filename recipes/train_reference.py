@@ -62,10 +62,14 @@ from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import Bounded
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
+from transforms.reward_split import RewardSplit
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE
+from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
+from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.observation_layout import ObservationLayout
@@ -101,6 +105,7 @@ from recipes._common import (
     saved_model_config,
     set_command_config,
     set_swing_lift,
+    widen_value_head,
 )
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "config_reference.toml"
@@ -290,6 +295,50 @@ class CollectorSection:
 
 
 @dataclass(frozen=True)
+class AdvantageMixingSection:
+    """Advantage mixing (:class:`losses.AdvantageMixingPPOLoss`): the arm's reward terms as their own objective.
+
+    With ``arm_terms`` empty (the paper's PPO) the recipe trains one ``ClipPPOLoss`` ratio on the summed
+    reward. Otherwise the critic estimates two values (locomotion: the rest of the reward; arm: these
+    terms), the legs' actions are weighted by the locomotion advantage plus beta times the arm's, the arm's
+    and gripper's actions the other way round, and beta rises linearly from ``beta[0]`` to ``beta[1]``
+    between the PPO iterations ``iterations`` (a function of the iteration, so resumes stay exact).
+    """
+
+    arm_terms: tuple[str, ...]  # reward terms (pamp.tasks.locomotion.LOCOMOTION_REWARD_WEIGHTS) of the arm objective
+    beta: tuple[float, float]
+    iterations: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.arm_terms) - set(LOCOMOTION_REWARD_WEIGHTS))
+        if unknown:
+            raise ValueError(f"loss.advantage_mixing.arm_terms has unknown terms {unknown}; "
+                             f"valid: {sorted(LOCOMOTION_REWARD_WEIGHTS)}")
+        if len(set(self.arm_terms)) != len(self.arm_terms):
+            raise ValueError(f"loss.advantage_mixing.arm_terms={list(self.arm_terms)} names a term twice")
+        if not all(0.0 <= beta <= 1.0 for beta in self.beta):
+            raise ValueError(f"loss.advantage_mixing.beta={list(self.beta)} must lie in [0, 1]")
+        first, last = self.iterations
+        if not 0 <= first <= last:
+            raise ValueError(f"loss.advantage_mixing.iterations={list(self.iterations)} must be 0 <= first <= last")
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the recipe mixes advantages (any arm terms)."""
+        return bool(self.arm_terms)
+
+    def beta_at(self, iteration: int) -> float:
+        """beta of the update at PPO iteration ``iteration``."""
+        first, last = self.iterations
+        start, end = self.beta
+        if iteration >= last:
+            return end
+        if iteration <= first:
+            return start
+        return start + (end - start) * (iteration - first) / (last - first)
+
+
+@dataclass(frozen=True)
 class LossSection:
     """GAE and ClipPPOLoss settings."""
 
@@ -303,6 +352,7 @@ class LossSection:
     loss_critic_type: str
     clip_value: bool  # clip the value loss with clip_epsilon (rsl_rl's use_clipped_value_loss)
     normalize_advantage: bool  # per minibatch
+    advantage_mixing: AdvantageMixingSection
 
     def __post_init__(self) -> None:
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip_epsilon > 0):
@@ -451,6 +501,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
+    "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0]}},  # before session 13
 }
 
 
@@ -538,7 +589,31 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         device=config.device,
     )
     env.append_transform(Compose(StepCounter(), RewardSum()))
+    if config.loss.advantage_mixing.enabled:
+        env.append_transform(objective_reward_split(config))
     return env
+
+
+#: The objectives of advantage mixing, in the critic's and the advantage's column order.
+MIXING_OBJECTIVES: tuple[str, str] = ("locomotion", "arm")
+#: Where :func:`objective_reward_split` writes the per-objective rewards ([..., 2], ``MIXING_OBJECTIVES``).
+OBJECTIVE_REWARD_KEY = "objective_reward"
+#: The action dimensions of each objective's group: the legs; the arm and the gripper.
+MIXING_ACTION_GROUPS: tuple[tuple[int, ...], tuple[int, ...]] = (
+    tuple(range(robot_layout.NUM_LEG_JOINTS)), tuple(range(robot_layout.NUM_LEG_JOINTS, robot_layout.NUM_ACTIONS)))
+
+
+def objective_reward_split(config: ReferenceTrainConfig) -> RewardSplit:
+    """The env reward split into locomotion (the rest) and the arm's terms, with the task's own weights."""
+    weights = config.task.locomotion_config(config.env.episode_length).reward_weights
+    arm = {("reward_terms", name): weights[name] * pamp_physics.CONTROL_TIMESTEP  # the task's reward is dt * sum
+           for name in config.loss.advantage_mixing.arm_terms}
+    return RewardSplit(dict(zip(MIXING_OBJECTIVES, (None, arm))), out_key=OBJECTIVE_REWARD_KEY)
+
+
+def value_size(config: ReferenceTrainConfig) -> int:
+    """The critic's outputs: one value, or one per objective under advantage mixing."""
+    return len(MIXING_OBJECTIVES) if config.loss.advantage_mixing.enabled else 1
 
 
 def segment_seed(seed: int, iteration: int) -> int:
@@ -686,7 +761,8 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     if observation_size != layout.size:
         raise ValueError(f"env observation has size {observation_size}, the config's stage-1 layout {layout.size}")
     action_spec = env.action_spec_unbatched.to(device)
-    actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec)
+    actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec,
+                                                value_size=value_size(config))
     actor, critic = actor.to(device), critic.to(device)
 
     loss_cfg = config.loss
@@ -718,7 +794,15 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                 actor_state.update({name: value for name, value in actor.state_dict().items()
                                     if name.endswith(ACTION_STD_PARAMETER)})
             actor.load_state_dict(actor_state)
-            critic.load_state_dict(state["critic"])
+            critic_state = state["critic"]
+            if any(critic_state[name].shape != value.shape for name, value in critic.state_dict().items()
+                   if name in critic_state):
+                # A one-value source critic under advantage mixing: its head widens to one value per objective.
+                try:
+                    critic_state = widen_value_head(critic_state, critic.state_dict())
+                except ValueError as err:
+                    raise ValueError(f"init_from {initial.provenance['path']}: {err}") from None
+            critic.load_state_dict(critic_state)
             normalizer.load_state_dict(state["normalizer"])
             collector.update_policy_weights_()
             initialized_from = initial.provenance
@@ -831,7 +915,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                 batch_collection_time = collected_in  # this batch's, wherever it was collected
                 update_start = time.perf_counter()
                 log = batch_statistics(data)
-                learner.submit(data)
+                learner.submit(data, counters.iterations)
                 following = counters.iterations + 1
                 overlap_start = time.perf_counter()
                 if (learner.overlaps and following % interval and following < total_iterations
@@ -894,17 +978,18 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
                   critic: torch.nn.Module) -> tuple[GAE, ClipPPOLoss, torch.optim.Optimizer]:
     """GAE, ``ClipPPOLoss`` and Adam over ``actor`` and ``critic``, as ``config`` sets them."""
     loss_cfg = config.loss
-    advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
-    loss_module = ClipPPOLoss(
-        actor,
-        critic,
-        clip_epsilon=loss_cfg.clip_epsilon,
-        entropy_coeff=loss_cfg.entropy_coeff,
-        critic_coeff=loss_cfg.critic_coeff,
-        loss_critic_type=loss_cfg.loss_critic_type,
-        normalize_advantage=loss_cfg.normalize_advantage,
-        clip_value=loss_cfg.clip_value,
-    )
+    settings = dict(clip_epsilon=loss_cfg.clip_epsilon, entropy_coeff=loss_cfg.entropy_coeff,
+                    critic_coeff=loss_cfg.critic_coeff, loss_critic_type=loss_cfg.loss_critic_type,
+                    normalize_advantage=loss_cfg.normalize_advantage, clip_value=loss_cfg.clip_value)
+    if loss_cfg.advantage_mixing.enabled:
+        advantage = MultiObjectiveGAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic,
+                                      average_gae=False)
+        advantage.set_keys(reward=OBJECTIVE_REWARD_KEY)
+        loss_module = AdvantageMixingPPOLoss(actor, critic, action_groups=MIXING_ACTION_GROUPS,
+                                             beta=loss_cfg.advantage_mixing.beta_at(0), **settings)
+    else:
+        advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
+        loss_module = ClipPPOLoss(actor, critic, **settings)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps)
     return advantage, loss_module, optimizer
 
@@ -927,8 +1012,10 @@ def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss) -> TensorDi
     """The batch, flattened, with only the entries that ``loss_module`` and :func:`gaussian_kl` read once the
     advantage is in: minibatches then gather ~10 entries instead of the ~95 the collector logs (6 % of the update)."""
     keys = loss_module.tensor_keys
+    extra = (keys.sample_group_log_prob,) if isinstance(loss_module, AdvantageMixingPPOLoss) else ()
     return data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
-                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, *DIST_PARAM_KEYS).reshape(-1)
+                       keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, *DIST_PARAM_KEYS,
+                       *extra).reshape(-1)
 
 
 def epoch_minibatches(flat: TensorDictBase, num_minibatches: int) -> Iterator[TensorDictBase]:
@@ -971,9 +1058,23 @@ def ppo_step(
     for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
                 "explained_variance"):
         if key in losses.keys():
-            stats[f"loss/{key}"] = losses[key].detach().item()
+            value = losses[key].detach()
+            if value.numel() == len(MIXING_OBJECTIVES) and isinstance(loss_module, AdvantageMixingPPOLoss):
+                # The critic's per-objective explained variance.
+                stats.update({f"loss/{key}/{name}": v.item() for name, v in zip(MIXING_OBJECTIVES, value)})
+            else:
+                stats[f"loss/{key}"] = value.item()
     stats["optim/grad_norm"] = grad_norm.item()
     return stats
+
+
+def add_behaviour_group_log_prob(data: TensorDictBase, loss_module: ClipPPOLoss) -> None:
+    """Under advantage mixing: the collecting policy's per-group log-probabilities, from the batch's ``loc``
+    and ``scale``, before anything replaces those (the overlapped learner's adaptive lr does)."""
+    if isinstance(loss_module, AdvantageMixingPPOLoss):
+        key = loss_module.tensor_keys.sample_group_log_prob
+        if key not in data.keys():
+            data.set(key, loss_module.behaviour_group_log_prob(data))
 
 
 def ppo_update(
@@ -983,8 +1084,19 @@ def ppo_update(
     optimizer: torch.optim.Optimizer,
     parameters: Sequence[torch.nn.Parameter],
     config: ReferenceTrainConfig,
+    iteration: int | None = None,
 ) -> dict[str, float]:
-    """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` :func:`ppo_step`; mean statistics."""
+    """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` :func:`ppo_step`; mean statistics.
+
+    ``iteration`` (the PPO iteration the batch was collected in) sets advantage mixing's beta; only
+    advantage mixing needs it.
+    """
+    mixing = isinstance(loss_module, AdvantageMixingPPOLoss)
+    if mixing:
+        if iteration is None:
+            raise ValueError("ppo_update under advantage mixing needs the batch's iteration (it sets beta)")
+        loss_module.set_beta(config.loss.advantage_mixing.beta_at(iteration))
+        add_behaviour_group_log_prob(data, loss_module)
     with torch.no_grad():
         advantage(data)
     flat = minibatch_source(data, loss_module)
@@ -996,6 +1108,11 @@ def ppo_update(
     stats = {key: float(np.mean(values)) for key, values in records.items()}
     stats["optim/lr"] = optimizer.param_groups[0]["lr"]
     stats["train/advantage_std"] = data["advantage"].std().item()
+    if mixing:
+        stats["loss/advantage_mixing_beta"] = loss_module.beta
+        for column, name in enumerate(MIXING_OBJECTIVES):
+            stats[f"train/advantage_std/{name}"] = data["advantage"][..., column].std().item()
+            stats[f"train/objective_reward/{name}"] = data["next", OBJECTIVE_REWARD_KEY][..., column].mean().item()
     return stats
 
 
@@ -1014,15 +1131,17 @@ class InProcessLearner:
         self._normalizer, self._collector = normalizer, collector
         self._parameters = optimized_parameters(optimizer)
         self._data: TensorDictBase | None = None
+        self._iteration: int | None = None
 
-    def submit(self, data: TensorDictBase) -> None:
-        """Queues the update on ``data``; :meth:`result` runs it."""
-        self._data = data
+    def submit(self, data: TensorDictBase, iteration: int | None = None) -> None:
+        """Queues the update on ``data``, collected in PPO iteration ``iteration``; :meth:`result` runs it."""
+        self._data, self._iteration = data, iteration
 
     def result(self) -> dict[str, float]:
         """Runs the queued update (GAE, PPO epochs, then the normalizer absorbs the batch); its statistics."""
         data, self._data = self._data, None
-        stats = ppo_update(data, self._advantage, self._loss_module, self._optimizer, self._parameters, self._config)
+        stats = ppo_update(data, self._advantage, self._loss_module, self._optimizer, self._parameters, self._config,
+                           self._iteration)
         self._normalizer.update(data["observation"])
         self._collector.update_policy_weights_()
         return stats
@@ -1112,8 +1231,8 @@ class LearnerProcess:
         """The worker's process id."""
         return self._process.pid
 
-    def submit(self, data: TensorDictBase) -> None:
-        """Starts the update on ``data`` in the worker and returns at once."""
+    def submit(self, data: TensorDictBase, iteration: int | None = None) -> None:
+        """Starts the update on ``data`` (collected in PPO iteration ``iteration``) in the worker; returns at once."""
         if self._pending:
             raise RuntimeError("submit() while an update is running: call result() first")
         inputs = learner_inputs(data, self._advantage, self._loss_module)
@@ -1122,7 +1241,7 @@ class LearnerProcess:
             self._call("buffer", self._buffer)
         else:  # the worker has copied the previous batch out of the buffer (its update finished)
             self._buffer.update_(inputs)
-        self._send("update")
+        self._send("update", iteration)
         self._pending = True
 
     def result(self) -> dict[str, float]:
@@ -1173,7 +1292,8 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
         if config.torch_num_threads:
             torch.set_num_threads(config.torch_num_threads)
         device = torch.device(config.device)
-        models = make_ppo_models(config.model, observation_size, bounded_action_spec(action_low, action_high).to(device))
+        models = make_ppo_models(config.model, observation_size, bounded_action_spec(action_low, action_high).to(device),
+                                 value_size=value_size(config))
         actor, critic = models.actor.to(device), models.critic.to(device)
         advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
         parameters = optimized_parameters(optimizer)
@@ -1193,13 +1313,14 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
             elif command == "update":
                 start = time.perf_counter()
                 data = buffer.clone()  # GAE writes into the batch; the buffer is refilled while this update runs
+                add_behaviour_group_log_prob(data, loss_module)  # from the collecting policy's loc and scale
                 if config.optim.lr_schedule == "adaptive":
                     # The batch's loc and scale are the collecting policy's, one version behind: the adaptive
                     # schedule measures this update's own step from the policy before it instead. (The
                     # importance ratio keeps the collecting policy's log-probabilities.)
                     with torch.no_grad():
                         data.update(actor.get_dist_params(data.select(*actor.in_keys).clone()).select(*DIST_PARAM_KEYS))
-                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config)
+                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload)
                 models.normalizer.update(data["observation"])
                 stats["time/learner_update_s"] = time.perf_counter() - start
                 connection.send(("update", (stats, actor.state_dict())))

@@ -18,9 +18,9 @@ import sys
 FORBIDDEN = ("mujoco", "dm_control", "pamp")
 
 _IMPORT_OURS = """
-from losses import AMPDiscriminator, PartialAMPLoss, ReferenceTransitions
-from transforms import AMPStateLayout, StateProjection
-import losses.amp, losses.reference_storage, transforms.state_projection
+from losses import AdvantageMixingPPOLoss, AMPDiscriminator, MultiObjectiveGAE, PartialAMPLoss, ReferenceTransitions
+from transforms import AMPStateLayout, RewardSplit, StateProjection
+import losses.advantage_mixing, losses.amp, losses.reference_storage, transforms.reward_split, transforms.state_projection
 """
 
 _ADDED_BY_OURS = f"""
@@ -50,6 +50,9 @@ discriminator.fit_normalizer(torch.randn(16, 2))
 td.set("reference", td.select("amp_state", ("next", "amp_state")).clone())
 out = PartialAMPLoss(discriminator)(td)
 assert out["loss_discriminator"].ndim == 0
+split = RewardSplit({{"rest": None, "arm": {{("terms", "reach"): 2.0}}}})
+td = split(TensorDict({{"reward": torch.ones(4, 1), "terms": {{"reach": torch.full((4, 1), 0.25)}}}}, [4]))
+assert torch.equal(td["objective_reward"], torch.tensor([[0.5, 0.5]]).expand(4, 2))
 print("ok")
 """
 
