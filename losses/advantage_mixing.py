@@ -88,18 +88,29 @@ class AdvantageMixingPPOLoss(ClipPPOLoss):
 
     ``action_groups[g]`` lists the action dimensions (last axis) of group ``g``, whose own objective
     is column ``g`` of the advantage and of the critic's value (``[..., num_groups]``, e.g. from
-    :class:`MultiObjectiveGAE`). With the per-objective advantages standardized (``normalize_advantage``:
-    each column over the minibatch), group ``g`` is weighted by ``A_g + beta * sum_{o != g} A_o`` and
-    its ratio is ``pi(a_g | s) / pi_behaviour(a_g | s)`` over its own dimensions. The surrogates of the
-    groups add up (so each group's gradient has the scale of plain PPO's); ``beta = 1`` weights every
-    group by the advantage of the summed reward.
+    :class:`MultiObjectiveGAE`); together the groups cover every action dimension. Group ``g`` is
+    weighted by ``A_g + beta * sum_{o != g} A_o`` and its ratio is ``pi(a_g | s) / pi_behaviour(a_g | s)``
+    over its own dimensions. The surrogates of the groups add up (so each group's gradient has the scale
+    of plain PPO's). With ``normalize_advantage`` (per minibatch) ``standardize`` says what is
+    standardized:
+
+    * ``"groups"`` (the default): the mixed advantages, each group's column. At ``beta = 1`` every group
+      is weighted by plain PPO's standardized advantage of the summed reward; at ``beta = 0`` by its own
+      objective's, standardized.
+    * ``"objectives"``: each objective's advantage before the mix. The objectives then weigh alike
+      whatever their reward scales: at ``beta = 1`` a group sees ``A_1 / std_1 + A_2 / std_2``, which
+      favours the objective of smaller spread over the summed reward (identical to ``"groups"`` at 0).
 
     The behaviour policy's per-group log-probabilities come from ``sample_group_log_prob``
     (``[..., num_groups]``; :meth:`group_log_prob` of the collecting policy's distribution parameters);
     where the input lacks it they are computed from the input's distribution parameters, which must
-    then be the collecting policy's. The critic loss and value clipping act on every column;
-    ``delay_actor``, ``max_importance_ratio`` and ``advantage_norm`` are not supported.
+    then be the collecting policy's (an on-policy batch). The critic loss and value clipping act on every
+    column (the loss is their mean: each objective's critic term weighs half of a one-value critic's with two
+    objectives); ``delay_actor``, ``max_importance_ratio`` and ``advantage_norm`` are not supported.
     """
+
+    #: What ``normalize_advantage`` standardizes (see the class docstring).
+    STANDARDIZE_MODES = ("groups", "objectives")
 
     @dataclasses.dataclass
     class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
@@ -110,13 +121,15 @@ class AdvantageMixingPPOLoss(ClipPPOLoss):
     default_keys = _AcceptedKeys
 
     def __init__(self, actor_network, critic_network, *, action_groups: Sequence[Sequence[int]],
-                 beta: float = 0.0, **kwargs) -> None:
+                 beta: float = 0.0, standardize: str = "groups", **kwargs) -> None:
         """``action_groups``: disjoint, non-empty lists of action dimensions, one per objective."""
+        if standardize not in self.STANDARDIZE_MODES:
+            raise ValueError(f"standardize={standardize!r}; valid: {list(self.STANDARDIZE_MODES)}")
         for unsupported in ("normalize_advantage_exclude_dims", "delay_actor", "max_importance_ratio", "advantage_norm"):
             if kwargs.get(unsupported) not in (None, False, ()):
                 raise ValueError(f"AdvantageMixingPPOLoss does not support {unsupported}={kwargs[unsupported]!r}")
             kwargs.pop(unsupported, None)
-        if kwargs.get("reduction", "mean") != "mean":
+        if kwargs.get("reduction") not in (None, "mean"):
             raise ValueError(f"AdvantageMixingPPOLoss needs reduction='mean', got {kwargs['reduction']!r}")
         groups = [[int(i) for i in group] for group in action_groups]
         flat = [i for group in groups for i in group]
@@ -126,6 +139,7 @@ class AdvantageMixingPPOLoss(ClipPPOLoss):
         # Standardize each objective's column on its own (TorchRL: the excluded dims keep separate statistics).
         super().__init__(actor_network, critic_network, normalize_advantage_exclude_dims=(-1,), **kwargs)
         self.action_groups = groups
+        self.standardize = standardize
         self.register_buffer("_beta", torch.zeros(()))
         self.set_beta(beta)
 
@@ -145,17 +159,18 @@ class AdvantageMixingPPOLoss(ClipPPOLoss):
             raise ValueError(f"beta={beta!r} must be a number in [0, 1]")
         self._beta.fill_(float(beta))
 
-    def mixing_matrix(self) -> torch.Tensor:
-        """``M[g, o]``: the weight of objective ``o``'s standardized advantage in group ``g``'s."""
-        eye = torch.eye(self.num_groups, device=self._beta.device)
-        return eye + self._beta * (1.0 - eye)
+    def mixing_matrix(self, device: torch.device | str | None = None) -> torch.Tensor:
+        """``M[g, o]``: the weight of objective ``o``'s advantage in group ``g``'s."""
+        eye = torch.eye(self.num_groups, device=device)
+        return eye + self._beta.to(eye.device) * (1.0 - eye)
 
     def group_log_prob(self, distribution: D.Distribution, action: torch.Tensor) -> torch.Tensor:
         """Per-group log-probabilities ``[..., num_groups]`` of ``action`` (up to action-only terms)."""
         per_dimension = per_dimension_log_prob(distribution, action)
-        if max(max(group) for group in self.action_groups) >= per_dimension.shape[-1]:
-            raise ValueError(f"action_groups={self.action_groups} name dimensions past the action's "
-                             f"{per_dimension.shape[-1]}")
+        covered = sorted(i for group in self.action_groups for i in group)
+        if covered != list(range(per_dimension.shape[-1])):
+            raise ValueError(f"action_groups={self.action_groups} must cover the action's dimensions "
+                             f"0..{per_dimension.shape[-1] - 1} exactly (a dimension in no group gets no gradient)")
         return torch.stack([per_dimension[..., group].sum(-1) for group in self.action_groups], dim=-1)
 
     def behaviour_group_log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -169,9 +184,13 @@ class AdvantageMixingPPOLoss(ClipPPOLoss):
         if advantage.shape[-1] != self.num_groups:
             raise ValueError(f"AdvantageMixingPPOLoss: the advantage {self.tensor_keys.advantage!r} has shape "
                              f"{tuple(advantage.shape)}; its last dimension must be the {self.num_groups} objectives")
-        advantage = super()._maybe_normalize_advantage(advantage, tensordict, update_norm=update_norm)
+        mixing = self.mixing_matrix(advantage.device).to(advantage.dtype)
+        if self.standardize == "objectives":
+            advantage = super()._maybe_normalize_advantage(advantage, tensordict, update_norm=update_norm) @ mixing.T
+        else:
+            advantage = super()._maybe_normalize_advantage(advantage @ mixing.T, tensordict, update_norm=update_norm)
         # x num_groups: ClipPPOLoss averages the objective over groups too; the groups' surrogates should add.
-        return advantage @ self.mixing_matrix().T * self.num_groups
+        return advantage * self.num_groups
 
     def _log_weight(self, tensordict: TensorDictBase, adv_shape: torch.Size):
         # Before the current policy runs: it writes its own distribution parameters into the tensordict.

@@ -308,6 +308,7 @@ class AdvantageMixingSection:
     arm_terms: tuple[str, ...]  # reward terms (pamp.tasks.locomotion.LOCOMOTION_REWARD_WEIGHTS) of the arm objective
     beta: tuple[float, float]
     iterations: tuple[int, int]
+    standardize: str  # AdvantageMixingPPOLoss's: "groups" (beta 1 = plain PPO's advantage) or "objectives"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.arm_terms) - set(LOCOMOTION_REWARD_WEIGHTS))
@@ -321,6 +322,9 @@ class AdvantageMixingSection:
         first, last = self.iterations
         if not 0 <= first <= last:
             raise ValueError(f"loss.advantage_mixing.iterations={list(self.iterations)} must be 0 <= first <= last")
+        if self.standardize not in AdvantageMixingPPOLoss.STANDARDIZE_MODES:
+            raise ValueError(f"loss.advantage_mixing.standardize={self.standardize!r}; "
+                             f"valid: {list(AdvantageMixingPPOLoss.STANDARDIZE_MODES)}")
 
     @property
     def enabled(self) -> bool:
@@ -501,13 +505,17 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
-    "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0]}},  # before session 13
+    # Before session 13: no advantage mixing.
+    "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"}},
 }
 
 
 def with_legacy_defaults(saved: dict[str, Any]) -> dict[str, Any]:
     """A checkpoint's config with the settings it predates filled in as it actually ran."""
     filled = copy.deepcopy(dict(saved))
+    mixing = filled.get("loss", {}).get("advantage_mixing")
+    if mixing is not None and "standardize" not in mixing:
+        mixing["standardize"] = "objectives"  # the first mixing runs (session 13, v33-v35) standardized objectives
     for section, defaults in LEGACY_DEFAULTS.items():
         filled.setdefault(section, {})
         for key, value in defaults.items():
@@ -604,11 +612,24 @@ MIXING_ACTION_GROUPS: tuple[tuple[int, ...], tuple[int, ...]] = (
 
 
 def objective_reward_split(config: ReferenceTrainConfig) -> RewardSplit:
-    """The env reward split into locomotion (the rest) and the arm's terms, with the task's own weights."""
+    """The env's weighted reward terms in two columns, the arm's terms and the rest, with the task's own weights.
+
+    Both columns are explicit sums (the task's reward is dt * sum_i w_i term_i), so they add up to the reward
+    before ``only_positive_rewards`` clips it: the mixing loss reads only the columns. The arm's share of the
+    joint regularizers (action rate, torque, joint velocity) stays in the locomotion column, which holds
+    every term but the ``arm_terms``.
+    """
     weights = config.task.locomotion_config(config.env.episode_length).reward_weights
-    arm = {("reward_terms", name): weights[name] * pamp_physics.CONTROL_TIMESTEP  # the task's reward is dt * sum
-           for name in config.loss.advantage_mixing.arm_terms}
-    return RewardSplit(dict(zip(MIXING_OBJECTIVES, (None, arm))), out_key=OBJECTIVE_REWARD_KEY)
+    arm_terms = config.loss.advantage_mixing.arm_terms
+    unweighted = [name for name in arm_terms if weights[name] == 0]
+    if unweighted:
+        raise ValueError(f"loss.advantage_mixing.arm_terms {unweighted} have reward weight 0: the arm objective "
+                         f"would be all zeros")
+    columns = {"locomotion": [name for name, weight in weights.items() if weight != 0 and name not in arm_terms],
+               "arm": list(arm_terms)}
+    return RewardSplit({objective: {("reward_terms", name): weights[name] * pamp_physics.CONTROL_TIMESTEP
+                                    for name in columns[objective]} for objective in MIXING_OBJECTIVES},
+                       out_key=OBJECTIVE_REWARD_KEY)
 
 
 def value_size(config: ReferenceTrainConfig) -> int:
@@ -986,7 +1007,8 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
                                       average_gae=False)
         advantage.set_keys(reward=OBJECTIVE_REWARD_KEY)
         loss_module = AdvantageMixingPPOLoss(actor, critic, action_groups=MIXING_ACTION_GROUPS,
-                                             beta=loss_cfg.advantage_mixing.beta_at(0), **settings)
+                                             beta=loss_cfg.advantage_mixing.beta_at(0),
+                                             standardize=loss_cfg.advantage_mixing.standardize, **settings)
     else:
         advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
         loss_module = ClipPPOLoss(actor, critic, **settings)
@@ -1281,6 +1303,22 @@ class LearnerProcess:
             self._connection.close()
 
 
+def overlapped_update_batch(data: TensorDictBase, actor: ProbabilisticTensorDictSequential, loss_module: ClipPPOLoss,
+                            config: ReferenceTrainConfig) -> TensorDictBase:
+    """A batch collected one policy version behind, ready for :func:`ppo_update` in the learner process (in place).
+
+    Under advantage mixing the collecting policy's per-group log-probabilities come first, from the batch's
+    ``loc`` and ``scale``. Then, under the adaptive learning rate, those are replaced by the current policy's:
+    the schedule measures this update's own step from the policy before it (the importance ratio keeps the
+    collecting policy's log-probabilities).
+    """
+    add_behaviour_group_log_prob(data, loss_module)
+    if config.optim.lr_schedule == "adaptive":
+        with torch.no_grad():
+            data.update(actor.get_dist_params(data.select(*actor.in_keys).clone()).select(*DIST_PARAM_KEYS))
+    return data
+
+
 def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_size: int,
                     action_low: list[float], action_high: list[float]) -> None:
     """:class:`LearnerProcess`'s worker: answers ``load``, ``buffer``, ``update``, ``state`` and ``close`` requests."""
@@ -1312,14 +1350,7 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
                 connection.send(("buffer", None))
             elif command == "update":
                 start = time.perf_counter()
-                data = buffer.clone()  # GAE writes into the batch; the buffer is refilled while this update runs
-                add_behaviour_group_log_prob(data, loss_module)  # from the collecting policy's loc and scale
-                if config.optim.lr_schedule == "adaptive":
-                    # The batch's loc and scale are the collecting policy's, one version behind: the adaptive
-                    # schedule measures this update's own step from the policy before it instead. (The
-                    # importance ratio keeps the collecting policy's log-probabilities.)
-                    with torch.no_grad():
-                        data.update(actor.get_dist_params(data.select(*actor.in_keys).clone()).select(*DIST_PARAM_KEYS))
+                data = overlapped_update_batch(buffer.clone(), actor, loss_module, config)  # the buffer refills meanwhile
                 stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload)
                 models.normalizer.update(data["observation"])
                 stats["time/learner_update_s"] = time.perf_counter() - start

@@ -25,6 +25,7 @@ from tests.test_train_reference import SMOKE_CONFIG, smoke_config
 GROUPS = train_reference.MIXING_ACTION_GROUPS
 MIXING = {"loss.advantage_mixing.arm_terms": ["track_ee_pos", "track_ee_ori"],
           "loss.advantage_mixing.beta": [0.0, 1.0], "loss.advantage_mixing.iterations": [0, 2]}
+ARM_TERMS = MIXING["loss.advantage_mixing.arm_terms"]
 
 
 def _models(value_size: int = 2) -> _common.PPOModels:
@@ -76,20 +77,47 @@ def test_group_log_weights_add_up_to_the_single_ratio_and_kl():
     torch.testing.assert_close(loss._log_weight(stored, batch.shape)[0], log_weight)
 
 
-def test_on_policy_objective_is_the_sum_of_the_mixed_standardized_advantages():
+def _standardized(x: torch.Tensor) -> torch.Tensor:
+    return (x - x.mean(0)) / x.std(0)  # TorchRL's: the unbiased std
+
+
+MIXING_03 = torch.tensor([[1.0, 0.3], [0.3, 1.0]])
+
+
+def test_on_policy_objective_is_the_sum_of_the_groups_mixed_advantages():
     models = _models()
     batch = _collected_batch(models)
-    with torch.no_grad():  # on-policy: the batch's log-probabilities are the current actor's
+    with torch.no_grad():  # on-policy: the batch's log-probabilities are the current actor's, the ratios 1
         batch.update(models.actor.get_dist_params(batch.clone()).select("loc", "scale"))
     advantage = torch.randn(256, 2) * torch.tensor([3.0, 0.5]) + torch.tensor([1.0, -2.0])
     batch["advantage"], batch["value_target"] = advantage, torch.randn(256, 2)
-    loss = _loss(models, beta=0.3, normalize_advantage=True)
-    standardized = (advantage - advantage.mean(0)) / advantage.std(0, unbiased=False)
-    mixing = torch.tensor([[1.0, 0.3], [0.3, 1.0]])
-    expected = -(standardized @ mixing.T).sum(-1).mean()  # the groups' surrogates add, ratio 1
-    out = loss(batch)
-    torch.testing.assert_close(out["loss_objective"], expected, atol=1e-4, rtol=1e-4)
+    expected = -(advantage @ MIXING_03.T).sum(-1).mean()  # the groups' surrogates add up
+    out = _loss(models, beta=0.3, normalize_advantage=False)(batch)
+    torch.testing.assert_close(out["loss_objective"], expected, atol=1e-4, rtol=1e-5)
+    assert expected.abs() > 0.5  # not a comparison of two zeros
     assert out["explained_variance"].shape == (2,) and out["ESS"].shape == (2,)
+
+
+@pytest.mark.parametrize("standardize", ["groups", "objectives"])
+def test_standardize_modes(standardize):
+    models = _models()
+    advantage = torch.randn(256, 2) * torch.tensor([3.0, 0.5]) + torch.tensor([1.0, -2.0])
+    loss = _loss(models, beta=0.3, normalize_advantage=True, standardize=standardize)
+    mixed = loss._maybe_normalize_advantage(advantage, TensorDict({}, [256]), update_norm=False) / loss.num_groups
+    expected = (_standardized(advantage @ MIXING_03.T) if standardize == "groups"
+                else _standardized(advantage) @ MIXING_03.T)
+    torch.testing.assert_close(mixed, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_beta_one_weights_every_group_by_the_summed_rewards_advantage():
+    """standardize="groups" at beta 1: each group's weight is plain PPO's standardized advantage of the sum."""
+    models = _models()
+    loss = _loss(models, beta=1.0, normalize_advantage=True)
+    advantage = torch.randn(512, 2) * torch.tensor([4.0, 0.3])
+    batch = TensorDict({}, [512])
+    mixed = loss._maybe_normalize_advantage(advantage, batch, update_norm=False) / loss.num_groups
+    plain = _standardized(advantage.sum(-1, keepdim=True))
+    torch.testing.assert_close(mixed, plain.expand(512, 2), atol=1e-5, rtol=1e-5)
 
 
 def _leg_gradient(models: _common.PPOModels, batch: TensorDict, beta: float) -> torch.Tensor:
@@ -149,17 +177,23 @@ def test_reward_split_on_the_stage1_env_adds_up_to_its_reward():
     nxt = rollout["next"]
     split = nxt[train_reference.OBJECTIVE_REWARD_KEY]
     assert split.shape == (2, 40, 2)
-    torch.testing.assert_close(split.sum(-1, keepdim=True), nxt["reward"], atol=1e-5, rtol=0)
     weights = config.task.locomotion_config(config.env.episode_length).reward_weights
-    arm = sum(weights[name] * pamp_physics.CONTROL_TIMESTEP * nxt["reward_terms", name]
-              for name in ("track_ee_pos", "track_ee_ori"))
-    torch.testing.assert_close(split[..., 1:], arm, atol=1e-5, rtol=0)
-    assert split[..., 1].abs().sum() > 0 and split[..., 0].abs().sum() > 0
+    dt = pamp_physics.CONTROL_TIMESTEP
+    columns = [sum(weights[name] * dt * nxt["reward_terms", name] for name in weights if (name in ARM_TERMS) == arm)
+               for arm in (False, True)]
+    torch.testing.assert_close(split, torch.cat(columns, -1), atol=1e-5, rtol=0)
+    # The columns add up to the reward wherever the env did not clip it at zero (only_positive_rewards)...
+    total = split.sum(-1, keepdim=True)
+    unclipped = total > 0
+    assert unclipped.any() and split[..., 1].abs().sum() > 0
+    torch.testing.assert_close(total[unclipped], nxt["reward"][unclipped], atol=1e-5, rtol=0)
+    # ... and where it did, the locomotion column keeps its own (negative) terms instead of minus the arm's.
+    assert torch.all(nxt["reward"][~unclipped] == 0)
 
 
 @pytest.mark.parametrize("objectives, match", [
     ({"all": None}, "at least two"),
-    ({"a": None, "b": None}, "exactly one"),
+    ({"a": None, "b": None}, "at most one"),
     ({"a": None, "b": {"x": math.nan}}, "coefficient nan"),
     ({"a": None, "b": {"x": 1.0}, "c": {"x": 2.0}}, "term 'x' is in objectives 'b' and 'c'"),
     ({"a": None, "b": {}}, "objective 'b' needs a non-empty mapping"),
@@ -177,12 +211,20 @@ def test_advantage_mixing_refuses_bad_input():
         _loss(models, beta=1.5)
     with pytest.raises(ValueError, match="delay_actor"):
         _loss(models, beta=0.0, delay_actor=True)
+    with pytest.raises(ValueError, match="standardize='batch'"):
+        _loss(models, beta=0.0, standardize="batch")
+    uncovered = AdvantageMixingPPOLoss(models.actor, models.critic, action_groups=[range(12), range(12, 18)])
+    with pytest.raises(ValueError, match=r"must cover the action's dimensions 0\.\.18 exactly"):
+        uncovered.behaviour_group_log_prob(_collected_batch(models))
     batch = _collected_batch(models)
     batch["advantage"], batch["value_target"] = torch.randn(256, 3), torch.randn(256, 2)
     with pytest.raises(ValueError, match=r"shape \(256, 3\)"):
         _loss(models, beta=0.0)(batch)
     with pytest.raises(ValueError, match="unknown terms \\['track_ee'\\]"):
         smoke_config(Path("unused"), **{"loss.advantage_mixing.arm_terms": ["track_ee"]})
+    unweighted = smoke_config(Path("unused"), **MIXING, **{"task.reward_weight_overrides": {"track_ee_ori": 0.0}})
+    with pytest.raises(ValueError, match=r"arm_terms \['track_ee_ori'\] have reward weight 0"):
+        train_reference.objective_reward_split(unweighted)
 
 
 @pytest.fixture(scope="module")
@@ -212,11 +254,12 @@ def test_mixing_run_logs_each_objective_and_resumes_exactly(mixing_run, tmp_path
 
 def test_overlapped_mixing_run_resumes_exactly(tmp_path):
     """The learner process computes the behaviour group log-probabilities before it replaces loc and scale."""
-    from tests.test_train_reference import assert_same_training_state
+    from tests.test_train_reference import assert_same_training_state, read_scalar
 
     overrides = {**MIXING, "collector.overlap_update": True, "collector.total_frames": 128,
                  "optim.lr_schedule": "adaptive"}
     train_reference.train(smoke_config(tmp_path / "overlap", **overrides), config_source="overlap mixing")
+    assert [v for _, v in read_scalar(tmp_path / "overlap", "loss/advantage_mixing_beta")] == [0.0, 0.5, 1.0, 1.0]
     checkpoints = tmp_path / "overlap" / "checkpoints"
     resumed = train_reference.main(["--resume", str(checkpoints / "iteration_000002.pt"),
                                     "--output-dir", str(tmp_path / "resumed")])
@@ -246,3 +289,16 @@ def test_init_from_a_one_value_critic_widens_its_head(mixing_run, tmp_path, monk
     # A two-value critic does not narrow back into a one-value run.
     with pytest.raises(ValueError, match=r"init_from .*latest\.pt: critic entry .* cannot become"):
         train_reference.train(smoke_config(tmp_path / "narrow"), init_from=mixing_run / "checkpoints" / "latest.pt")
+
+
+def test_the_overlapped_learner_takes_the_collecting_policys_group_log_probs():
+    """``overlapped_update_batch``: group log-probabilities from the collected loc/scale, then the current policy's."""
+    models = _models()
+    batch = _collected_batch(models)  # loc and scale of the collecting policy; the actor has moved since
+    config = smoke_config(Path("unused"), **MIXING, **{"optim.lr_schedule": "adaptive"})
+    loss = _loss(models, beta=0.0)
+    expected = loss.behaviour_group_log_prob(batch)
+    prepared = train_reference.overlapped_update_batch(batch.clone(), models.actor, loss, config)
+    torch.testing.assert_close(prepared["sample_group_log_prob"], expected)
+    current = models.actor.get_dist_params(batch.select("observation").clone())
+    assert torch.equal(prepared["loc"], current["loc"]) and not torch.equal(prepared["loc"], batch["loc"])

@@ -29,10 +29,12 @@ class RewardSplit(Transform):
 
     ``objectives`` maps each objective's name to ``{term key: coefficient}`` (the column is
     ``sum_k coefficient_k * term_k``, each term an entry with a trailing dimension of 1 beside the
-    reward), except for exactly one objective mapped to ``None``: the remainder, ``reward`` minus the
-    other columns. The coefficients are the env's own weights of those terms in its reward (times its
-    time step where the env scales by it), so that the split is the env's reward, not a second copy
-    of its definition.
+    reward); at most one objective may map to ``None``: the remainder, ``reward`` minus the other
+    columns. The coefficients are the env's own weights of those terms in its reward (times its time
+    step where the env scales by it). With a remainder the columns add up to the env's reward whatever
+    else the env does to it; with every objective explicit they add up to the weighted sum of the
+    terms, before any clipping of the reward (a clip at zero would otherwise hand the remainder minus
+    the other columns on the clipped steps).
 
     Inside a :class:`~torchrl.envs.TransformedEnv` the split is an observation of the next step
     (zeros at reset, as :class:`~torchrl.envs.RewardSum` does for its running sum); called on a
@@ -50,9 +52,9 @@ class RewardSplit(Transform):
         if not isinstance(objectives, Mapping) or len(objectives) < 2:
             raise ValueError(f"RewardSplit needs a mapping of at least two objectives, got {objectives!r}")
         remainders = [name for name, terms in objectives.items() if terms is None]
-        if len(remainders) != 1:
-            raise ValueError(f"RewardSplit: exactly one objective takes the rest of the reward (maps to None); "
-                             f"got {remainders or 'none'} of {list(objectives)}")
+        if len(remainders) > 1:
+            raise ValueError(f"RewardSplit: at most one objective takes the rest of the reward (maps to None); "
+                             f"got {remainders} of {list(objectives)}")
         self._objectives: dict[str, dict[NestedKey, float] | None] = {}
         seen: dict[NestedKey, str] = {}
         for name, terms in objectives.items():
@@ -89,8 +91,8 @@ class RewardSplit(Transform):
             name: sum(coefficient * tensordict.get(key) for key, coefficient in terms.items())
             for name, terms in self._objectives.items() if terms is not None
         }
-        (remainder,) = [name for name, terms in self._objectives.items() if terms is None]
-        columns[remainder] = reward - sum(columns.values())
+        for name in (name for name, terms in self._objectives.items() if terms is None):
+            columns[name] = reward - sum(columns.values())
         return torch.cat([columns[name].to(reward.dtype) for name in self._objectives], dim=-1)
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
