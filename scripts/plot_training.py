@@ -1,6 +1,9 @@
-"""Plots a training run's CSV logs (TorchRL ``CSVLogger`` layout) as one PNG of curves.
+"""Plots a training run's CSV logs (TorchRL ``CSVLogger`` layout) as one PNG of curves, or compares runs.
 
-Run: ``python scripts/plot_training.py runs/reference/logs/reference --out checkpoints/reference/training_curves.png``
+Run: ``python scripts/plot_training.py runs/reference/logs/reference --out checkpoints/reference/training_curves.png``;
+several runs, one panel per scalar, one line per run, against env steps:
+``python scripts/plot_training.py --compare v33=runs/reference_v33/logs/reference v35=runs/reference_v35/logs/reference
+--scalars train/metrics/ee_pos_error train/metrics/lin_vel_error --out compare.png``
 """
 
 from __future__ import annotations
@@ -71,14 +74,70 @@ def plot_training_curves(log_dir: pathlib.Path, out: pathlib.Path, smooth_window
     return out
 
 
+def plot_run_comparison(log_dirs: dict[str, pathlib.Path], scalars: list[str], out: pathlib.Path,
+                        smooth_window: int = 50) -> pathlib.Path:
+    """One panel per scalar of ``scalars``, one line per run of ``log_dirs`` (label -> experiment dir), to ``out``."""
+    out = pathlib.Path(out)
+    if not log_dirs or not scalars:
+        raise ValueError(f"need at least one run and one scalar, got runs {list(log_dirs)} and scalars {scalars}")
+    if smooth_window < 1:
+        raise ValueError(f"smooth_window={smooth_window} must be >= 1")
+    for label, log_dir in log_dirs.items():
+        if not (pathlib.Path(log_dir) / "scalars").is_dir():
+            raise FileNotFoundError(f"run {label!r}: {log_dir} has no scalars/ directory")
+    columns = min(3, len(scalars))
+    rows = -(-len(scalars) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(5 * columns, 3.6 * rows), squeeze=False)
+    for ax, name in zip(axes.ravel(), scalars):
+        found = False
+        for label, log_dir in log_dirs.items():
+            series = read_scalar(pathlib.Path(log_dir), name)
+            if series is None:
+                continue
+            found = True
+            steps, values = series
+            ax.plot(steps / 1e6, smooth(values, smooth_window), label=label)
+        if not found:
+            raise KeyError(f"scalar {name!r} is in none of the runs {list(log_dirs)}")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("env steps (M)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(scalars):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _labelled_dir(text: str) -> tuple[str, pathlib.Path]:
+    label, sep, path = text.partition("=")
+    if not sep or not label or not path:
+        raise argparse.ArgumentTypeError(f"{text!r}: give LABEL=LOG_DIR")
+    return label, pathlib.Path(path)
+
+
 def main() -> None:
-    """Writes the curves PNG."""
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("log_dir", type=pathlib.Path, help="the logger's experiment directory (holds scalars/)")
+    """Writes the curves PNG (one run) or the comparison PNG (``--compare``)."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("log_dir", type=pathlib.Path, nargs="?", help="the logger's experiment directory (holds scalars/)")
+    parser.add_argument("--compare", type=_labelled_dir, nargs="+", metavar="LABEL=LOG_DIR",
+                        help="runs to compare (instead of log_dir)")
+    parser.add_argument("--scalars", nargs="+", help="with --compare: the scalars to plot (e.g. train/metrics/ee_pos_error)")
     parser.add_argument("--out", type=pathlib.Path, required=True)
-    parser.add_argument("--smooth", type=int, default=10, help="moving-average window (iterations)")
+    parser.add_argument("--smooth", type=int, default=None, help="moving-average window (iterations; 10, 50 with --compare)")
     args = parser.parse_args()
-    print(f"wrote {plot_training_curves(args.log_dir, args.out, args.smooth)}")
+    if (args.log_dir is None) == (args.compare is None):
+        parser.error("give either log_dir or --compare")
+    if args.compare is not None:
+        if not args.scalars:
+            parser.error("--compare needs --scalars")
+        written = plot_run_comparison(dict(args.compare), args.scalars, args.out, args.smooth or 50)
+    else:
+        written = plot_training_curves(args.log_dir, args.out, args.smooth or 10)
+    print(f"wrote {written}")
 
 
 if __name__ == "__main__":
