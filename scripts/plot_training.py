@@ -90,13 +90,14 @@ def plot_run_comparison(log_dirs: dict[str, pathlib.Path], scalars: list[str], o
     fig, axes = plt.subplots(rows, columns, figsize=(5 * columns, 3.6 * rows), squeeze=False)
     for ax, name in zip(axes.ravel(), scalars):
         found = False
-        for label, log_dir in log_dirs.items():
+        for index, (label, log_dir) in enumerate(log_dirs.items()):
             series = read_scalar(pathlib.Path(log_dir), name)
             if series is None:
                 continue
             found = True
             steps, values = series
-            ax.plot(steps / 1e6, smooth(values, smooth_window), label=label)
+            # One colour per run in every panel, also where a run lacks the scalar.
+            ax.plot(steps / 1e6, smooth(values, smooth_window), label=label, color=f"C{index % 10}")
         if not found:
             raise KeyError(f"scalar {name!r} is in none of the runs {list(log_dirs)}")
         ax.set_title(name, fontsize=9)
