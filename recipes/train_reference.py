@@ -24,7 +24,10 @@ normalization). With ``collector.overlap_update = true`` the update runs in a wo
 normalizer from before that update; every batch but a segment's first is then one policy version
 stale, which PPO's importance ratio accounts for (each frame stores the log-probability of the
 weights that acted), and the run stays deterministic: the worker has its own torch RNG and the
-weights change only between batches.
+weights change only between batches. With ``[loss.advantage_mixing]`` arm terms the env also writes the
+reward in a locomotion and an arm column (``transforms.RewardSplit``), the critic estimates both, and
+``losses.AdvantageMixingPPOLoss`` (a ``ClipPPOLoss``) clips the legs' and the arm's ratios separately
+with mixed advantages (``losses.MultiObjectiveGAE``); off by default (the paper's PPO).
 
 Checkpoints (``OUTPUT/checkpoints/iteration_NNNNNN.pt`` and ``latest.pt``) are written every
 ``checkpoint.interval_iterations``, at the end, and on SIGINT/SIGTERM (after the current
@@ -62,7 +65,6 @@ from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import Bounded
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
-from transforms.reward_split import RewardSplit
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -107,6 +109,7 @@ from recipes._common import (
     set_swing_lift,
     widen_value_head,
 )
+from transforms.reward_split import RewardSplit
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "config_reference.toml"
 TERRAINS = ("rough", "flat")
@@ -299,8 +302,8 @@ class AdvantageMixingSection:
     """Advantage mixing (:class:`losses.AdvantageMixingPPOLoss`): the arm's reward terms as their own objective.
 
     With ``arm_terms`` empty (the paper's PPO) the recipe trains one ``ClipPPOLoss`` ratio on the summed
-    reward. Otherwise the critic estimates two values (locomotion: the rest of the reward; arm: these
-    terms), the legs' actions are weighted by the locomotion advantage plus beta times the arm's, the arm's
+    reward. Otherwise the critic estimates two values (arm: these terms; locomotion: every other weighted
+    term, see :func:`objective_reward_split`), the legs' actions are weighted by the locomotion advantage plus beta times the arm's, the arm's
     and gripper's actions the other way round, and beta rises linearly from ``beta[0]`` to ``beta[1]``
     between the PPO iterations ``iterations`` (a function of the iteration, so resumes stay exact).
     """
