@@ -380,6 +380,7 @@ class OptimSection:
     desired_kl: float  # target KL of the adaptive schedule
     adam_eps: float
     max_grad_norm: float
+    adaptive_lr_bounds: tuple[float, float]  # the adaptive schedule's lowest and highest lr (rsl_rl: 1e-5, 1e-2)
 
     def __post_init__(self) -> None:
         if not (self.lr > 0 and self.adam_eps > 0 and self.max_grad_norm > 0 and self.desired_kl > 0):
@@ -387,10 +388,13 @@ class OptimSection:
                              f"desired_kl={self.desired_kl} must be positive")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"optim.lr_schedule={self.lr_schedule!r}; valid: {list(LR_SCHEDULES)}")
+        low, high = self.adaptive_lr_bounds
+        if not 0 < low <= high:
+            raise ValueError(f"optim.adaptive_lr_bounds={list(self.adaptive_lr_bounds)} must satisfy 0 < low <= high")
 
 
 LR_SCHEDULES = ("fixed", "adaptive")
-#: Bounds of the adaptive learning rate (rsl_rl's PPO).
+#: Bounds of the adaptive learning rate (rsl_rl's PPO): ``[optim] adaptive_lr_bounds`` of configs before session 13.
 ADAPTIVE_LR_BOUNDS = (1.0e-5, 1.0e-2)
 
 
@@ -411,16 +415,18 @@ def gaussian_kl(minibatch: TensorDictBase, actor: ProbabilisticTensorDictSequent
         return kl.sum(-1).mean().item()
 
 
-def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float) -> float:
-    """rsl_rl's schedule: lr / 1.5 when the KL exceeds 2x its target, x 1.5 below half of it; returns the lr.
+def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
+                        bounds: tuple[float, float] = ADAPTIVE_LR_BOUNDS) -> float:
+    """rsl_rl's schedule: lr / 1.5 when the KL exceeds 2x its target, x 1.5 below half of it, within
+    ``bounds``; returns the lr.
 
     The lr lives in the optimizer's param groups, so checkpoints (and resumes) carry it.
     """
     lr = optimizer.param_groups[0]["lr"]
     if kl > 2.0 * desired_kl:
-        lr = max(lr / 1.5, ADAPTIVE_LR_BOUNDS[0])
+        lr = max(lr / 1.5, bounds[0])
     elif 0.0 <= kl < 0.5 * desired_kl:
-        lr = min(lr * 1.5, ADAPTIVE_LR_BOUNDS[1])
+        lr = min(lr * 1.5, bounds[1])
     for group in optimizer.param_groups:
         group["lr"] = lr
     return lr
@@ -507,7 +513,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
-    "optim": {"lr_schedule": "fixed", "desired_kl": 0.01},
+    "optim": {"lr_schedule": "fixed", "desired_kl": 0.01, "adaptive_lr_bounds": list(ADAPTIVE_LR_BOUNDS)},
     # Before session 13: no advantage mixing.
     "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"}},
 }
@@ -1072,7 +1078,8 @@ def ppo_step(
     if config.optim.lr_schedule == "adaptive":
         # rsl_rl's order: the KL of the current policy from the collecting one sets this step's lr.
         stats["optim/kl_gaussian"] = gaussian_kl(minibatch, loss_module.actor_network)
-        adapt_learning_rate(optimizer, stats["optim/kl_gaussian"], config.optim.desired_kl)
+        adapt_learning_rate(optimizer, stats["optim/kl_gaussian"], config.optim.desired_kl,
+                            config.optim.adaptive_lr_bounds)
     with loss_context():
         losses = loss_module(minibatch)
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]

@@ -233,8 +233,15 @@ def test_adaptive_learning_rate_follows_the_kl():
     for _ in range(50):
         train_reference.adapt_learning_rate(optimizer, kl=1.0, desired_kl=0.01)
     assert optimizer.param_groups[0]["lr"] == train_reference.ADAPTIVE_LR_BOUNDS[0]
+    # A lower floor lets the lr follow the KL further down.
+    for _ in range(50):
+        train_reference.adapt_learning_rate(optimizer, kl=1.0, desired_kl=0.01, bounds=(1e-6, 1e-2))
+    assert optimizer.param_groups[0]["lr"] == 1e-6
+    settings = dict(lr=1e-4, desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0, adaptive_lr_bounds=(1e-5, 1e-2))
     with pytest.raises(ValueError, match="lr_schedule='cosine'"):
-        train_reference.OptimSection(lr=1e-4, lr_schedule="cosine", desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0)
+        train_reference.OptimSection(lr_schedule="cosine", **settings)
+    with pytest.raises(ValueError, match=r"adaptive_lr_bounds=\[0.001, 1e-05\]"):
+        train_reference.OptimSection(lr_schedule="adaptive", **{**settings, "adaptive_lr_bounds": (1e-3, 1e-5)})
 
 
 def test_session1_checkpoint_resumes_only_with_its_own_config():
