@@ -824,15 +824,10 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                 actor_state.update({name: value for name, value in actor.state_dict().items()
                                     if name.endswith(ACTION_STD_PARAMETER)})
             actor.load_state_dict(actor_state)
-            critic_state = state["critic"]
-            if any(critic_state[name].shape != value.shape for name, value in critic.state_dict().items()
-                   if name in critic_state):
-                # A one-value source critic under advantage mixing: its head widens to one value per objective.
-                try:
-                    critic_state = widen_value_head(critic_state, critic.state_dict())
-                except ValueError as err:
-                    raise ValueError(f"init_from {initial.provenance['path']}: {err}") from None
-            critic.load_state_dict(critic_state)
+            try:  # a one-value source critic under advantage mixing widens to one value per objective
+                critic.load_state_dict(widen_value_head(state["critic"], critic.state_dict()))
+            except ValueError as err:
+                raise ValueError(f"init_from {initial.provenance['path']}: {err}") from None
             normalizer.load_state_dict(state["normalizer"])
             collector.update_policy_weights_()
             initialized_from = initial.provenance

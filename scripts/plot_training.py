@@ -63,10 +63,18 @@ def plot_training_curves(log_dir: pathlib.Path, out: pathlib.Path, smooth_window
                 continue
             steps, values = series
             ax.plot(steps / 1e6, smooth(values, smooth_window), label=name.split("/")[-1])
-        ax.set_title(title)
-        ax.set_xlabel("env steps (M)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _style_panel(ax, title)
+    return _save_figure(fig, out)
+
+
+def _style_panel(ax: plt.Axes, title: str, fontsize: float | None = None) -> None:
+    ax.set_title(title, fontsize=fontsize)
+    ax.set_xlabel("env steps (M)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def _save_figure(fig: plt.Figure, out: pathlib.Path) -> pathlib.Path:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
@@ -100,17 +108,10 @@ def plot_run_comparison(log_dirs: dict[str, pathlib.Path], scalars: list[str], o
             ax.plot(steps / 1e6, smooth(values, smooth_window), label=label, color=f"C{index % 10}")
         if not found:
             raise KeyError(f"scalar {name!r} is in none of the runs {list(log_dirs)}")
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("env steps (M)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _style_panel(ax, name, fontsize=9)
     for ax in axes.ravel()[len(scalars):]:
         ax.set_visible(False)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save_figure(fig, out)
 
 
 def _labelled_dir(text: str) -> tuple[str, pathlib.Path]:

@@ -20,7 +20,7 @@ from pamp.robots import layout
 from recipes import _common, train_reference
 from transforms import RewardSplit
 
-from tests.test_train_reference import SMOKE_CONFIG, smoke_config
+from tests.test_train_reference import SMOKE_CONFIG, assert_same_training_state, read_scalar, smoke_config
 
 GROUPS = train_reference.MIXING_ACTION_GROUPS
 MIXING = {"loss.advantage_mixing.arm_terms": ["track_ee_pos", "track_ee_ori"],
@@ -236,8 +236,6 @@ def mixing_run(tmp_path_factory) -> Path:
 
 
 def test_mixing_run_logs_each_objective_and_resumes_exactly(mixing_run, tmp_path):
-    from tests.test_train_reference import assert_same_training_state, read_scalar
-
     assert [v for _, v in read_scalar(mixing_run, "loss/advantage_mixing_beta")] == [0.0, 0.5, 1.0]
     for name in train_reference.MIXING_OBJECTIVES:
         for scalar in ("loss/explained_variance", "train/advantage_std", "train/objective_reward"):
@@ -254,8 +252,6 @@ def test_mixing_run_logs_each_objective_and_resumes_exactly(mixing_run, tmp_path
 
 def test_overlapped_mixing_run_resumes_exactly(tmp_path):
     """The learner process computes the behaviour group log-probabilities before it replaces loc and scale."""
-    from tests.test_train_reference import assert_same_training_state, read_scalar
-
     overrides = {**MIXING, "collector.overlap_update": True, "collector.total_frames": 128,
                  "optim.lr_schedule": "adaptive"}
     train_reference.train(smoke_config(tmp_path / "overlap", **overrides), config_source="overlap mixing")
