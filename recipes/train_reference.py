@@ -1075,6 +1075,7 @@ def ppo_step(
         stats["optim/kl_gaussian"] = gaussian_kl(minibatch, loss_module.actor_network)
         adapt_learning_rate(optimizer, stats["optim/kl_gaussian"], config.optim.desired_kl,
                             config.optim.adaptive_lr_bounds)
+    stats["optim/lr"] = optimizer.param_groups[0]["lr"]  # this step's
     with loss_context():
         losses = loss_module(minibatch)
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
@@ -1133,7 +1134,11 @@ def ppo_update(
             for key, value in ppo_step(minibatch, loss_module, optimizer, parameters, config).items():
                 records.setdefault(key, []).append(value)
     stats = {key: float(np.mean(values)) for key, values in records.items()}
-    stats["optim/lr"] = optimizer.param_groups[0]["lr"]
+    # The adaptive schedule moves the lr within an update: from ~0 the KL to the collecting policy grows step by
+    # step, so the lr rises 1.5x per minibatch until the KL reaches the target band, then falls back. The update's
+    # mean lr is what it ran with; its last is where the next update starts (all that was logged before session 14).
+    stats["optim/lr_max"] = float(np.max(records["optim/lr"]))
+    stats["optim/lr_end"] = optimizer.param_groups[0]["lr"]
     stats["train/advantage_std"] = data["advantage"].std().item()
     if mixing:
         stats["loss/advantage_mixing_beta"] = loss_module.beta

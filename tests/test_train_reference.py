@@ -1033,6 +1033,35 @@ def test_learner_inputs_hold_everything_the_update_reads(tmp_path):
     assert selected_keys <= 12 < full_keys
 
 
+def test_update_logs_the_learning_rates_it_ran_with(tmp_path):
+    """Under the adaptive schedule the lr moves within an update: the log has its mean, maximum and end value."""
+    config = smoke_config(tmp_path, **{"optim.lr_schedule": "adaptive", "loss.ppo_epochs": 3})
+    env = train_reference.make_train_env(config)
+    try:
+        models = _common.make_ppo_models(config.model, 77, env.action_spec_unbatched)
+        collector = Collector(env, models.actor, frames_per_batch=config.frames_per_batch, total_frames=-1,
+                              max_frames_per_traj=-1, auto_register_policy_transforms=False)
+        data = next(iter(collector))
+        collector.shutdown(close_env=False)
+    finally:
+        env.close()
+    advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
+    floor = config.optim.adaptive_lr_bounds[0]
+    for group in optimizer.param_groups:
+        group["lr"] = floor
+    stepped_with = []
+    step = optimizer.step
+    optimizer.step = lambda: (stepped_with.append(optimizer.param_groups[0]["lr"]), step())[1]
+    stats = train_reference.ppo_update(data, advantage, loss_module, optimizer,
+                                       train_reference.optimized_parameters(optimizer), config)
+    assert len(stepped_with) == 3 * config.loss.num_minibatches
+    # On-policy data: the first step's KL is 0, so the schedule raises the lr from the floor at once.
+    assert stepped_with[0] == pytest.approx(1.5 * floor)
+    assert stats["optim/lr"] == pytest.approx(np.mean(stepped_with))
+    assert stats["optim/lr_max"] == max(stepped_with)
+    assert stats["optim/lr_end"] == optimizer.param_groups[0]["lr"] == stepped_with[-1]
+
+
 def test_checkpoints_record_repo_relative_paths(tmp_path):
     """Paths inside the repository are recorded relative to its root (a clone elsewhere resolves them), others absolute."""
     assert _common.repo_relative(SMOKE_CONFIG) == "recipes/config_reference_smoke.toml"
