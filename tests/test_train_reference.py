@@ -1005,9 +1005,8 @@ def test_overlapped_update_is_deterministic_and_resumes_exactly(smoke_run, tmp_p
                               config_source="sync")
 
 
-def test_learner_inputs_hold_everything_the_update_reads(tmp_path):
-    """The update on :func:`learner_inputs` of a real batch (what LearnerProcess ships) equals the update on the batch."""
-    config = smoke_config(tmp_path)
+def fresh_models_and_batch(config: train_reference.ReferenceTrainConfig) -> tuple[_common.PPOModels, TensorDict]:
+    """Freshly initialized PPO models and one batch they collected on ``config``'s env."""
     env = train_reference.make_train_env(config)
     try:
         models = _common.make_ppo_models(config.model, 77, env.action_spec_unbatched)
@@ -1017,6 +1016,13 @@ def test_learner_inputs_hold_everything_the_update_reads(tmp_path):
         collector.shutdown(close_env=False)
     finally:
         env.close()
+    return models, data
+
+
+def test_learner_inputs_hold_everything_the_update_reads(tmp_path):
+    """The update on :func:`learner_inputs` of a real batch (what LearnerProcess ships) equals the update on the batch."""
+    config = smoke_config(tmp_path)
+    models, data = fresh_models_and_batch(config)
     results = []
     for select in (False, True):
         copies = copy.deepcopy(models)  # one deep copy: actor and critic keep sharing the normalizer
@@ -1036,15 +1042,7 @@ def test_learner_inputs_hold_everything_the_update_reads(tmp_path):
 def test_update_logs_the_learning_rates_it_ran_with(tmp_path):
     """Under the adaptive schedule the lr moves within an update: the log has its mean, maximum and end value."""
     config = smoke_config(tmp_path, **{"optim.lr_schedule": "adaptive", "loss.ppo_epochs": 3})
-    env = train_reference.make_train_env(config)
-    try:
-        models = _common.make_ppo_models(config.model, 77, env.action_spec_unbatched)
-        collector = Collector(env, models.actor, frames_per_batch=config.frames_per_batch, total_frames=-1,
-                              max_frames_per_traj=-1, auto_register_policy_transforms=False)
-        data = next(iter(collector))
-        collector.shutdown(close_env=False)
-    finally:
-        env.close()
+    models, data = fresh_models_and_batch(config)
     advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
     floor = config.optim.adaptive_lr_bounds[0]
     for group in optimizer.param_groups:
