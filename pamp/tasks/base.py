@@ -42,25 +42,28 @@ def set_ground_collision(ground_geoms) -> None:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class ContactPairs:
-    """The geom pairs a contact test looks for, as a flat lookup over (geom1, geom2) of one compiled model."""
+    """The geom pairs a contact test looks for, as a set of pair codes ``geom1 * ngeom + geom2`` of one compiled model."""
 
-    table: np.ndarray  # (ngeom * ngeom,) bool: True where one geom is in each group, in either order
-    strides: np.ndarray  # [ngeom, 1]: contact.geom @ strides is the pair's index into table
+    codes: frozenset[int]  # both orders of every pair
+    ngeom: int
 
     @classmethod
     def between(cls, ngeom: int, geoms_a: Iterable[int], geoms_b: Iterable[int]) -> "ContactPairs":
         """Pairs of one geom id from ``geoms_a`` with one from ``geoms_b``, in a model of ``ngeom`` geoms."""
-        a, b = np.asarray(list(geoms_a), dtype=int), np.asarray(list(geoms_b), dtype=int)
-        table = np.zeros((ngeom, ngeom), dtype=bool)
-        table[np.ix_(a, b)] = True
-        table[np.ix_(b, a)] = True
-        return cls(table.ravel(), np.array([ngeom, 1]))
+        a, b = [int(g) for g in geoms_a], [int(g) for g in geoms_b]
+        return cls(frozenset(x * ngeom + y for x in a for y in b) | frozenset(y * ngeom + x for x in a for y in b),
+                   ngeom)
 
     def active_in(self, data: mujoco.MjData) -> bool:
-        """Whether an active contact of ``data`` is one of these pairs (one lookup per contact)."""
+        """Whether an active contact of ``data`` is one of these pairs (one set lookup per contact).
+
+        A Python loop over the few contacts of a step (4-12) is ~1.5x faster than numpy's gather, whose
+        per-call overhead dominates at that size.
+        """
         if data.ncon == 0:
             return False
-        return bool(self.table.take(data.contact.geom @ self.strides).any())
+        codes, ngeom = self.codes, self.ngeom
+        return any(g1 * ngeom + g2 in codes for g1, g2 in data.contact.geom.tolist())
 
 
 class BatchRow(abc.Mapping):
