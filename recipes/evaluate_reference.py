@@ -22,6 +22,9 @@ mean / 95 % confidence half-width / count over episodes:
   episodes) in bins of the commanded speed (``SPEED_BIN_EDGES``), leaving out the first second after each
   episode start and command change. It tells a policy that walks at the commanded speed from one that
   stands for slow commands and overshoots fast ones, which can have the same mean lin-vel error;
+* ``ee_error_by_reach``: the EE position error (pooled over the settled steps, as above, after EE command
+  changes) in bins of the commanded forward reach (``EE_REACH_BIN_EDGES``): whether the arm misses the near
+  commands, which need a folded arm, or all of them;
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
   of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
@@ -74,6 +77,9 @@ SPEED_BIN_EDGES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.85, 1.0)
 _SPEED_COMMAND_DECIMALS = 5
 #: Steps after an episode start or a command change that ``speed_by_command`` leaves out (1 s at 60 Hz).
 SPEED_SETTLE_STEPS = round(1.0 / pamp_physics.CONTROL_TIMESTEP)
+#: Edges (m) of the commanded EE forward reach (trunk-frame x) for ``ee_error_by_reach``: the paper's 0.1-0.6 m range,
+#: split at 0.25 m, below which a full-pose IK solution needs a folded arm (docs/stage1_training_notes.md, session 13).
+EE_REACH_BIN_EDGES = (0.1, 0.25, 0.4, 0.6)
 TERRAINS = ("flat", "rough")
 #: Commanded speed (m/s) from which ``gait_walking`` counts a settled step as walking: the gait of a
 #: whole episode mixes in the standing and the slow commands, which a trot and a pace both stand for.
@@ -153,14 +159,18 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
                 key: float("nan") for key in episode_gait}
             record.update({f"walking/{key}": value for key, value in walking_gait.items()})
         record["speed_bins"] = speed_bin_sums(speed_command[env_index, :length], speed[env_index, :length])
+        record["ee_reach_bins"] = ee_reach_bin_sums(ee_command[env_index, :length], ee_reached[env_index, :length])
         records.append(record)
     return records
 
 
 def settled_steps(command: np.ndarray) -> np.ndarray:
-    """Which steps of one episode's commanded speeds lie ``SPEED_SETTLE_STEPS`` past its start and every command change."""
-    changes = np.flatnonzero(np.diff(command) != 0) + 1
-    settled = np.ones(command.shape, dtype=bool)
+    """Which steps of one episode's commands ``(T,)`` or ``(T, k)`` lie ``SPEED_SETTLE_STEPS`` past its start and every
+    command change."""
+    command = np.asarray(command)
+    change = np.diff(command, axis=0) != 0
+    changes = np.flatnonzero(change.reshape(len(change), -1).any(axis=1)) + 1
+    settled = np.ones(command.shape[0], dtype=bool)
     for start in (0, *changes.tolist()):
         settled[start:start + SPEED_SETTLE_STEPS] = False
     return settled
@@ -184,16 +194,49 @@ def speed_bin_sums(command: np.ndarray, speed: np.ndarray) -> np.ndarray:
         raise ValueError("command and speed must be finite; non-finite entries at steps "
                          f"{np.flatnonzero(~(np.isfinite(command) & np.isfinite(speed))).tolist()}")
     command = np.round(command, _SPEED_COMMAND_DECIMALS)
-    outside = (command < SPEED_BIN_EDGES[0]) | (command > SPEED_BIN_EDGES[-1])
+    return _settled_bin_sums(command, SPEED_BIN_EDGES, "commanded speeds", "m/s", settled_steps(command),
+                             (np.ones_like(speed), command, speed, speed * speed))
+
+
+def _settled_bin_sums(binned: np.ndarray, edges: Sequence[float], name: str, unit: str, settled: np.ndarray,
+                      columns: Sequence[np.ndarray]) -> np.ndarray:
+    """Sums of ``columns`` over the ``settled`` steps, per bin of ``binned`` (rounded values) between ``edges``.
+
+    A value on an edge belongs to the bin above it; the last edge closes the last bin.
+    """
+    outside = (binned < edges[0]) | (binned > edges[-1])
     if outside.any():
-        raise ValueError(f"commanded speeds {np.unique(command[outside]).tolist()} lie outside the bins "
-                         f"[{SPEED_BIN_EDGES[0]}, {SPEED_BIN_EDGES[-1]}] m/s")
-    settled = settled_steps(command)
-    bins = np.searchsorted(np.asarray(SPEED_BIN_EDGES[1:-1]), command, side="right")
-    sums = np.zeros((len(SPEED_BIN_EDGES) - 1, 4))
-    for column, values in enumerate((np.ones_like(speed), command, speed, speed * speed)):
+        raise ValueError(f"{name} {np.unique(binned[outside]).tolist()} lie outside the bins [{edges[0]}, {edges[-1]}] "
+                         f"{unit}")
+    bins = np.searchsorted(np.asarray(edges[1:-1]), binned, side="right")
+    sums = np.zeros((len(edges) - 1, len(columns)))
+    for column, values in enumerate(columns):
         np.add.at(sums[:, column], bins[settled], values[settled])
     return sums
+
+
+def ee_reach_bin_sums(command: np.ndarray, reached: np.ndarray) -> np.ndarray:
+    """Per ``EE_REACH_BIN_EDGES`` bin of the commanded forward reach (trunk-frame x), over one episode's settled steps
+    (``SPEED_SETTLE_STEPS`` after its start and every EE command change): (count, sum of commanded x, sum of EE
+    position errors).
+
+    ``command`` and ``reached`` are the episode's ``(T, 3)`` commanded and reached EE positions (trunk frame).
+    """
+    command, reached = np.asarray(command, dtype=np.float64), np.asarray(reached, dtype=np.float64)
+    if command.shape != reached.shape or command.ndim != 2 or command.shape[1] != 3:
+        raise ValueError(f"command {command.shape} and reached {reached.shape} must both be (T, 3)")
+    reach = np.round(command[:, 0], _SPEED_COMMAND_DECIMALS)
+    error = np.linalg.norm(command - reached, axis=-1)
+    return _settled_bin_sums(reach, EE_REACH_BIN_EDGES, "commanded EE x", "m", settled_steps(command),
+                             (np.ones_like(error), command[:, 0], error))
+
+
+def _ee_error_by_reach(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Mean EE position error per commanded-reach bin, pooled over the records' settled steps."""
+    sums = np.sum([r["ee_reach_bins"] for r in records], axis=0)
+    return {f"{low:.2f}-{high:.2f}": {"steps": int(count), "command_x_mean": x / count if count else None,
+                                      "ee_pos_error_mean": error / count if count else None}
+            for (low, high), (count, x, error) in zip(zip(EE_REACH_BIN_EDGES, EE_REACH_BIN_EDGES[1:]), sums)}
 
 
 def _speed_by_command(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -230,6 +273,7 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
     summary["speed_by_command"] = _speed_by_command(records)
+    summary["ee_error_by_reach"] = _ee_error_by_reach(records)
     if len(levels) > 1:  # the rough mix (flat ground has one level: the overall survival again)
         summary["survival_by_level"] = _survival_by(records, "terrain_level")
     if all("terrain_type" in r for r in records):
@@ -383,6 +427,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                          for command_bin, stat in result["speed_by_command"].items() if stat["steps"])
         if rows:
             print(f"  forward speed (m/s, mean +- std over settled steps) by commanded speed: {rows}")
+        rows = ", ".join(f"{reach_bin} {stat['ee_pos_error_mean']:.3f} ({stat['steps']})"
+                         for reach_bin, stat in result["ee_error_by_reach"].items() if stat["steps"])
+        if rows:
+            print(f"  EE position error (m, settled steps) by commanded reach x (m): {rows}")
         for key, label in (("survival_by_level", "level"), ("survival_by_terrain_type", "terrain type")):
             if key in result and len(result[key]) > 1:
                 rates = ", ".join(f"{group} {100 * stat['mean']:.1f} [{100 * stat['wilson95'][0]:.1f}, "

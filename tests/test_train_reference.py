@@ -562,6 +562,32 @@ def test_speed_bins_leave_out_the_second_after_each_command_change():
         evaluate_reference.speed_bin_sums(np.zeros(3), np.array([0.0, np.nan, 0.0]))
 
 
+def test_ee_reach_bins_pool_the_error_after_each_ee_command_change():
+    settle = evaluate_reference.SPEED_SETTLE_STEPS
+    # A near command (x 0.2 m) held 2 s and missed by 0.3 m, then a far one (x 0.5 m) held 1.5 s and missed by 0.1 m.
+    near, far = np.array([0.2, 0.1, 0.3]), np.array([0.5, -0.2, 0.2])
+    command = np.r_[np.tile(near, (2 * settle, 1)), np.tile(far, (3 * settle // 2, 1))]
+    reached = command + np.r_[np.tile([0.0, 0.3, 0.0], (2 * settle, 1)), np.tile([0.0, 0.0, -0.1], (3 * settle // 2, 1))]
+    reached[:settle] = 9.0  # the settling steps: left out
+    reached[2 * settle:3 * settle] = -9.0
+    sums = evaluate_reference.ee_reach_bin_sums(command, reached)
+    np.testing.assert_allclose(sums, [[settle, 0.2 * settle, 0.3 * settle], [0, 0, 0],
+                                      [settle // 2, 0.5 * (settle // 2), 0.1 * (settle // 2)]])
+    # A change on any axis restarts the settling second: y alone moves here.
+    moved = command.copy()
+    moved[settle + 5:2 * settle, 1] += 0.05
+    assert evaluate_reference.ee_reach_bin_sums(moved, moved)[0, 0] == 5
+    table = evaluate_reference._ee_error_by_reach([{"ee_reach_bins": sums}] * 2)
+    assert list(table) == ["0.10-0.25", "0.25-0.40", "0.40-0.60"]
+    assert table["0.10-0.25"] == {"steps": 2 * settle, "command_x_mean": pytest.approx(0.2),
+                                  "ee_pos_error_mean": pytest.approx(0.3)}
+    assert table["0.25-0.40"] == {"steps": 0, "command_x_mean": None, "ee_pos_error_mean": None}
+    with pytest.raises(ValueError, match=r"command \(4, 3\) and reached \(4, 2\) must both be \(T, 3\)"):
+        evaluate_reference.ee_reach_bin_sums(np.zeros((4, 3)), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match=r"commanded EE x \[0\.05\] lie outside the bins \[0\.1, 0\.6\] m"):
+        evaluate_reference.ee_reach_bin_sums(np.full((3, 3), 0.05), np.zeros((3, 3)))
+
+
 def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: int, num_envs: int) -> dict:
     """``evaluate_reference.py`` on the smoke run's latest checkpoint, 0.25 s episodes: the terrain's results."""
     run_dir, _ = smoke_run
@@ -575,6 +601,7 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
     flat = _evaluate_smoke_run(smoke_run, tmp_path, "flat", episodes=3, num_envs=2)
     # 0.25 s episodes end within the settling second: every speed bin is empty.
     assert [stat["steps"] for stat in flat["speed_by_command"].values()] == [0] * 6
+    assert [stat["steps"] for stat in flat["ee_error_by_reach"].values()] == [0] * 3
     assert "survival_by_level" not in flat and "survival_by_terrain_type" not in flat  # one level, no tile types
     assert flat["episodes"] == 3
     assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
