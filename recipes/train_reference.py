@@ -1139,6 +1139,9 @@ def ppo_update(
     # mean lr is what it ran with; its last is where the next update starts (all that was logged before session 14).
     stats["optim/lr_max"] = float(np.max(records["optim/lr"]))
     stats["optim/lr_end"] = optimizer.param_groups[0]["lr"]
+    # How far this update moved the policy: KL(batch's policy || updated policy) over the whole batch (optim/kl_gaussian
+    # averages the KL before each step, which starts at 0 on every update).
+    stats["optim/kl_update"] = gaussian_kl(flat, loss_module.actor_network)
     stats["train/advantage_std"] = data["advantage"].std().item()
     if mixing:
         stats["loss/advantage_mixing_beta"] = loss_module.beta

@@ -1077,6 +1077,7 @@ def test_update_logs_the_learning_rates_it_ran_with(tmp_path):
     stepped_with = []
     step = optimizer.step
     optimizer.step = lambda: (stepped_with.append(optimizer.param_groups[0]["lr"]), step())[1]
+    torch.manual_seed(0)  # the minibatch permutations
     stats = train_reference.ppo_update(data, advantage, loss_module, optimizer,
                                        train_reference.optimized_parameters(optimizer), config)
     assert len(stepped_with) == 3 * config.loss.num_minibatches
@@ -1085,6 +1086,10 @@ def test_update_logs_the_learning_rates_it_ran_with(tmp_path):
     assert stats["optim/lr"] == pytest.approx(np.mean(stepped_with))
     assert stats["optim/lr_max"] == max(stepped_with)
     assert stats["optim/lr_end"] == optimizer.param_groups[0]["lr"] == stepped_with[-1]
+    # The update's KL is the whole batch's after the last step: more than the mean of the KLs before each step.
+    assert stats["optim/kl_update"] == pytest.approx(train_reference.gaussian_kl(
+        train_reference.minibatch_source(data, loss_module), models.actor))
+    assert stats["optim/kl_update"] > stats["optim/kl_gaussian"] > 0
 
 
 def test_checkpoints_record_repo_relative_paths(tmp_path):
