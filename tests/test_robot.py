@@ -199,3 +199,28 @@ def test_robot_without_render_meshes_moves_identically(stage):
         assert rollouts[0]["next", "done"].any()  # random actions topple the robots: resets are covered
     finally:
         full.close(), stripped.close()
+
+
+def test_arm_ik_reaches_commands_that_the_ee_sensor_then_reads():
+    """scripts/ik_arm_rollout.py's IK: its solutions put the real model's ``ee_pos`` sensor on the target."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from ik_arm_rollout import ArmIK
+
+    robot, physics = _build()  # its own: the test moves the arm
+    ik = ArmIK(physics, robot)
+    default_tip = ik.tip(layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)])
+    np.testing.assert_allclose(default_tip, [0.45, 0.0, 0.25], atol=0.01)  # layout's default arm pose
+    for target in ([0.45, 0.0, 0.25], [0.35, 0.3, 0.2], [0.15, -0.2, 0.35], [0.55, -0.35, 0.15]):
+        residual, arm_q = ik.solve(np.array(target))
+        assert residual < 0.003, (target, residual)
+        assert all(low - 1e-9 <= q <= high + 1e-9 for q, (low, high) in zip(arm_q, ik._ranges))
+        with physics.reset_context():
+            physics.bind(list(robot.joints)).qpos = layout.DEFAULT_JOINT_POS
+            physics.bind([robot.joints[i] for i in layout.ARM_INDICES]).qpos = arm_q
+        ee_pos, _ = robot.ee_pose_in_base(physics)
+        np.testing.assert_allclose(ee_pos, target, atol=0.003)
+    with pytest.raises(ValueError, match=r"target must be a finite \(3,\) position, got array\(\[0\.4, nan"):
+        ik.solve(np.array([0.4, np.nan, 0.2]))
