@@ -763,6 +763,13 @@ def set_swing_lift(indices: Sequence[int], tasks: Sequence[Any], swing_lift: flo
     LocomotionTask.set_swing_lift(tasks, swing_lift)
 
 
+def set_arm_ik_share(indices: Sequence[int], tasks: Sequence[Any], share: float) -> None:
+    """``call_with_tasks`` function: the stage-1 tasks' arm targets take ``share`` of their IK reach (the scaffold)."""
+    from pamp.tasks.locomotion import LocomotionTask
+
+    LocomotionTask.set_arm_ik_share(tasks, share)
+
+
 def curriculum_states(env: EnvBase) -> list[dict[str, Any]]:
     """``task.curriculum.state_dict()`` of every sub-env (also inside ``ParallelEnv`` workers), in batch order."""
     return [state for worker in call_with_tasks(env, _curriculum_state_dicts) for state in worker]

@@ -106,6 +106,7 @@ from recipes._common import (
     save_checkpoint,
     saved_model_config,
     set_command_config,
+    set_arm_ik_share,
     set_swing_lift,
     widen_value_head,
 )
@@ -193,6 +194,26 @@ class CommandCurriculumSection:
         return (iteration - first) / (last - first)
 
 
+def _check_annealing(name: str, value: float, iterations: tuple[int, int]) -> None:
+    """A training scaffold's ``value`` and its annealing ``iterations`` (full until the first, 0 from the last)."""
+    first, last = iterations
+    if not 0 <= first <= last:
+        raise ValueError(f"task.{name}_iterations={list(iterations)} must be 0 <= first <= last")
+    if value and last == 0:
+        raise ValueError(f"task.{name}={value} with {name}_iterations={list(iterations)} would never act "
+                         f"(0 from the last iteration on)")
+
+
+def _annealed(value: float, iterations: tuple[int, int], iteration: int) -> float:
+    """``value`` until the first of ``iterations``, linearly down to 0 at the last, 0 after it."""
+    first, last = iterations
+    if iteration >= last:
+        return 0.0
+    if iteration <= first:
+        return float(value)
+    return float(value) * (last - iteration) / (last - first)
+
+
 @dataclass(frozen=True)
 class TaskSection:
     """Stage-1 MDP settings that differ from the paper's defaults (see ``LocomotionConfig``)."""
@@ -206,6 +227,10 @@ class TaskSection:
     #: targets, in full until the first of ``gait_swing_lift_iterations``, then linearly down to 0 at the last.
     gait_swing_lift: float
     gait_swing_lift_iterations: tuple[int, int]
+    #: The arm's training scaffold (LocomotionConfig.arm_ik_share): the share of its IK reach added to the arm's
+    #: targets, in full until the first of ``arm_ik_share_iterations``, then linearly down to 0 at the last.
+    arm_ik_share: float
+    arm_ik_share_iterations: tuple[int, int]
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
     reward_weight_overrides: dict[str, float]
     commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
@@ -224,13 +249,11 @@ class TaskSection:
         if self.gait_swing_lift and clock is None:
             raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} needs a gait clock "
                              f"(task.gait_clock_frequency is 0)")
-        first, last = self.gait_swing_lift_iterations
-        if not 0 <= first <= last:
-            raise ValueError(f"task.gait_swing_lift_iterations={list(self.gait_swing_lift_iterations)} must be "
-                             f"0 <= first <= last")
-        if self.gait_swing_lift and last == 0:
-            raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} with gait_swing_lift_iterations="
-                             f"{list(self.gait_swing_lift_iterations)} would never lift (0 from the last iteration on)")
+        _check_annealing("gait_swing_lift", self.gait_swing_lift, self.gait_swing_lift_iterations)
+        if isinstance(self.arm_ik_share, bool) or not isinstance(self.arm_ik_share, (int, float)) \
+                or not 0 <= self.arm_ik_share <= 1:
+            raise ValueError(f"task.arm_ik_share={self.arm_ik_share!r} must be a number in [0, 1]")
+        _check_annealing("arm_ik_share", self.arm_ik_share, self.arm_ik_share_iterations)
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -254,12 +277,11 @@ class TaskSection:
 
     def swing_lift_at(self, iteration: int) -> float:
         """The gait clock's swing lift (rad) of PPO iteration ``iteration``: annealed as ``gait_swing_lift_iterations`` say."""
-        first, last = self.gait_swing_lift_iterations
-        if iteration >= last:
-            return 0.0
-        if iteration <= first:
-            return float(self.gait_swing_lift)
-        return float(self.gait_swing_lift) * (last - iteration) / (last - first)
+        return _annealed(self.gait_swing_lift, self.gait_swing_lift_iterations, iteration)
+
+    def arm_ik_share_at(self, iteration: int) -> float:
+        """The arm scaffold's share of PPO iteration ``iteration``: annealed as ``arm_ik_share_iterations`` say."""
+        return _annealed(self.arm_ik_share, self.arm_ik_share_iterations, iteration)
 
     def locomotion_config(self, episode_length: float) -> LocomotionConfig:
         """The ``LocomotionConfig`` these settings describe, with the command ranges of iteration 0."""
@@ -270,7 +292,7 @@ class TaskSection:
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
                                 reward_weights=weights, commands=self.commands_at(0),
                                 feet_air_time_target=float(self.feet_air_time_target),
-                                gait_clock=self.gait_clock_at(0))
+                                gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0))
 
     def gait_clock_at(self, iteration: int) -> GaitClockConfig | None:
         """The gait clock of PPO iteration ``iteration`` (its swing lift annealed), or None without one."""
@@ -509,6 +531,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
+             "arm_ik_share": 0.0, "arm_ik_share_iterations": [0, 0],  # before session 14: no arm scaffold
              **GAIT_CLOCK_LEGACY_DEFAULTS,  # before session 11: no gait clock
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
@@ -845,12 +868,13 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             curriculum = curriculum_states(env)
         applied_commands: CommandConfig | None = None
         applied_swing_lift = config.task.swing_lift_at(0)  # what the envs were built with
+        applied_arm_ik_share = config.task.arm_ik_share_at(0)
 
         def apply_curricula(iteration: int) -> None:
             # The command ranges and the gait clock's swing lift of ``iteration``. Before every collection
             # and segment reset, so that a resumed run samples what the uninterrupted one did; only
             # changes reach the (worker processes') tasks.
-            nonlocal applied_commands, applied_swing_lift
+            nonlocal applied_commands, applied_swing_lift, applied_arm_ik_share
             commands = config.task.commands_at(iteration)
             if commands != applied_commands:
                 call_with_tasks(env, set_command_config, commands)
@@ -859,6 +883,10 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             if swing_lift != applied_swing_lift:
                 call_with_tasks(env, set_swing_lift, swing_lift)
                 applied_swing_lift = swing_lift
+            arm_ik_share = config.task.arm_ik_share_at(iteration)
+            if arm_ik_share != applied_arm_ik_share:
+                call_with_tasks(env, set_arm_ik_share, arm_ik_share)
+                applied_arm_ik_share = arm_ik_share
 
         apply_curricula(counters.iterations)
         start_segment(env, collector, config.seed, counters.iterations, curriculum)
@@ -971,6 +999,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     "progress/iterations": counters.iterations,
                     "progress/command_curriculum": config.task.command_curriculum.progress(counters.iterations - 1),
                     "progress/gait_swing_lift": config.task.swing_lift_at(counters.iterations - 1),
+                    "progress/arm_ik_share": config.task.arm_ik_share_at(counters.iterations - 1),
                 })
                 for name, value in log.items():
                     logger.log_scalar(name, value, step=counters.env_steps)

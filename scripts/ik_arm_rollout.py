@@ -18,79 +18,18 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-import mujoco
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pamp import physics as pamp_physics  # noqa: E402
-from pamp.robots import LeggedManipulator, layout  # noqa: E402
+from pamp.robots import layout  # noqa: E402
+from pamp.robots.arm_ik import ArmIK  # noqa: E402
 from recipes import evaluate_reference  # noqa: E402
 from recipes._common import checkpoint_gait_clock, load_checkpoint, policy_from_checkpoint  # noqa: E402
 
-_ARM = list(layout.ARM_INDICES)
-#: Arm action columns of the 19-d action (after the 12 leg actions).
-ARM_ACTIONS = slice(len(layout.LEG_INDICES), len(layout.LEG_INDICES) + layout.NUM_ARM_JOINTS)
-
-
-class ArmIK:
-    """Position IK of the gripper tip in the trunk frame over the six arm joints, on a scratch copy of one model."""
-
-    def __init__(self, physics, robot: LeggedManipulator, *, restarts: int = 6, iterations: int = 100,
-                 damping: float = 1e-4, tolerance: float = 1e-3) -> None:
-        """Reads ids, joint addresses and limits from ``physics`` (an env's); never writes to it."""
-        self._model = physics.model.ptr
-        self._data = mujoco.MjData(self._model)
-        joints = physics.bind(list(robot.joints))
-        self._qpos = np.asarray(joints.qposadr)[_ARM]
-        self._dofs = np.asarray(joints.dofadr)[_ARM]
-        self._ranges = np.asarray(joints.range)[_ARM]
-        self._site = int(physics.bind(robot.ee_site).element_id)
-        self._trunk = int(physics.bind(robot.base_body).element_id)
-        self._data.qpos[:] = self._model.qpos0
-        self._data.qpos[np.asarray(joints.qposadr)] = layout.DEFAULT_JOINT_POS
-        self._jacobian = np.zeros((3, self._model.nv))
-        rng = np.random.default_rng(0)
-        self._starts = [layout.DEFAULT_JOINT_POS[_ARM]] + [rng.uniform(*self._ranges.T) for _ in range(restarts)]
-        self._iterations, self._damping, self._tolerance = iterations, damping, tolerance
-
-    def tip(self, arm_q: np.ndarray) -> np.ndarray:
-        """The gripper tip (trunk frame, m) at arm joint positions ``arm_q`` (6,)."""
-        return self._kinematics(arm_q)[0]
-
-    def _kinematics(self, arm_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        model, data = self._model, self._data
-        data.qpos[self._qpos] = arm_q
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_comPos(model, data)  # mj_jacSite reads the com-based dof frames
-        rotation = data.xmat[self._trunk].reshape(3, 3)
-        return rotation.T @ (data.site_xpos[self._site] - data.xpos[self._trunk]), rotation
-
-    def solve(self, target: np.ndarray) -> tuple[float, np.ndarray]:
-        """(residual m, arm joint positions (6,)) of the best solution for ``target`` (trunk frame, (3,))."""
-        target = np.asarray(target, dtype=np.float64)
-        if target.shape != (3,) or not np.isfinite(target).all():
-            raise ValueError(f"target must be a finite (3,) position, got {target!r}")
-        best: tuple[float, np.ndarray] | None = None
-        low, high = self._ranges.T
-        for start in self._starts:
-            q = start.copy()
-            for _ in range(self._iterations):
-                tip, rotation = self._kinematics(q)
-                error = target - tip
-                if np.linalg.norm(error) < self._tolerance:
-                    break
-                mujoco.mj_jacSite(self._model, self._data, self._jacobian, None, self._site)
-                jacobian = rotation.T @ self._jacobian[:, self._dofs]
-                step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + self._damping * np.eye(3), error)
-                q = np.clip(q + step, low, high)
-            residual = float(np.linalg.norm(target - self.tip(q)))
-            if best is None or residual < best[0]:
-                best = (residual, q)
-            if residual < 5 * self._tolerance:
-                break
-        return best
+ARM_ACTIONS = list(layout.ARM_ACTUATORS)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

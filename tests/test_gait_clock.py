@@ -276,3 +276,52 @@ def test_swing_lift_unloads_the_scheduled_swing_feet():
 
     lifted, plain = swing_foot_force(0.35), swing_foot_force(0.0)
     assert lifted < 0.7 * plain, (lifted, plain)
+
+
+# ------------------------------------------------------------------------------------------ the arm scaffold
+
+
+def _standing_commanded_env(arm_ik_share: float, ee_pos) -> composer.Environment:
+    """A flat, noise-free single env with the arm scaffold at ``arm_ik_share``, told to stand and reach ``ee_pos``."""
+    config = _flat_config(arm_ik_share=arm_ik_share, observation_noise=False, randomization=RandomizationConfig(enabled=False))
+    env = composer.Environment(LocomotionTask(config), time_limit=5.0, strip_singleton_obs_buffer_dim=True,
+                               random_state=np.random.RandomState(0))
+    env.reset()
+    env.task.set_command(LocomotionCommand(lin_vel=np.zeros(2), heading=0.0, ee_pos=np.asarray(ee_pos, dtype=float),
+                                           ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    return env
+
+
+def test_arm_ik_share_moves_the_arm_targets_towards_the_commanded_reach_on_real_physics():
+    target = np.array([0.35, 0.25, 0.3])
+    action = layout.default_action()
+    plain = layout.action_to_joint_targets(action)
+    arm = list(layout.ARM_ACTUATORS)
+    reached = {}
+    for share in (0.0, 0.5, 1.0):
+        env = _standing_commanded_env(share, target)
+        task: LocomotionTask = env.task
+        actuators = task.robot._indices(env.physics).actuators
+        for _ in range(90):  # 1.5 s of standing with the default action
+            env.step(action)
+        ctrl = env.physics.data.ctrl[actuators]
+        others = np.setdiff1d(np.arange(layout.NUM_ACTIONS), arm)
+        np.testing.assert_allclose(ctrl[others], plain[others])  # legs and gripper: the action's own targets
+        if share == 0.0:
+            np.testing.assert_allclose(ctrl, plain)  # the paper's MDP: no offsets at all
+        else:
+            reach = task._arm_ik_reach(env.physics)
+            np.testing.assert_allclose(ctrl[arm], plain[arm] + share * reach)
+        reached[share] = np.linalg.norm(task.robot.ee_pose_in_base(env.physics)[0] - target)
+    # The default pose's tip is ~0.29 m from the target; the full share brings it within a few cm, half in between.
+    assert reached[0.0] > 0.2 and reached[1.0] < 0.03 and reached[1.0] < reached[0.5] < reached[0.0]
+    # Annealed to 0 (the recipe's set_arm_ik_share): the plain targets again.
+    LocomotionTask.set_arm_ik_share([task], 0.0)
+    env.step(action)
+    np.testing.assert_allclose(env.physics.data.ctrl[task.robot._indices(env.physics).actuators], plain)
+    with pytest.raises(ValueError, match=r"arm_ik_share=-0\.1 must be a number in \[0, 1\]"):
+        LocomotionConfig(arm_ik_share=-0.1)
+
+
+def test_batched_arm_ik_share_matches_per_env_composer_steps():
+    _assert_batched_matches_serial(LocomotionConfig(arm_ik_share=0.7), steps=60)

@@ -202,12 +202,8 @@ def test_robot_without_render_meshes_moves_identically(stage):
 
 
 def test_arm_ik_reaches_commands_that_the_ee_sensor_then_reads():
-    """scripts/ik_arm_rollout.py's IK: its solutions put the real model's ``ee_pos`` sensor on the target."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from ik_arm_rollout import ArmIK
+    """ArmIK's solutions put the real model's ``ee_pos`` sensor on the target."""
+    from pamp.robots.arm_ik import ArmIK
 
     robot, physics = _build()  # its own: the test moves the arm
     ik = ArmIK(physics, robot)

@@ -754,7 +754,11 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_swing_lift = 0.3\n', ValueError,
      r"bad\.toml.*task\.gait_swing_lift=0\.3 needs a gait clock \(task\.gait_clock_frequency is 0\)"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift = 0.3\n', ValueError,
-     r"bad\.toml.*task\.gait_swing_lift=0\.3 with gait_swing_lift_iterations=\[0, 0\] would never lift"),
+     r"bad\.toml.*task\.gait_swing_lift=0\.3 with gait_swing_lift_iterations=\[0, 0\] would never act"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\narm_ik_share = 0.5\n', ValueError,
+     r"bad\.toml.*task\.arm_ik_share=0\.5 with arm_ik_share_iterations=\[0, 0\] would never act"),
+    (f'base = "{SMOKE_CONFIG}"\n[task]\narm_ik_share = 1.5\narm_ik_share_iterations = [0, 10]\n', ValueError,
+     r"bad\.toml.*task\.arm_ik_share=1\.5 must be a number in \[0, 1\]"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift_iterations = [5, 2]\n',
      ValueError, r"bad\.toml.*task\.gait_swing_lift_iterations=\[5, 2\] must be 0 <= first <= last"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_duty_factor = 1.2\n', ValueError,
@@ -986,6 +990,26 @@ def test_swing_lift_anneals_with_the_iteration_and_reaches_the_envs(tmp_path, mo
     # A checkpoint's clock for evaluation never lifts.
     meta = load_checkpoint(tmp_path / "lift" / "checkpoints" / "latest.pt")["meta"]
     assert _common.checkpoint_gait_clock(meta) == GaitClockConfig(2.0, 0.5, swing_lift=0.0)
+
+
+def test_arm_ik_share_anneals_with_the_iteration_and_reaches_the_envs(tmp_path, monkeypatch):
+    config = smoke_config(tmp_path / "arm", **{"task.arm_ik_share": 1.0, "task.arm_ik_share_iterations": [1, 3]})
+    assert [config.task.arm_ik_share_at(i) for i in range(5)] == [1.0, 1.0, pytest.approx(0.5), 0.0, 0.0]
+    assert config.task.locomotion_config(20.0).arm_ik_share == 1.0
+    applied = []
+
+    def recording(indices, tasks, share):
+        applied.append(share)
+        _common.set_arm_ik_share(indices, tasks, share)
+        assert {task.config.arm_ik_share for task in tasks} == {share}
+
+    monkeypatch.setattr(train_reference, "set_arm_ik_share", recording)
+    summary = train_reference.train(config)
+    assert applied == [pytest.approx(0.5)]  # iteration 2's
+    assert [value for _, value in read_scalar(tmp_path / "arm", "progress/arm_ik_share")] == [1.0, 1.0, pytest.approx(0.5)]
+    assert all(math.isfinite(v) for _, v in read_scalar(tmp_path / "arm", "loss/loss_objective"))
+    # Evaluation builds the paper's MDP: no scaffold.
+    assert LocomotionConfig().arm_ik_share == 0.0 and summary.counters.iterations == 3
 
 
 def test_epoch_minibatches_split_a_permutation_into_equal_parts():

@@ -51,6 +51,8 @@ ACTUATED_INDICES: tuple[int, ...] = tuple(JOINT_NAMES.index(n) for n in ACTUATED
 #: Positions of the calf joints' PD targets among the actuators (order of :data:`LEG_PREFIXES`).
 CALF_ACTUATORS: tuple[int, ...] = tuple(ACTUATED_INDICES.index(JOINT_NAMES.index(f"{leg}_calf_joint"))
                                         for leg in LEG_PREFIXES)
+#: Positions of the six arm joints' PD targets among the actuators (order of :data:`ARM_JOINT_NAMES`).
+ARM_ACTUATORS: tuple[int, ...] = tuple(ACTUATED_INDICES.index(JOINT_NAMES.index(n)) for n in ARM_JOINT_NAMES)
 
 #: Nominal standing base height of the paper's base-height reward (m).
 NOMINAL_BASE_HEIGHT = 0.31

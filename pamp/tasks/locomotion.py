@@ -140,8 +140,17 @@ class LocomotionConfig:
     #: A trot clock in the observation (79 entries instead of 77) and the reward's contact schedule;
     #: None: the paper's 77-d observation, ``gait_schedule`` is 0.
     gait_clock: GaitClockConfig | None = None
+    #: Training scaffold for the arm: the share (0-1) of the way from the default arm pose to the position-IK
+    #: solution of the current EE command (:class:`pamp.robots.arm_ik.ArmIK`, solved once per command) that is
+    #: added to the arm's PD targets, so that the legs learn to walk with a reaching arm before the policy's arm
+    #: action has learned the reach. The training recipe anneals it to 0 (``[task] arm_ik_share``); 0, the
+    #: default, is the paper's MDP, which evaluation and deployment use. Not in the paper.
+    arm_ik_share: float = 0.0
 
     def __post_init__(self) -> None:
+        if isinstance(self.arm_ik_share, bool) or not (isinstance(self.arm_ik_share, (int, float))
+                                                       and 0 <= self.arm_ik_share <= 1):
+            raise ValueError(f"arm_ik_share={self.arm_ik_share!r} must be a number in [0, 1]")
         if self.episode_length <= 0:
             raise ValueError(f"episode_length={self.episode_length} must be positive")
         if not self.feet_air_time_target > 0:
@@ -366,15 +375,43 @@ class LocomotionTask(RobotTask):
             task._config = replaced[key]
 
     @staticmethod
-    def _target_offsets(tasks: Sequence["LocomotionTask"]) -> np.ndarray | None:
-        """The gait clock's swing lift (:attr:`GaitClockConfig.swing_lift`) on the calf targets, or None."""
-        clock = tasks[0]._config.gait_clock
-        if clock is None or clock.swing_lift == 0:
+    def set_arm_ik_share(tasks: Sequence["LocomotionTask"], share: float) -> None:
+        """Gives ``tasks`` the arm scaffold's ``share`` (:attr:`LocomotionConfig.arm_ik_share`) from their next step on."""
+        LocomotionTask._replace_configs(tasks, lambda config: dataclasses.replace(config, arm_ik_share=float(share)))
+
+    @staticmethod
+    def _target_offsets(tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray | None:
+        """The training scaffolds' PD-target offsets, or None without any: the gait clock's swing lift
+        (:attr:`GaitClockConfig.swing_lift`) on the calf targets, the arm's share of its IK reach
+        (:attr:`LocomotionConfig.arm_ik_share`) on the arm's."""
+        config = tasks[0]._config
+        clock = config.gait_clock
+        lift = clock is not None and clock.swing_lift != 0
+        if not lift and config.arm_ik_share == 0:
             return None
         offsets = np.zeros((len(tasks), layout.NUM_ACTIONS))
-        swing = 1.0 - np.stack([task._scheduled_contact for task in tasks])
-        offsets[:, list(layout.CALF_ACTUATORS)] = -clock.swing_lift * swing  # more negative: a more bent knee
+        if lift:
+            swing = 1.0 - np.stack([task._scheduled_contact for task in tasks])
+            offsets[:, list(layout.CALF_ACTUATORS)] = -clock.swing_lift * swing  # more negative: a more bent knee
+        if config.arm_ik_share:
+            reach = np.stack([task._arm_ik_reach(env_physics) for task, env_physics in zip(tasks, physics)])
+            offsets[:, list(layout.ARM_ACTUATORS)] = config.arm_ik_share * reach
         return offsets
+
+    def _arm_ik_reach(self, physics: mjcf.Physics) -> np.ndarray:
+        """IK solution of the current EE command minus the default arm pose (6,) rad, solved once per command."""
+        model = physics.model.ptr
+        if getattr(self, "_arm_ik_model", None) is not model:  # a recompile brings a new model
+            from pamp.robots.arm_ik import ArmIK  # only the scaffold needs it
+
+            self._arm_ik, self._arm_ik_model, self._arm_ik_solved = ArmIK(physics, self._robot), model, {}
+        key = self._command.ee_pos.tobytes()
+        if key not in self._arm_ik_solved:
+            if len(self._arm_ik_solved) > 64:  # commands rarely repeat: keep the cache small
+                self._arm_ik_solved.clear()
+            _, arm_q = self._arm_ik.solve(self._command.ee_pos)
+            self._arm_ik_solved[key] = arm_q - layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)]
+        return self._arm_ik_solved[key]
 
     def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._time >= self._next_resample:
