@@ -304,14 +304,21 @@ def test_arm_ik_share_moves_the_arm_targets_towards_the_commanded_reach_on_real_
         actuators = task.robot._indices(env.physics).actuators
         for _ in range(90):  # 1.5 s of standing with the default action
             env.step(action)
-        ctrl = env.physics.data.ctrl[actuators]
+        ctrl = env.physics.data.ctrl[actuators].copy()
         others = np.setdiff1d(np.arange(layout.NUM_ACTIONS), arm)
         np.testing.assert_allclose(ctrl[others], plain[others])  # legs and gripper: the action's own targets
         if share == 0.0:
             np.testing.assert_allclose(ctrl, plain)  # the paper's MDP: no offsets at all
         else:
-            reach = task._arm_ik_reach(env.physics)
-            np.testing.assert_allclose(ctrl[arm], plain[arm] + share * reach)
+            solution = task._arm_ik_solution(env.physics)
+            np.testing.assert_allclose(ctrl[arm], (1.0 - share) * plain[arm] + share * solution)
+            # A blend of the policy's arm targets and the IK's, whatever the policy's arm does.
+            other = action.copy()
+            other[arm] = np.linspace(-0.8, 0.8, len(arm))
+            env.step(other)
+            np.testing.assert_allclose(env.physics.data.ctrl[actuators][arm],
+                                       (1.0 - share) * layout.action_to_joint_targets(other)[arm] + share * solution)
+            env.step(action)
         reached[share] = np.linalg.norm(task.robot.ee_pose_in_base(env.physics)[0] - target)
     # The default pose's tip is ~0.29 m from the target; the full share brings it within a few cm, half in between.
     assert reached[0.0] > 0.2 and reached[1.0] < 0.03 and reached[1.0] < reached[0.5] < reached[0.0]

@@ -177,13 +177,14 @@ class RobotTask(composer.Task):
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
         """Validates the action and sets the PD targets."""
-        offsets = self._target_offsets([self], [physics])
+        offsets = self._target_offsets([self], [physics], np.asarray(action, dtype=np.float64)[None])
         self._robot.apply_action(physics, action, target_offsets=None if offsets is None else offsets[0])
         self._last_action = np.asarray(action, dtype=np.float64)
 
     @staticmethod
-    def _target_offsets(tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray | None:
-        """(N, 19) rad added to the PD targets the actions set, or None (none; the base task's)."""
+    def _target_offsets(tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics],
+                        actions: np.ndarray) -> np.ndarray | None:
+        """(N, 19) rad added to the PD targets that ``actions`` (N, 19) set, or None (none; the base task's)."""
         return None
 
     @classmethod
@@ -207,7 +208,7 @@ class RobotTask(composer.Task):
     def _apply_actions_batch(tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], actions: np.ndarray) -> None:
         """The PD-target part of :meth:`before_step` for several tasks (of one type)."""
         LeggedManipulator.apply_action_batch([task._robot for task in tasks], physics, actions,
-                                             target_offsets=tasks[0]._target_offsets(tasks, physics))
+                                             target_offsets=tasks[0]._target_offsets(tasks, physics, actions))
         for task, action in zip(tasks, actions):
             task._last_action = action
 

@@ -140,11 +140,12 @@ class LocomotionConfig:
     #: A trot clock in the observation (79 entries instead of 77) and the reward's contact schedule;
     #: None: the paper's 77-d observation, ``gait_schedule`` is 0.
     gait_clock: GaitClockConfig | None = None
-    #: Training scaffold for the arm: the share (0-1) of the way from the default arm pose to the position-IK
-    #: solution of the current EE command (:class:`pamp.robots.arm_ik.ArmIK`, solved once per command) that is
-    #: added to the arm's PD targets, so that the legs learn to walk with a reaching arm before the policy's arm
-    #: action has learned the reach. The training recipe anneals it to 0 (``[task] arm_ik_share``); 0, the
-    #: default, is the paper's MDP, which evaluation and deployment use. Not in the paper.
+    #: Training scaffold for the arm: the share (0-1) of the arm's PD targets taken from the position-IK solution
+    #: of the current EE command (:class:`pamp.robots.arm_ik.ArmIK`, solved once per command) instead of the
+    #: policy's arm action: targets = (1 - share) * policy's + share * IK's. At 1 the arm reaches whatever the
+    #: policy does, so the legs learn to walk with a reaching arm; as the recipe anneals it to 0
+    #: (``[task] arm_ik_share``) the policy's arm takes the reach over. 0, the default, is the paper's MDP, which
+    #: evaluation and deployment use. Not in the paper.
     arm_ik_share: float = 0.0
 
     def __post_init__(self) -> None:
@@ -380,10 +381,11 @@ class LocomotionTask(RobotTask):
         LocomotionTask._replace_configs(tasks, lambda config: dataclasses.replace(config, arm_ik_share=float(share)))
 
     @staticmethod
-    def _target_offsets(tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray | None:
-        """The training scaffolds' PD-target offsets, or None without any: the gait clock's swing lift
-        (:attr:`GaitClockConfig.swing_lift`) on the calf targets, the arm's share of its IK reach
-        (:attr:`LocomotionConfig.arm_ik_share`) on the arm's."""
+    def _target_offsets(tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics],
+                        actions: np.ndarray) -> np.ndarray | None:
+        """The training scaffolds' PD-target offsets for ``actions`` (N, 19), or None without any: the gait
+        clock's swing lift (:attr:`GaitClockConfig.swing_lift`) on the calf targets; on the arm's, the share
+        (:attr:`LocomotionConfig.arm_ik_share`) of the way from the actions' targets to the IK solution."""
         config = tasks[0]._config
         clock = config.gait_clock
         lift = clock is not None and clock.swing_lift != 0
@@ -394,12 +396,14 @@ class LocomotionTask(RobotTask):
             swing = 1.0 - np.stack([task._scheduled_contact for task in tasks])
             offsets[:, list(layout.CALF_ACTUATORS)] = -clock.swing_lift * swing  # more negative: a more bent knee
         if config.arm_ik_share:
-            reach = np.stack([task._arm_ik_reach(env_physics) for task, env_physics in zip(tasks, physics)])
-            offsets[:, list(layout.ARM_ACTUATORS)] = config.arm_ik_share * reach
+            arm = list(layout.ARM_ACTUATORS)
+            solution = np.stack([task._arm_ik_solution(env_physics) for task, env_physics in zip(tasks, physics)])
+            policy_targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))[:, arm]
+            offsets[:, arm] = config.arm_ik_share * (solution - policy_targets)
         return offsets
 
-    def _arm_ik_reach(self, physics: mjcf.Physics) -> np.ndarray:
-        """IK solution of the current EE command minus the default arm pose (6,) rad, solved once per command."""
+    def _arm_ik_solution(self, physics: mjcf.Physics) -> np.ndarray:
+        """Arm joint positions (6,) rad of the IK solution of the current EE command, solved once per command."""
         model = physics.model.ptr
         if getattr(self, "_arm_ik_model", None) is not model:  # a recompile brings a new model
             from pamp.robots.arm_ik import ArmIK  # only the scaffold needs it
@@ -409,8 +413,7 @@ class LocomotionTask(RobotTask):
         if key not in self._arm_ik_solved:
             if len(self._arm_ik_solved) > 64:  # commands rarely repeat: keep the cache small
                 self._arm_ik_solved.clear()
-            _, arm_q = self._arm_ik.solve(self._command.ee_pos)
-            self._arm_ik_solved[key] = arm_q - layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)]
+            self._arm_ik_solved[key] = self._arm_ik.solve(self._command.ee_pos)[1]
         return self._arm_ik_solved[key]
 
     def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
