@@ -23,8 +23,8 @@ mean / 95 % confidence half-width / count over episodes:
   episode start and command change. It tells a policy that walks at the commanded speed from one that
   stands for slow commands and overshoots fast ones, which can have the same mean lin-vel error;
 * ``ee_error_by_reach``: the EE position error (pooled over the settled steps, as above, after EE command
-  changes) in bins of the commanded forward reach (``EE_REACH_BIN_EDGES``): whether the arm misses the near
-  commands, which need a folded arm, or all of them;
+  changes) in bins of the commanded forward reach (split at ``EE_REACH_BIN_EDGES``): whether the arm misses the
+  near commands, which need a folded arm, or all of them;
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
   of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
   Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
@@ -77,9 +77,10 @@ SPEED_BIN_EDGES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.85, 1.0)
 _SPEED_COMMAND_DECIMALS = 5
 #: Steps after an episode start or a command change that ``speed_by_command`` leaves out (1 s at 60 Hz).
 SPEED_SETTLE_STEPS = round(1.0 / pamp_physics.CONTROL_TIMESTEP)
-#: Edges (m) of the commanded EE forward reach (trunk-frame x) for ``ee_error_by_reach``: the paper's 0.1-0.6 m range,
-#: split at 0.25 m, below which a full-pose IK solution needs a folded arm (docs/stage1_training_notes.md, session 13).
-EE_REACH_BIN_EDGES = (0.1, 0.25, 0.4, 0.6)
+#: Inner edges (m) of the commanded EE forward reach (trunk-frame x) for ``ee_error_by_reach``, whose outer bins are
+#: open (the paper's commands span 0.1-0.6 m; a config may widen them): 0.25 m, below which a full-pose IK solution
+#: needs a folded arm (docs/stage1_training_notes.md, session 13), and 0.40 m.
+EE_REACH_BIN_EDGES = (0.25, 0.40)
 TERRAINS = ("flat", "rough")
 #: Commanded speed (m/s) from which ``gait_walking`` counts a settled step as walking: the gait of a
 #: whole episode mixes in the standing and the slow commands, which a trot and a pace both stand for.
@@ -227,16 +228,18 @@ def ee_reach_bin_sums(command: np.ndarray, reached: np.ndarray) -> np.ndarray:
         raise ValueError(f"command {command.shape} and reached {reached.shape} must both be (T, 3)")
     reach = np.round(command[:, 0], _SPEED_COMMAND_DECIMALS)
     error = np.linalg.norm(command - reached, axis=-1)
-    return _settled_bin_sums(reach, EE_REACH_BIN_EDGES, "commanded EE x", "m", settled_steps(command),
-                             (np.ones_like(error), command[:, 0], error))
+    return _settled_bin_sums(reach, (-np.inf, *EE_REACH_BIN_EDGES, np.inf), "commanded EE x", "m",
+                             settled_steps(command), (np.ones_like(error), command[:, 0], error))
 
 
-def _ee_error_by_reach(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def ee_error_by_reach(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Mean EE position error per commanded-reach bin, pooled over the records' settled steps."""
     sums = np.sum([r["ee_reach_bins"] for r in records], axis=0)
-    return {f"{low:.2f}-{high:.2f}": {"steps": int(count), "command_x_mean": x / count if count else None,
-                                      "ee_pos_error_mean": error / count if count else None}
-            for (low, high), (count, x, error) in zip(zip(EE_REACH_BIN_EDGES, EE_REACH_BIN_EDGES[1:]), sums)}
+    edges = EE_REACH_BIN_EDGES
+    names = [f"<{edges[0]:.2f}"] + [f"{low:.2f}-{high:.2f}" for low, high in zip(edges, edges[1:])] + [f">={edges[-1]:.2f}"]
+    return {name: {"steps": int(count), "command_x_mean": x / count if count else None,
+                   "ee_pos_error_mean": error / count if count else None}
+            for name, (count, x, error) in zip(names, sums)}
 
 
 def _speed_by_command(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -273,7 +276,7 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
     summary["speed_by_command"] = _speed_by_command(records)
-    summary["ee_error_by_reach"] = _ee_error_by_reach(records)
+    summary["ee_error_by_reach"] = ee_error_by_reach(records)
     if len(levels) > 1:  # the rough mix (flat ground has one level: the overall survival again)
         summary["survival_by_level"] = _survival_by(records, "terrain_level")
     if all("terrain_type" in r for r in records):

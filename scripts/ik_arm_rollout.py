@@ -75,7 +75,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     records = evaluate_reference.episode_records(rollout, None)
     command = rollout["next", "commands", "ee_pos"].numpy()
     reached = rollout["next", "robot", "ee_pos"].numpy()
-    by_reach = evaluate_reference._ee_error_by_reach(
+    by_reach = evaluate_reference.ee_error_by_reach(
         [{"ee_reach_bins": evaluate_reference.ee_reach_bin_sums(c, r)} for c, r in zip(command, reached)])
     residuals = [residual for residual, _ in solutions.values()]
     report = {

@@ -577,15 +577,17 @@ def test_ee_reach_bins_pool_the_error_after_each_ee_command_change():
     moved = command.copy()
     moved[settle + 5:2 * settle, 1] += 0.05
     assert evaluate_reference.ee_reach_bin_sums(moved, moved)[0, 0] == 5
-    table = evaluate_reference._ee_error_by_reach([{"ee_reach_bins": sums}] * 2)
-    assert list(table) == ["0.10-0.25", "0.25-0.40", "0.40-0.60"]
-    assert table["0.10-0.25"] == {"steps": 2 * settle, "command_x_mean": pytest.approx(0.2),
-                                  "ee_pos_error_mean": pytest.approx(0.3)}
+    table = evaluate_reference.ee_error_by_reach([{"ee_reach_bins": sums}] * 2)
+    assert list(table) == ["<0.25", "0.25-0.40", ">=0.40"]
+    assert table["<0.25"] == {"steps": 2 * settle, "command_x_mean": pytest.approx(0.2),
+                              "ee_pos_error_mean": pytest.approx(0.3)}
     assert table["0.25-0.40"] == {"steps": 0, "command_x_mean": None, "ee_pos_error_mean": None}
+    # The outer bins are open (a config may widen the paper's 0.1-0.6 m); an edge belongs to the bin above it.
+    per_x = [evaluate_reference.ee_reach_bin_sums(np.full((settle + 1, 3), x), np.zeros((settle + 1, 3)))[:, 0]
+             for x in (0.0, 0.25, 0.4, 0.9)]
+    assert [int(np.flatnonzero(counts)[0]) for counts in per_x] == [0, 1, 2, 2]
     with pytest.raises(ValueError, match=r"command \(4, 3\) and reached \(4, 2\) must both be \(T, 3\)"):
         evaluate_reference.ee_reach_bin_sums(np.zeros((4, 3)), np.zeros((4, 2)))
-    with pytest.raises(ValueError, match=r"commanded EE x \[0\.05\] lie outside the bins \[0\.1, 0\.6\] m"):
-        evaluate_reference.ee_reach_bin_sums(np.full((3, 3), 0.05), np.zeros((3, 3)))
 
 
 def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: int, num_envs: int) -> dict:
