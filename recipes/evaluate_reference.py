@@ -170,7 +170,9 @@ def settled_steps(command: np.ndarray) -> np.ndarray:
     command change."""
     command = np.asarray(command)
     change = np.diff(command, axis=0) != 0
-    changes = np.flatnonzero(change.reshape(len(change), -1).any(axis=1)) + 1
+    if change.ndim > 1:  # a change on any axis
+        change = change.any(axis=tuple(range(1, change.ndim)))
+    changes = np.flatnonzero(change) + 1
     settled = np.ones(command.shape[0], dtype=bool)
     for start in (0, *changes.tolist()):
         settled[start:start + SPEED_SETTLE_STEPS] = False
@@ -226,6 +228,9 @@ def ee_reach_bin_sums(command: np.ndarray, reached: np.ndarray) -> np.ndarray:
     command, reached = np.asarray(command, dtype=np.float64), np.asarray(reached, dtype=np.float64)
     if command.shape != reached.shape or command.ndim != 2 or command.shape[1] != 3:
         raise ValueError(f"command {command.shape} and reached {reached.shape} must both be (T, 3)")
+    if not (np.isfinite(command).all() and np.isfinite(reached).all()):
+        raise ValueError("command and reached must be finite; non-finite entries at steps "
+                         f"{np.flatnonzero(~(np.isfinite(command) & np.isfinite(reached)).all(axis=1)).tolist()}")
     reach = np.round(command[:, 0], _SPEED_COMMAND_DECIMALS)
     error = np.linalg.norm(command - reached, axis=-1)
     return _settled_bin_sums(reach, (-np.inf, *EE_REACH_BIN_EDGES, np.inf), "commanded EE x", "m",

@@ -227,8 +227,8 @@ class TaskSection:
     #: targets, in full until the first of ``gait_swing_lift_iterations``, then linearly down to 0 at the last.
     gait_swing_lift: float
     gait_swing_lift_iterations: tuple[int, int]
-    #: The arm's training scaffold (LocomotionConfig.arm_ik_share): the share of its IK reach added to the arm's
-    #: targets, in full until the first of ``arm_ik_share_iterations``, then linearly down to 0 at the last.
+    #: The arm's training scaffold (LocomotionConfig.arm_ik_share): the share of the arm's targets taken from the IK
+    #: solution of the EE command, in full until the first of ``arm_ik_share_iterations``, then linearly down to 0.
     arm_ik_share: float
     arm_ik_share_iterations: tuple[int, int]
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
@@ -1168,8 +1168,9 @@ def ppo_update(
     # mean lr is what it ran with; its last is where the next update starts (all that was logged before session 14).
     stats["optim/lr_max"] = float(np.max(records["optim/lr"]))
     stats["optim/lr_end"] = optimizer.param_groups[0]["lr"]
-    # How far this update moved the policy: KL(batch's policy || updated policy) over the whole batch (optim/kl_gaussian
-    # averages the KL before each step, which starts at 0 on every update).
+    # How far the policy now is from the batch's recorded one, over the whole batch: this update's move, except under
+    # overlap_update with a fixed lr, where the batch keeps the collecting policy (one version older). optim/kl_gaussian
+    # averages the KL before each step, which starts at 0 on every update.
     stats["optim/kl_update"] = gaussian_kl(flat, loss_module.actor_network)
     stats["train/advantage_std"] = data["advantage"].std().item()
     if mixing:

@@ -73,10 +73,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         rollout = env.rollout(steps, policy_with_ik_arm, break_when_any_done=False)
     env.close()
     records = evaluate_reference.episode_records(rollout, None)
-    command = rollout["next", "commands", "ee_pos"].numpy()
-    reached = rollout["next", "robot", "ee_pos"].numpy()
-    by_reach = evaluate_reference.ee_error_by_reach(
-        [{"ee_reach_bins": evaluate_reference.ee_reach_bin_sums(c, r)} for c, r in zip(command, reached)])
+    by_reach = evaluate_reference.ee_error_by_reach(records)  # each env's first episode, as the other figures
     residuals = [residual for residual, _ in solutions.values()]
     report = {
         "episodes": len(records),

@@ -212,7 +212,11 @@ def test_arm_ik_reaches_commands_that_the_ee_sensor_then_reads():
     for target in ([0.45, 0.0, 0.25], [0.35, 0.3, 0.2], [0.15, -0.2, 0.35], [0.55, -0.35, 0.15]):
         residual, arm_q = ik.solve(np.array(target))
         assert residual < 0.003, (target, residual)
-        assert all(low - 1e-9 <= q <= high + 1e-9 for q, (low, high) in zip(arm_q, ik._ranges))
+        # Within the joint limits and the policy's action box: the arm's own actions can take every solution over.
+        joint_range = physics.bind([robot.joints[i] for i in layout.ARM_INDICES]).range
+        action = layout.joint_targets_to_action(np.r_[layout.DEFAULT_JOINT_POS[:12], arm_q, 0.0])[12:18]
+        assert np.all(arm_q >= joint_range[:, 0] - 1e-9) and np.all(arm_q <= joint_range[:, 1] + 1e-9)
+        assert np.all(np.abs(action) <= 1.0 + 1e-9), action
         with physics.reset_context():
             physics.bind(list(robot.joints)).qpos = layout.DEFAULT_JOINT_POS
             physics.bind([robot.joints[i] for i in layout.ARM_INDICES]).qpos = arm_q

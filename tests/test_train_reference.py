@@ -586,8 +586,13 @@ def test_ee_reach_bins_pool_the_error_after_each_ee_command_change():
     per_x = [evaluate_reference.ee_reach_bin_sums(np.full((settle + 1, 3), x), np.zeros((settle + 1, 3)))[:, 0]
              for x in (0.0, 0.25, 0.4, 0.9)]
     assert [int(np.flatnonzero(counts)[0]) for counts in per_x] == [0, 1, 2, 2]
+    # A one-step episode (done at its first step) has nothing settled, and no change to find.
+    assert evaluate_reference.ee_reach_bin_sums(np.full((1, 3), 0.3), np.zeros((1, 3))).sum() == 0
+    assert evaluate_reference.speed_bin_sums(np.full(1, 0.5), np.zeros(1)).sum() == 0
     with pytest.raises(ValueError, match=r"command \(4, 3\) and reached \(4, 2\) must both be \(T, 3\)"):
         evaluate_reference.ee_reach_bin_sums(np.zeros((4, 3)), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match=r"non-finite entries at steps \[2\]"):
+        evaluate_reference.ee_reach_bin_sums(np.zeros((4, 3)), np.array([[0.0] * 3, [0.0] * 3, [np.nan, 0, 0], [0.0] * 3]))
 
 
 def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: int, num_envs: int) -> dict:
@@ -1059,7 +1064,8 @@ def test_overlapped_update_is_deterministic_and_resumes_exactly(smoke_run, tmp_p
 
 
 def fresh_models_and_batch(config: train_reference.ReferenceTrainConfig) -> tuple[_common.PPOModels, TensorDict]:
-    """Freshly initialized PPO models and one batch they collected on ``config``'s env."""
+    """Freshly initialized PPO models and one batch they collected on ``config``'s env (seeded: test order does not matter)."""
+    torch.manual_seed(config.seed)
     env = train_reference.make_train_env(config)
     try:
         models = _common.make_ppo_models(config.model, 77, env.action_spec_unbatched)

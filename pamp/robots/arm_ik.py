@@ -1,8 +1,10 @@
 """Position IK of the gripper tip in the trunk frame over the six arm joints (damped least squares).
 
 Used by stage 1's arm scaffold (``LocomotionConfig.arm_ik_share``) and by ``scripts/ik_arm_rollout.py``.
-Solves on a scratch ``MjData`` of the robot's own compiled model with the trunk fixed and the legs at the default
-pose, within the joint limits, from the default arm pose and a few seeded random starts.
+Solves on its own ``MjData`` of an env's live ``MjModel`` (never writing to the env's data) with the trunk fixed
+and the legs at the default pose, from the default arm pose and a few seeded random starts, within the joint
+limits *and* the arm's action range (default pose +- ``layout.ACTION_SCALE``), so that a policy's own arm
+actions can reach every solution.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ _ARM = list(layout.ARM_INDICES)
 
 
 class ArmIK:
-    """Position IK of the gripper tip in the trunk frame over the six arm joints, on a scratch copy of one model."""
+    """Position IK of the gripper tip in the trunk frame over the six arm joints, on a scratch ``MjData``."""
 
     def __init__(self, physics, robot: LeggedManipulator, *, restarts: int = 6, iterations: int = 100,
                  damping: float = 1e-4, tolerance: float = 1e-3) -> None:
@@ -27,7 +29,11 @@ class ArmIK:
         joints = physics.bind(list(robot.joints))
         self._qpos = np.asarray(joints.qposadr)[_ARM]
         self._dofs = np.asarray(joints.dofadr)[_ARM]
-        self._ranges = np.asarray(joints.range)[_ARM]
+        action_range = layout.DEFAULT_JOINT_POS[_ARM, None] + np.outer(layout.ACTION_SCALE[list(layout.ARM_ACTUATORS)],
+                                                                         [-1.0, 1.0])
+        joint_range = np.asarray(joints.range)[_ARM]
+        self._ranges = np.stack([np.maximum(joint_range[:, 0], action_range[:, 0]),
+                                 np.minimum(joint_range[:, 1], action_range[:, 1])], axis=1)
         self._site = int(physics.bind(robot.ee_site).element_id)
         self._trunk = int(physics.bind(robot.base_body).element_id)
         self._data.qpos[:] = self._model.qpos0
@@ -36,6 +42,11 @@ class ArmIK:
         rng = np.random.default_rng(0)
         self._starts = [layout.DEFAULT_JOINT_POS[_ARM]] + [rng.uniform(*self._ranges.T) for _ in range(restarts)]
         self._iterations, self._damping, self._tolerance = iterations, damping, tolerance
+
+    @property
+    def ranges(self) -> np.ndarray:
+        """(6, 2) rad: the joint limits intersected with the arm's action range, which every solution keeps to."""
+        return self._ranges.copy()
 
     def tip(self, arm_q: np.ndarray) -> np.ndarray:
         """The gripper tip (trunk frame, m) at arm joint positions ``arm_q`` (6,)."""
