@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+from dm_control import mjcf
 
 from pamp.robots import layout
 from pamp.robots.legged_manipulator import LeggedManipulator
@@ -21,7 +22,7 @@ _ARM = list(layout.ARM_INDICES)
 class ArmIK:
     """Position IK of the gripper tip in the trunk frame over the six arm joints, on a scratch ``MjData``."""
 
-    def __init__(self, physics, robot: LeggedManipulator, *, restarts: int = 6, iterations: int = 100,
+    def __init__(self, physics: mjcf.Physics, robot: LeggedManipulator, *, restarts: int = 6, iterations: int = 100,
                  damping: float = 1e-4, tolerance: float = 1e-3) -> None:
         """Reads ids, joint addresses and limits from ``physics`` (an env's); never writes to it."""
         self._model = physics.model.ptr
