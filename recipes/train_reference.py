@@ -75,6 +75,7 @@ from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.observation_layout import ObservationLayout
+from pamp.tasks.validation import check_unit_share
 from recipes._common import (
     ACTION_STD_PARAMETER,
     CHECKPOINT_FORMAT,
@@ -243,16 +244,12 @@ class TaskSection:
                 or not 0 < self.feet_air_time_target < math.inf:
             raise ValueError(f"task.feet_air_time_target={self.feet_air_time_target!r} must be a positive number of seconds")
         clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
-        if isinstance(self.gait_swing_lift, bool) or not isinstance(self.gait_swing_lift, (int, float)) \
-                or not 0 <= self.gait_swing_lift <= 1:
-            raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift!r} must be a number of rad in [0, 1]")
+        check_unit_share("task.gait_swing_lift", self.gait_swing_lift, "rad")
         if self.gait_swing_lift and clock is None:
             raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} needs a gait clock "
                              f"(task.gait_clock_frequency is 0)")
         _check_annealing("gait_swing_lift", self.gait_swing_lift, self.gait_swing_lift_iterations)
-        if isinstance(self.arm_ik_share, bool) or not isinstance(self.arm_ik_share, (int, float)) \
-                or not 0 <= self.arm_ik_share <= 1:
-            raise ValueError(f"task.arm_ik_share={self.arm_ik_share!r} must be a number in [0, 1]")
+        check_unit_share("task.arm_ik_share", self.arm_ik_share)
         _check_annealing("arm_ik_share", self.arm_ik_share, self.arm_ik_share_iterations)
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")

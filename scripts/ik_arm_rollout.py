@@ -23,6 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.env_throughput import base_batched_env  # noqa: E402
 from pamp import physics as pamp_physics  # noqa: E402
 from pamp.robots import layout  # noqa: E402
 from pamp.robots.arm_ik import ArmIK  # noqa: E402
@@ -45,10 +46,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     policy = policy_from_checkpoint(checkpoint, source=str(args.checkpoint))
     env = evaluate_reference.make_eval_env("flat", args.episodes, args.seconds, args.physics, args.seed,
                                            checkpoint_gait_clock(checkpoint["meta"]))
-    batched = env
-    while hasattr(batched, "base_env"):  # under the env's transforms
-        batched = batched.base_env
-    composer_env = batched.composer_envs[0]
+    composer_env = base_batched_env(env).composer_envs[0]
     ik = ArmIK(composer_env.physics, composer_env.task.robot)
     solutions: dict[tuple, tuple[float, np.ndarray]] = {}
     default_targets = layout.DEFAULT_JOINT_POS[list(layout.ACTUATED_INDICES)]

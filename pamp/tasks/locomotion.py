@@ -25,6 +25,7 @@ from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_ra
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout, locomotion_observation
 from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
+from pamp.tasks.validation import check_unit_share
 
 #: Stage-1 reward weights. Tracking, action-rate, torque, joint-acceleration, joint-velocity,
 #: joint-limit, hip, flat-orientation, stand-still and termination weights are the paper's
@@ -104,8 +105,7 @@ class GaitClockConfig:
             raise ValueError(f"gait clock frequency={self.frequency!r} must be a number of Hz in (0, 10)")
         if isinstance(self.duty_factor, bool) or not (isinstance(self.duty_factor, (int, float)) and 0 < self.duty_factor < 1):
             raise ValueError(f"gait clock duty_factor={self.duty_factor!r} must lie in (0, 1)")
-        if isinstance(self.swing_lift, bool) or not (isinstance(self.swing_lift, (int, float)) and 0 <= self.swing_lift <= 1):
-            raise ValueError(f"gait clock swing_lift={self.swing_lift!r} must be a number of rad in [0, 1]")
+        check_unit_share("gait clock swing_lift", self.swing_lift, "rad")
 
 
 @dataclass(frozen=True)
@@ -149,9 +149,7 @@ class LocomotionConfig:
     arm_ik_share: float = 0.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.arm_ik_share, bool) or not (isinstance(self.arm_ik_share, (int, float))
-                                                       and 0 <= self.arm_ik_share <= 1):
-            raise ValueError(f"arm_ik_share={self.arm_ik_share!r} must be a number in [0, 1]")
+        check_unit_share("arm_ik_share", self.arm_ik_share)
         if self.episode_length <= 0:
             raise ValueError(f"episode_length={self.episode_length} must be positive")
         if not self.feet_air_time_target > 0:

@@ -12,3 +12,9 @@ def check_interval(name: str, interval: tuple[float, float], *, nonnegative: boo
         raise ValueError(f"range {name}={interval} must be finite with low <= high")
     if nonnegative and low < 0:
         raise ValueError(f"range {name}={interval} must be non-negative")
+
+
+def check_unit_share(name: str, value: object, unit: str = "") -> None:
+    """Raises ValueError naming ``name`` unless ``value`` is a real number (not a bool) in [0, 1], of ``unit`` if given."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
+        raise ValueError(f"{name}={value!r} must be a number{f' of {unit}' if unit else ''} in [0, 1]")
