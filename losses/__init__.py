@@ -6,6 +6,8 @@
 * :class:`AdvantageMixingPPOLoss`, :class:`MultiObjectiveGAE` -- ``ClipPPOLoss`` with one ratio per action
   group and per-objective advantages mixed across groups (advantage mixing, for a legged manipulator's
   legs and arm).
+* :class:`ActionImitationLoss` -- the mean squared error of some of a policy's deterministic actions to a
+  teacher's (an IK solution, say), added to PPO's losses so that a scaffolded action group still learns.
 * :class:`ReferenceTransitions` -- a replay buffer of reference (phi(s), phi(s')) pairs saved to
   disk and loaded back memory-mapped, with its projection spec and provenance.
 
@@ -39,6 +41,7 @@ Training-loop pattern (PPO + style reward; see ``docs/partial_amp.md``)::
         log(d_out["d_policy_mean"], d_out["style_reward_mean"], ...)    # watch for saturation
 """
 
+from losses.action_imitation import ActionImitationLoss
 from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE, per_dimension_log_prob
 from losses.amp import GRADIENT_PENALTY_MODES, AMPDiscriminator, PartialAMPLoss, least_squares_style_reward
 from losses.reference_storage import (
@@ -50,6 +53,7 @@ from losses.reference_storage import (
 
 __all__ = [
     "AMPDiscriminator",
+    "ActionImitationLoss",
     "AdvantageMixingPPOLoss",
     "GRADIENT_PENALTY_MODES",
     "PartialAMPLoss",

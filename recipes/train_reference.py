@@ -68,6 +68,7 @@ from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from losses.action_imitation import ActionImitationLoss
 from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
@@ -195,13 +196,14 @@ class CommandCurriculumSection:
         return (iteration - first) / (last - first)
 
 
-def _check_annealing(name: str, value: float, iterations: tuple[int, int]) -> None:
-    """A training scaffold's ``value`` and its annealing ``iterations`` (full until the first, 0 from the last)."""
+def _check_annealing(name: str, value: float, iterations_name: str, iterations: tuple[int, int]) -> None:
+    """A training scaffold's ``value`` and its annealing ``iterations`` (full until the first, 0 from the last);
+    the errors name the config keys ``name`` and ``iterations_name``."""
     first, last = iterations
     if not 0 <= first <= last:
-        raise ValueError(f"task.{name}_iterations={list(iterations)} must be 0 <= first <= last")
+        raise ValueError(f"{iterations_name}={list(iterations)} must be 0 <= first <= last")
     if value and last == 0:
-        raise ValueError(f"task.{name}={value} with {name}_iterations={list(iterations)} would never act "
+        raise ValueError(f"{name}={value} with {iterations_name}={list(iterations)} would never act "
                          f"(0 from the last iteration on)")
 
 
@@ -248,9 +250,11 @@ class TaskSection:
         if self.gait_swing_lift and clock is None:
             raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} needs a gait clock "
                              f"(task.gait_clock_frequency is 0)")
-        _check_annealing("gait_swing_lift", self.gait_swing_lift, self.gait_swing_lift_iterations)
+        _check_annealing("task.gait_swing_lift", self.gait_swing_lift, "task.gait_swing_lift_iterations",
+                         self.gait_swing_lift_iterations)
         check_unit_share("task.arm_ik_share", self.arm_ik_share)
-        _check_annealing("arm_ik_share", self.arm_ik_share, self.arm_ik_share_iterations)
+        _check_annealing("task.arm_ik_share", self.arm_ik_share, "task.arm_ik_share_iterations",
+                         self.arm_ik_share_iterations)
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -365,6 +369,34 @@ class AdvantageMixingSection:
 
 
 @dataclass(frozen=True)
+class ArmImitationSection:
+    """The arm imitation loss (:class:`losses.ActionImitationLoss`): the policy's deterministic arm actions pulled
+    towards the IK solution of the EE command (``LocomotionConfig.arm_ik_observation``), ``coeff`` x their mean
+    squared error added to PPO's loss, in full until the first of ``iterations``, then linearly down to 0 at the last.
+
+    The arm scaffold (``[task] arm_ik_share``) moves the arm for the policy, so PPO gives the policy's own arm
+    actions little gradient while the share is high; this loss teaches them the reach meanwhile. Not in the paper.
+    """
+
+    coeff: float
+    iterations: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.coeff, bool) or not isinstance(self.coeff, (int, float)) or not 0 <= self.coeff < math.inf:
+            raise ValueError(f"loss.arm_imitation.coeff={self.coeff!r} must be a finite number >= 0")
+        _check_annealing("loss.arm_imitation.coeff", self.coeff, "loss.arm_imitation.iterations", self.iterations)
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the recipe trains with the loss (and the env reports the IK actions)."""
+        return self.coeff > 0
+
+    def coeff_at(self, iteration: int) -> float:
+        """The loss's weight in the update of PPO iteration ``iteration``."""
+        return _annealed(self.coeff, self.iterations, iteration)
+
+
+@dataclass(frozen=True)
 class LossSection:
     """GAE and ClipPPOLoss settings."""
 
@@ -379,6 +411,7 @@ class LossSection:
     clip_value: bool  # clip the value loss with clip_epsilon (rsl_rl's use_clipped_value_loss)
     normalize_advantage: bool  # per minibatch
     advantage_mixing: AdvantageMixingSection
+    arm_imitation: ArmImitationSection
 
     def __post_init__(self) -> None:
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip_epsilon > 0):
@@ -535,7 +568,8 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "collector": {"overlap_update": False},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01, "adaptive_lr_bounds": list(ADAPTIVE_LR_BOUNDS)},
     # Before session 13: no advantage mixing.
-    "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"}},
+    "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"},
+             "arm_imitation": {"coeff": 0.0, "iterations": [0, 0]}},  # before session 15: no arm imitation
 }
 
 
@@ -617,7 +651,8 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         config.env.num_envs,
         terrain=config.env.terrain,
         physics=config.env.physics,
-        config=config.task.locomotion_config(config.env.episode_length),
+        config=dataclasses.replace(config.task.locomotion_config(config.env.episode_length),
+                                   arm_ik_observation=config.loss.arm_imitation.enabled),
         seed=config.seed,
         render_meshes=False,  # never rendered; same dynamics (tests/test_robot.py), 16 instead of 85 MB per env
         acc_refresh=config.env.acc_refresh,
@@ -1046,25 +1081,47 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
     return advantage, loss_module, optimizer
 
 
+#: Where the env reports the arm's IK actions (``LocomotionConfig.arm_ik_observation``), the imitation loss's target.
+ARM_IK_ACTION_KEY = ("commands", "arm_ik_action")
+
+
+def make_arm_imitation_loss(config: ReferenceTrainConfig, actor: torch.nn.Module) -> ActionImitationLoss | None:
+    """The arm imitation loss on ``actor`` (the one PPO trains) as ``[loss.arm_imitation]`` sets it; None when off."""
+    if not config.loss.arm_imitation.enabled:
+        return None
+    loss = ActionImitationLoss(actor, action_dims=robot_layout.ARM_ACTUATORS, coeff=config.loss.arm_imitation.coeff_at(0))
+    loss.set_keys(target_action=ARM_IK_ACTION_KEY)
+    return loss
+
+
 def optimized_parameters(optimizer: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
     """Every parameter ``optimizer`` updates (what the gradient norm is clipped over)."""
     return [parameter for group in optimizer.param_groups for parameter in group["params"]]
 
 
-def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss) -> TensorDictBase:
-    """The entries of a collected batch that GAE, ``ClipPPOLoss``, the KL and the normalizer update read
-    (what :class:`LearnerProcess` ships: ~10 of the ~95 entries the collector logs)."""
+def _imitation_targets(imitation: ActionImitationLoss | None) -> tuple:
+    return () if imitation is None else (imitation.tensor_keys.target_action,)
+
+
+def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss,
+                   imitation: ActionImitationLoss | None = None) -> TensorDictBase:
+    """The entries of a collected batch that GAE, ``ClipPPOLoss``, the imitation loss, the KL and the normalizer
+    update read (what :class:`LearnerProcess` ships: ~10 of the ~95 entries the collector logs)."""
     value_keys, adv, loss = loss_module.critic_network.in_keys, advantage.tensor_keys, loss_module.tensor_keys
     keys = {*loss_module.actor_network.in_keys, *value_keys, loss.action, loss.sample_log_prob, *DIST_PARAM_KEYS,
+            *_imitation_targets(imitation),
             *(("next", key) for key in value_keys), ("next", adv.reward), ("next", adv.done), ("next", adv.terminated)}
     return data.select(*keys, strict=True)
 
 
-def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss) -> TensorDictBase:
-    """The batch, flattened, with only the entries that ``loss_module`` and :func:`gaussian_kl` read once the
-    advantage is in: minibatches then gather ~10 entries instead of the ~95 the collector logs (6 % of the update)."""
+def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss,
+                     imitation: ActionImitationLoss | None = None) -> TensorDictBase:
+    """The batch, flattened, with only the entries that ``loss_module``, ``imitation`` and :func:`gaussian_kl` read
+    once the advantage is in: minibatches then gather ~10 entries instead of the ~95 the collector logs (6 % of the
+    update)."""
     keys = loss_module.tensor_keys
     extra = (keys.sample_group_log_prob,) if isinstance(loss_module, AdvantageMixingPPOLoss) else ()
+    extra += _imitation_targets(imitation)
     return data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
                        keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, *DIST_PARAM_KEYS,
                        *extra).reshape(-1)
@@ -1090,10 +1147,12 @@ def ppo_step(
     parameters: Sequence[torch.nn.Parameter],
     config: ReferenceTrainConfig,
     loss_context: Callable[[], ContextManager] = contextlib.nullcontext,
+    imitation: ActionImitationLoss | None = None,
 ) -> dict[str, float]:
     """One ClipPPOLoss step on ``minibatch`` (the adaptive lr set first); its losses, KL and gradient norm.
 
     ``loss_context`` wraps the loss's forward pass (benchmarks/train_throughput.py measures autocast).
+    ``imitation`` (at a weight above 0) adds its loss to PPO's, through the same actor.
     """
     stats: dict[str, float] = {}
     if config.optim.lr_schedule == "adaptive":
@@ -1105,6 +1164,12 @@ def ppo_step(
     with loss_context():
         losses = loss_module(minibatch)
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+    if imitation is not None and imitation.coeff > 0:
+        with loss_context():
+            imitated = imitation(minibatch)
+        total = total + imitated["loss_action_imitation"]
+        stats["loss/loss_action_imitation"] = imitated["loss_action_imitation"].item()
+        stats["train/arm_imitation_rmse"] = imitated["action_imitation_rmse"].item()
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
@@ -1139,25 +1204,30 @@ def ppo_update(
     parameters: Sequence[torch.nn.Parameter],
     config: ReferenceTrainConfig,
     iteration: int | None = None,
+    imitation: ActionImitationLoss | None = None,
 ) -> dict[str, float]:
     """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` :func:`ppo_step`; mean statistics.
 
-    ``iteration`` (the PPO iteration the batch was collected in) sets advantage mixing's beta; only
-    advantage mixing needs it.
+    ``iteration`` (the PPO iteration the batch was collected in) sets advantage mixing's beta and the arm
+    imitation loss's weight; only those need it. ``imitation``: :func:`make_arm_imitation_loss`'s, or None.
     """
     mixing = isinstance(loss_module, AdvantageMixingPPOLoss)
+    if (mixing or imitation is not None) and iteration is None:
+        raise ValueError("ppo_update under advantage mixing or arm imitation needs the batch's iteration "
+                         "(it sets beta and the imitation weight)")
     if mixing:
-        if iteration is None:
-            raise ValueError("ppo_update under advantage mixing needs the batch's iteration (it sets beta)")
         loss_module.set_beta(config.loss.advantage_mixing.beta_at(iteration))
         add_behaviour_group_log_prob(data, loss_module)
+    if imitation is not None:
+        imitation.set_coeff(config.loss.arm_imitation.coeff_at(iteration))
     with torch.no_grad():
         advantage(data)
-    flat = minibatch_source(data, loss_module)
+    flat = minibatch_source(data, loss_module, imitation)
     records: dict[str, list[float]] = {}
     for _ in range(config.loss.ppo_epochs):
         for minibatch in epoch_minibatches(flat, config.loss.num_minibatches):
-            for key, value in ppo_step(minibatch, loss_module, optimizer, parameters, config).items():
+            for key, value in ppo_step(minibatch, loss_module, optimizer, parameters, config,
+                                       imitation=imitation).items():
                 records.setdefault(key, []).append(value)
     stats = {key: float(np.mean(values)) for key, values in records.items()}
     # The adaptive schedule moves the lr within an update: from ~0 the KL to the collecting policy grows step by
@@ -1170,6 +1240,8 @@ def ppo_update(
     # averages the KL before each step, which starts at 0 on every update.
     stats["optim/kl_update"] = gaussian_kl(flat, loss_module.actor_network)
     stats["train/advantage_std"] = data["advantage"].std().item()
+    if imitation is not None:
+        stats["loss/arm_imitation_coeff"] = imitation.coeff
     if mixing:
         stats["loss/advantage_mixing_beta"] = loss_module.beta
         for column, name in enumerate(MIXING_OBJECTIVES):
@@ -1191,6 +1263,7 @@ class InProcessLearner:
         """Updates these modules in place; the collector's policy is the updated actor itself."""
         self._config, self._advantage, self._loss_module, self._optimizer = config, advantage, loss_module, optimizer
         self._normalizer, self._collector = normalizer, collector
+        self._imitation = make_arm_imitation_loss(config, loss_module.actor_network)
         self._parameters = optimized_parameters(optimizer)
         self._data: TensorDictBase | None = None
         self._iteration: int | None = None
@@ -1203,7 +1276,7 @@ class InProcessLearner:
         """Runs the queued update (GAE, PPO epochs, then the normalizer absorbs the batch); its statistics."""
         data, self._data = self._data, None
         stats = ppo_update(data, self._advantage, self._loss_module, self._optimizer, self._parameters, self._config,
-                           self._iteration)
+                           self._iteration, self._imitation)
         self._normalizer.update(data["observation"])
         self._collector.update_policy_weights_()
         return stats
@@ -1245,6 +1318,7 @@ class LearnerProcess:
         """
         self._models, self._optimizer, self._collector = models, optimizer, collector
         self._advantage, self._loss_module = advantage, loss_module
+        self._imitation = make_arm_imitation_loss(config, models.actor)  # names the target the update reads
         self._buffer: TensorDictBase | None = None
         context = torch.multiprocessing.get_context("spawn")  # forking a process with MuJoCo and torch threads is unsafe
         self._connection, child = context.Pipe()
@@ -1297,7 +1371,7 @@ class LearnerProcess:
         """Starts the update on ``data`` (collected in PPO iteration ``iteration``) in the worker; returns at once."""
         if self._pending:
             raise RuntimeError("submit() while an update is running: call result() first")
-        inputs = learner_inputs(data, self._advantage, self._loss_module)
+        inputs = learner_inputs(data, self._advantage, self._loss_module, self._imitation)
         if self._buffer is None:
             self._buffer = inputs.clone().share_memory_()
             self._call("buffer", self._buffer)
@@ -1374,6 +1448,7 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
                                  value_size=value_size(config))
         actor, critic = models.actor.to(device), models.critic.to(device)
         advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
+        imitation = make_arm_imitation_loss(config, actor)
         parameters = optimized_parameters(optimizer)
         buffer: TensorDictBase | None = None
         while True:
@@ -1391,7 +1466,7 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
             elif command == "update":
                 start = time.perf_counter()
                 data = overlapped_update_batch(buffer.clone(), actor, loss_module, config)  # the buffer refills meanwhile
-                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload)
+                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload, imitation)
                 models.normalizer.update(data["observation"])
                 stats["time/learner_update_s"] = time.perf_counter() - start
                 connection.send(("update", (stats, actor.state_dict())))

@@ -328,7 +328,42 @@ def test_arm_ik_share_moves_the_arm_targets_towards_the_commanded_reach_on_real_
     np.testing.assert_allclose(env.physics.data.ctrl[task.robot._indices(env.physics).actuators], plain)
     with pytest.raises(ValueError, match=r"arm_ik_share=-0\.1 must be a number in \[0, 1\]"):
         LocomotionConfig(arm_ik_share=-0.1)
+    # A bad action meets the robot's own message, not a broadcast error inside the blend.
+    LocomotionTask.set_arm_ik_share([task], 0.5)
+    with pytest.raises(ValueError, match=r"actions have shape \(1, 18\), expected \(1, 19\)"):
+        env.step(action[:18])
+    with pytest.raises(ValueError, match=r"action of env 0 has non-finite entries at indices \[13\]"):
+        env.step(np.where(np.arange(layout.NUM_ACTIONS) == 13, np.nan, action))
 
 
 def test_batched_arm_ik_share_matches_per_env_composer_steps():
     _assert_batched_matches_serial(LocomotionConfig(arm_ik_share=0.7), steps=60)
+
+
+def test_arm_ik_observation_reports_the_actions_that_reach_the_command():
+    """("commands", "arm_ik_action") drives the arm to the EE command when used as the policy's arm actions."""
+    target = np.array([0.35, 0.25, 0.3])
+    config = _flat_config(arm_ik_observation=True, observation_noise=False, randomization=RandomizationConfig(enabled=False))
+    env = composer.Environment(LocomotionTask(config), time_limit=5.0, strip_singleton_obs_buffer_dim=True,
+                               random_state=np.random.RandomState(0))
+    env.reset()
+    task: LocomotionTask = env.task
+    task.set_command(LocomotionCommand(lin_vel=np.zeros(2), heading=0.0, ee_pos=target,
+                                       ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    action = layout.default_action()
+    arm = list(layout.ARM_ACTUATORS)
+    for _ in range(90):  # 1.5 s standing, the arm driven by the reported actions (the scaffold stays off)
+        timestep = env.step(action)
+        action[arm] = timestep.observation["commands/arm_ik_action"]
+    reported = timestep.observation["commands/arm_ik_action"]
+    assert reported.shape == (len(arm),) and np.all(np.abs(reported) <= 1.0)
+    np.testing.assert_allclose(layout.action_to_joint_targets(action)[arm], task._arm_ik_solution(env.physics))
+    assert np.linalg.norm(task.robot.ee_pose_in_base(env.physics)[0] - target) < 0.03
+    assert "commands/arm_ik_action" not in composer.Environment(
+        LocomotionTask(_flat_config()), time_limit=1.0).observation_spec()  # off by default
+    with pytest.raises(TypeError, match="arm_ik_observation=1 must be a bool"):
+        LocomotionConfig(arm_ik_observation=1)
+
+
+def test_batched_arm_ik_observation_matches_per_env_composer_steps():
+    _assert_batched_matches_serial(LocomotionConfig(arm_ik_observation=True), steps=60)

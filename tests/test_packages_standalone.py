@@ -18,9 +18,10 @@ import sys
 FORBIDDEN = ("mujoco", "dm_control", "pamp")
 
 _IMPORT_OURS = """
-from losses import AdvantageMixingPPOLoss, AMPDiscriminator, MultiObjectiveGAE, PartialAMPLoss, ReferenceTransitions
+from losses import (ActionImitationLoss, AdvantageMixingPPOLoss, AMPDiscriminator, MultiObjectiveGAE, PartialAMPLoss,
+                    ReferenceTransitions)
 from transforms import AMPStateLayout, RewardSplit, StateProjection
-import losses.advantage_mixing, losses.amp, losses.reference_storage, transforms.reward_split, transforms.state_projection
+import losses.action_imitation, losses.advantage_mixing, losses.amp, losses.reference_storage, transforms.reward_split, transforms.state_projection
 """
 
 _ADDED_BY_OURS = f"""
@@ -53,6 +54,15 @@ assert out["loss_discriminator"].ndim == 0
 split = RewardSplit({{"rest": None, "arm": {{("terms", "reach"): 2.0}}}})
 td = split(TensorDict({{"reward": torch.ones(4, 1), "terms": {{"reach": torch.full((4, 1), 0.25)}}}}, [4]))
 assert torch.equal(td["objective_reward"], torch.tensor([[0.5, 0.5]]).expand(4, 2))
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torchrl.modules import ProbabilisticActor, TanhNormal
+net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()), in_keys=["obs"],
+                       out_keys=["loc", "scale"])
+actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+out = ActionImitationLoss(actor, action_dims=[1])(
+    TensorDict({{"obs": torch.randn(4, 3), "target_action": torch.zeros(4, 1)}}, [4]))
+out["loss_action_imitation"].backward()
+assert next(actor.parameters()).grad is not None
 print("ok")
 """
 

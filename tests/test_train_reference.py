@@ -761,9 +761,15 @@ BAD_CONFIGS = [  # (TOML text, error type, message pattern)
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_swing_lift = 0.3\n', ValueError,
      r"bad\.toml.*task\.gait_swing_lift=0\.3 needs a gait clock \(task\.gait_clock_frequency is 0\)"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift = 0.3\n', ValueError,
-     r"bad\.toml.*task\.gait_swing_lift=0\.3 with gait_swing_lift_iterations=\[0, 0\] would never act"),
+     r"bad\.toml.*task\.gait_swing_lift=0\.3 with task\.gait_swing_lift_iterations=\[0, 0\] would never act"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\narm_ik_share = 0.5\n', ValueError,
-     r"bad\.toml.*task\.arm_ik_share=0\.5 with arm_ik_share_iterations=\[0, 0\] would never act"),
+     r"bad\.toml.*task\.arm_ik_share=0\.5 with task\.arm_ik_share_iterations=\[0, 0\] would never act"),
+    (f'base = "{SMOKE_CONFIG}"\n[loss.arm_imitation]\ncoeff = 1.0\n', ValueError,
+     r"bad\.toml.*loss\.arm_imitation\.coeff=1\.0 with loss\.arm_imitation\.iterations=\[0, 0\] would never act"),
+    (f'base = "{SMOKE_CONFIG}"\n[loss.arm_imitation]\ncoeff = -0.5\niterations = [0, 10]\n', ValueError,
+     r"bad\.toml.*loss\.arm_imitation\.coeff=-0\.5 must be a finite number >= 0"),
+    (f'base = "{SMOKE_CONFIG}"\n[loss.arm_imitation]\ncoeff = 1.0\niterations = [9, 3]\n', ValueError,
+     r"bad\.toml.*loss\.arm_imitation\.iterations=\[9, 3\] must be 0 <= first <= last"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\narm_ik_share = 1.5\narm_ik_share_iterations = [0, 10]\n', ValueError,
      r"bad\.toml.*task\.arm_ik_share=1\.5 must be a number in \[0, 1\]"),
     (f'base = "{SMOKE_CONFIG}"\n[task]\ngait_clock_frequency = 2.0\ngait_swing_lift_iterations = [5, 2]\n',
@@ -791,6 +797,7 @@ def test_command_ranges_reach_the_env_and_old_checkpoints_get_the_papers(tmp_pat
     saved = _common.config_to_dict(current)
     del saved["task"]["commands"], saved["env"]["num_workers"]  # as written before session 3
     del saved["task"]["feet_air_time_target"]  # before session 10
+    del saved["loss"]["arm_imitation"]  # before session 15
     for key in ("gait_clock_frequency", "gait_duty_factor", "gait_swing_lift", "gait_swing_lift_iterations"):
         del saved["task"][key]  # before session 11
     assert current.task.feet_air_time_target == 0.25  # what the legacy default fills in
@@ -1148,3 +1155,61 @@ def test_learner_process_errors_name_the_request_and_stop_the_worker(tmp_path):
 def test_overlap_update_is_refused_off_the_cpu(tmp_path):
     with pytest.raises(ValueError, match=r"overlap_update needs device 'cpu'.*'cuda'"):
         smoke_config(tmp_path, **{"collector.overlap_update": True, "device": "cuda"})
+
+
+def test_arm_imitation_pulls_the_arm_towards_the_ik_actions_in_an_update(tmp_path):
+    """One update on a real batch with the reported IK actions: the imitation loss moves the arm's deterministic
+    actions to them, which PPO alone does not; the weight is the iteration's and the error is logged."""
+    config = smoke_config(tmp_path, **{"loss.arm_imitation.coeff": 50.0, "loss.arm_imitation.iterations": [2, 4],
+                                       "loss.ppo_epochs": 4, "optim.lr_schedule": "fixed", "optim.lr": 1e-3})
+    assert [config.loss.arm_imitation.coeff_at(i) for i in range(5)] == [50.0, 50.0, 50.0, 25.0, 0.0]
+    models, data = fresh_models_and_batch(config)
+    target = data[train_reference.ARM_IK_ACTION_KEY]
+    assert target.shape == (*data.shape, len(layout.ARM_ACTUATORS)) and target.abs().max() <= 1
+    # The smoke config's EE commands lie in a 10 cm box near the default pose: small actions, but each env's own.
+    assert target.flatten(0, -2).std(0).max() > 0.01
+
+    def arm_rmse(actor) -> float:
+        with torch.no_grad():
+            mode = _common.DeterministicPolicy(actor)(data.select("observation").clone())["action"]
+        return (mode[..., list(layout.ARM_ACTUATORS)] - target).pow(2).mean().sqrt().item()
+
+    before = arm_rmse(models.actor)
+    after = {}
+    for coeff_on in (False, True):
+        torch.manual_seed(1)
+        copies = _common.make_ppo_models(config.model, 77, _common.bounded_action_spec([-1.0] * 19, [1.0] * 19))
+        copies.actor.load_state_dict(models.actor.state_dict()), copies.critic.load_state_dict(models.critic.state_dict())
+        advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, copies.actor, copies.critic)
+        imitation = train_reference.make_arm_imitation_loss(config, copies.actor) if coeff_on else None
+        batch = train_reference.learner_inputs(data.clone(), advantage, loss_module, imitation)
+        for _ in range(10):
+            stats = train_reference.ppo_update(batch.clone(), advantage, loss_module, optimizer,
+                                               train_reference.optimized_parameters(optimizer), config, 3, imitation)
+        after[coeff_on] = arm_rmse(copies.actor)
+        if coeff_on:
+            assert stats["loss/arm_imitation_coeff"] == 25.0  # iteration 3's
+            assert math.isfinite(stats["train/arm_imitation_rmse"]) and stats["loss/loss_action_imitation"] > 0
+        else:
+            assert "train/arm_imitation_rmse" not in stats
+    assert after[True] < 0.6 * before and after[True] < 0.6 * after[False], (before, after)
+    with pytest.raises(ValueError, match="needs the batch's iteration"):
+        train_reference.ppo_update(batch.clone(), advantage, loss_module, optimizer,
+                                   train_reference.optimized_parameters(optimizer), config, None, imitation)
+    assert train_reference.make_arm_imitation_loss(smoke_config(tmp_path), models.actor) is None  # off by default
+
+
+def test_overlapped_arm_imitation_run_logs_it_and_resumes_exactly(tmp_path):
+    """With the scaffold and the imitation loss, the learner process gets the IK actions; a resume is exact."""
+    overrides = {"task.arm_ik_share": 1.0, "task.arm_ik_share_iterations": [1, 3], "loss.arm_imitation.coeff": 1.0,
+                 "loss.arm_imitation.iterations": [2, 4], "collector.overlap_update": True, "collector.total_frames": 128}
+    summary = train_reference.train(smoke_config(tmp_path / "run", **overrides), config_source="imitation")
+    assert summary.counters.iterations == 4
+    assert [v for _, v in read_scalar(tmp_path / "run", "loss/arm_imitation_coeff")] == [1.0, 1.0, 1.0, 0.5]
+    errors = [v for _, v in read_scalar(tmp_path / "run", "train/arm_imitation_rmse")]
+    assert len(errors) == 4 and all(0 < v < 2 for v in errors)
+    checkpoints = tmp_path / "run" / "checkpoints"
+    resumed = train_reference.main(["--resume", str(checkpoints / "iteration_000002.pt"),
+                                    "--output-dir", str(tmp_path / "resumed")])
+    assert resumed.counters.iterations == 4
+    assert_same_training_state(load_checkpoint(resumed.checkpoint), load_checkpoint(checkpoints / "latest.pt"))

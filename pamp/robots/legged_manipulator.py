@@ -295,17 +295,22 @@ class LeggedManipulator(composer.Entity):
         physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
 
     @staticmethod
-    def apply_action_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]", actions: np.ndarray,
-                           target_offsets: np.ndarray | None = None) -> None:
-        """:meth:`apply_action` for several robots; ``actions`` (and ``target_offsets``) are (N, 19) float64, row k for robot k."""
-        if actions.shape != (len(robots), layout.NUM_ACTIONS):
-            raise ValueError(f"actions have shape {actions.shape}, expected ({len(robots)}, {layout.NUM_ACTIONS})")
+    def check_action_batch(actions: np.ndarray, num_envs: int) -> None:
+        """Raises ValueError unless ``actions`` is a finite (num_envs, 19) array, naming the shape or the env."""
+        if actions.shape != (num_envs, layout.NUM_ACTIONS):
+            raise ValueError(f"actions have shape {actions.shape}, expected ({num_envs}, {layout.NUM_ACTIONS})")
         finite = np.isfinite(actions)
         if not finite.all():
             env = int(np.flatnonzero(~finite.all(axis=1))[0])
             raise ValueError(
                 f"action of env {env} has non-finite entries at indices {np.flatnonzero(~finite[env]).tolist()}"
             )
+
+    @staticmethod
+    def apply_action_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]", actions: np.ndarray,
+                           target_offsets: np.ndarray | None = None) -> None:
+        """:meth:`apply_action` for several robots; ``actions`` (and ``target_offsets``) are (N, 19) float64, row k for robot k."""
+        LeggedManipulator.check_action_batch(actions, len(robots))
         targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
         if target_offsets is not None:
             targets = targets + _checked_offsets(target_offsets, actions.shape)

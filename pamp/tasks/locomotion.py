@@ -147,9 +147,15 @@ class LocomotionConfig:
     #: (``[task] arm_ik_share``) the policy's arm takes the reach over. 0, the default, is the paper's MDP, which
     #: evaluation and deployment use. Not in the paper.
     arm_ik_share: float = 0.0
+    #: Report that IK solution as arm actions, ``("commands", "arm_ik_action")`` (6 entries in [-1, 1]): the target
+    #: of the recipe's arm imitation loss (``[loss.arm_imitation]``, :class:`losses.ActionImitationLoss`). Not part
+    #: of the policy's observation, and it changes no dynamics. Not in the paper.
+    arm_ik_observation: bool = False
 
     def __post_init__(self) -> None:
         check_unit_share("arm_ik_share", self.arm_ik_share)
+        if not isinstance(self.arm_ik_observation, bool):
+            raise TypeError(f"arm_ik_observation={self.arm_ik_observation!r} must be a bool")
         if self.episode_length <= 0:
             raise ValueError(f"episode_length={self.episode_length} must be positive")
         if not self.feet_air_time_target > 0:
@@ -230,16 +236,19 @@ class LocomotionTask(RobotTask):
 
     # -- observables ------------------------------------------------------------------------------
     def _build_observables(self) -> None:
+        commands = {
+            "lin_vel": lambda physics: self._command.lin_vel.copy(),
+            "yaw_rate": lambda physics: np.array([self._yaw_rate_command(physics)]),
+            "ee_pos": lambda physics: self._command.ee_pos.copy(),
+            "ee_quat": lambda physics: self._command.ee_quat.copy(),
+        }
+        if self._config.arm_ik_observation:
+            commands["arm_ik_action"] = self._arm_ik_action
         self._task_observables = self._build_task_observables(
             self._policy_observation,
             reward_terms=LOCOMOTION_REWARD_WEIGHTS,
             metrics=TRACKING_METRICS,
-            commands={
-                "lin_vel": lambda physics: self._command.lin_vel.copy(),
-                "yaw_rate": lambda physics: np.array([self._yaw_rate_command(physics)]),
-                "ee_pos": lambda physics: self._command.ee_pos.copy(),
-                "ee_quat": lambda physics: self._command.ee_quat.copy(),
-            },
+            commands=commands,
             extras={"terrain_level": lambda physics: np.array([float(self._curriculum.levels[self._env_index])])},
             robot_observables=("ee_pos", "ee_quat", "base_lin_vel", "base_height", "foot_contact_force"),
         )
@@ -389,6 +398,7 @@ class LocomotionTask(RobotTask):
         lift = clock is not None and clock.swing_lift != 0
         if not lift and config.arm_ik_share == 0:
             return None
+        LeggedManipulator.check_action_batch(actions, len(tasks))  # before the offsets broadcast against a bad shape
         offsets = np.zeros((len(tasks), layout.NUM_ACTIONS))
         if lift:
             swing = 1.0 - np.stack([task._scheduled_contact for task in tasks])
@@ -413,6 +423,11 @@ class LocomotionTask(RobotTask):
                 self._arm_ik_solved.clear()
             self._arm_ik_solved[key] = self._arm_ik.solve(self._command.ee_pos)[1]
         return self._arm_ik_solved[key]
+
+    def _arm_ik_action(self, physics: mjcf.Physics) -> np.ndarray:
+        """The IK solution of the current EE command as the 6 arm actions that target it (in [-1, 1])."""
+        solution = self._arm_ik_solution(physics)
+        return np.clip((solution - _ARM_DEFAULT_TARGETS) / _ARM_ACTION_SCALE, -1.0, 1.0)  # ArmIK keeps to the box
 
     def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._time >= self._next_resample:
@@ -710,6 +725,9 @@ class LocomotionTask(RobotTask):
             "commands/ee_quat": commands.ee_quat,
             "terrain_level": np.array([[float(task._curriculum.levels[task._env_index])] for task in tasks]),
         }
+        if first._config.arm_ik_observation:
+            observations["commands/arm_ik_action"] = np.stack(
+                [task._arm_ik_action(env_physics) for task, env_physics in zip(tasks, physics)])
         total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
         if first._config.only_positive_rewards:
             total = [max(value, 0.0) for value in total]
@@ -727,6 +745,8 @@ _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)
 _CALF = np.array(layout.CALF_INDICES)
 _LEG = np.array(layout.LEG_INDICES)
+_ARM_DEFAULT_TARGETS = layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)]  # the arm actions' zero
+_ARM_ACTION_SCALE = layout.ACTION_SCALE[list(layout.ARM_ACTUATORS)]
 
 
 def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
