@@ -1,11 +1,11 @@
 """Action imitation: pull some of a policy's deterministic actions towards a teacher's, next to PPO.
 
-A scaffold that acts for the policy (stage 1's arm IK, ``LocomotionConfig.arm_ik_share``) gives the policy's own
-actions no gradient while it acts: whatever they are, the joints go where the scaffold sends them. This loss
-adds one. It is the mean squared distance between the policy's deterministic action (the mode of its
-distribution, e.g. ``tanh(loc)`` mapped into the box of a ``TanhNormal``) on the chosen action dimensions and a
-teacher's action stored in the batch, times ``coeff``; it is added to ``ClipPPOLoss``'s losses before the
-backward pass, through the same actor parameters and optimizer.
+A scaffold that acts for the policy (stage 1's arm IK, ``LocomotionConfig.arm_ik_share``) leaves the policy's own
+actions little gradient while it acts: the joints go mostly where the scaffold sends them, whatever the policy's
+actions are. This loss adds one. It is the mean squared distance between the policy's deterministic action (its
+distribution's ``deterministic_sample``: for a ``TanhNormal``, ``tanh(loc)`` mapped into the box) on the chosen
+action dimensions and a teacher's action stored in the batch, times ``coeff``; it is added to ``ClipPPOLoss``'s
+losses before the backward pass, through the same actor parameters and optimizer.
 
 The module depends on torch, tensordict and torchrl only (no MuJoCo, no ``pamp``).
 """
@@ -36,6 +36,9 @@ class ActionImitationLoss(LossModule):
 
     Reads ``target_action`` (``[..., len(action_dims)]``) and the actor's inputs; returns
     ``loss_action_imitation`` and, for logging, the root-mean-square action error ``action_imitation_rmse``.
+
+    The actor is held as is (not as functional parameters): ``parameters()`` are then the actor's own, which the
+    PPO loss's optimizer already updates. Do not add them to an optimizer a second time.
     """
 
     @dataclass
@@ -55,12 +58,19 @@ class ActionImitationLoss(LossModule):
                  coeff: float = 1.0) -> None:
         """Imitates ``action_dims`` of ``actor_network``'s actions with weight ``coeff``."""
         super().__init__()
-        dims = [int(dim) for dim in action_dims]
+        dims = list(action_dims)
+        if not all(isinstance(dim, int) and not isinstance(dim, bool) for dim in dims):
+            raise TypeError(f"action_dims={dims!r} must be ints")
         if not dims or len(set(dims)) != len(dims) or min(dims) < 0:
             raise ValueError(f"action_dims={list(action_dims)!r} must be distinct, non-negative and not empty")
         self.actor_network = actor_network
         self.register_buffer("_action_dims", torch.tensor(dims, dtype=torch.long))
         self.set_coeff(coeff)
+
+    @property
+    def functional(self) -> bool:
+        """False: the loss runs the actor with its own parameters (see the class docstring)."""
+        return False
 
     @property
     def coeff(self) -> float:
@@ -86,13 +96,14 @@ class ActionImitationLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The weighted loss (differentiable through the actor) and the unweighted RMSE (detached)."""
         target = tensordict.get(self.tensor_keys.target_action)
-        if target.shape[-1] != self._action_dims.numel():
-            raise ValueError(f"{self.tensor_keys.target_action!r} has {target.shape[-1]} entries per step, "
-                             f"action_dims {self._action_dims.numel()}")
-        actions = self.actor_network.get_dist(tensordict.copy()).deterministic_sample
+        actions = self.actor_network.get_dist(tensordict.select(*self.actor_network.in_keys)).deterministic_sample
         if int(self._action_dims.max()) >= actions.shape[-1]:
             raise ValueError(f"action_dims={self._action_dims.tolist()} exceed the policy's "
                              f"{actions.shape[-1]} action dimensions")
+        expected = (*actions.shape[:-1], self._action_dims.numel())
+        if tuple(target.shape) != expected:
+            raise ValueError(f"{self.tensor_keys.target_action!r} has shape {tuple(target.shape)}, expected {expected} "
+                             f"(the batch's, then one entry per action dimension in action_dims)")
         squared_error = (actions.index_select(-1, self._action_dims) - target.to(actions.dtype)).pow(2).mean()
         return TensorDict(
             loss_action_imitation=self._coeff * squared_error,

@@ -61,6 +61,7 @@ import numpy as np
 import torch
 import tqdm
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from tensordict.nn import ProbabilisticTensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import Bounded
@@ -1085,7 +1086,8 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
 ARM_IK_ACTION_KEY = ("commands", "arm_ik_action")
 
 
-def make_arm_imitation_loss(config: ReferenceTrainConfig, actor: torch.nn.Module) -> ActionImitationLoss | None:
+def make_arm_imitation_loss(config: ReferenceTrainConfig,
+                            actor: ProbabilisticTensorDictSequential) -> ActionImitationLoss | None:
     """The arm imitation loss on ``actor`` (the one PPO trains) as ``[loss.arm_imitation]`` sets it; None when off."""
     if not config.loss.arm_imitation.enabled:
         return None
@@ -1099,17 +1101,19 @@ def optimized_parameters(optimizer: torch.optim.Optimizer) -> list[torch.nn.Para
     return [parameter for group in optimizer.param_groups for parameter in group["params"]]
 
 
-def _imitation_targets(imitation: ActionImitationLoss | None) -> tuple:
-    return () if imitation is None else (imitation.tensor_keys.target_action,)
+def imitation_target_keys(config: ReferenceTrainConfig) -> tuple[NestedKey, ...]:
+    """The batch entries the arm imitation loss reads beyond the actor's inputs: its target, or none when off."""
+    return (ARM_IK_ACTION_KEY,) if config.loss.arm_imitation.enabled else ()
 
 
 def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss,
-                   imitation: ActionImitationLoss | None = None) -> TensorDictBase:
+                   extra_keys: Sequence[NestedKey] = ()) -> TensorDictBase:
     """The entries of a collected batch that GAE, ``ClipPPOLoss``, the imitation loss, the KL and the normalizer
-    update read (what :class:`LearnerProcess` ships: ~10 of the ~95 entries the collector logs)."""
+    update read, plus ``extra_keys`` (:func:`imitation_target_keys`): what :class:`LearnerProcess` ships, ~10 of
+    the ~95 entries the collector logs."""
     value_keys, adv, loss = loss_module.critic_network.in_keys, advantage.tensor_keys, loss_module.tensor_keys
     keys = {*loss_module.actor_network.in_keys, *value_keys, loss.action, loss.sample_log_prob, *DIST_PARAM_KEYS,
-            *_imitation_targets(imitation),
+            *extra_keys,
             *(("next", key) for key in value_keys), ("next", adv.reward), ("next", adv.done), ("next", adv.terminated)}
     return data.select(*keys, strict=True)
 
@@ -1121,7 +1125,7 @@ def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss,
     update)."""
     keys = loss_module.tensor_keys
     extra = (keys.sample_group_log_prob,) if isinstance(loss_module, AdvantageMixingPPOLoss) else ()
-    extra += _imitation_targets(imitation)
+    extra += () if imitation is None else (imitation.tensor_keys.target_action,)
     return data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
                        keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, *DIST_PARAM_KEYS,
                        *extra).reshape(-1)
@@ -1164,10 +1168,12 @@ def ppo_step(
     with loss_context():
         losses = loss_module(minibatch)
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
-    if imitation is not None and imitation.coeff > 0:
-        with loss_context():
+    if imitation is not None:
+        # At weight 0 (annealed out) the error is still measured: whether the arm keeps the reach on its own.
+        with loss_context(), torch.set_grad_enabled(imitation.coeff > 0):
             imitated = imitation(minibatch)
-        total = total + imitated["loss_action_imitation"]
+        if imitation.coeff > 0:
+            total = total + imitated["loss_action_imitation"]
         stats["loss/loss_action_imitation"] = imitated["loss_action_imitation"].item()
         stats["train/arm_imitation_rmse"] = imitated["action_imitation_rmse"].item()
     optimizer.zero_grad(set_to_none=True)
@@ -1318,7 +1324,7 @@ class LearnerProcess:
         """
         self._models, self._optimizer, self._collector = models, optimizer, collector
         self._advantage, self._loss_module = advantage, loss_module
-        self._imitation = make_arm_imitation_loss(config, models.actor)  # names the target the update reads
+        self._extra_keys = imitation_target_keys(config)
         self._buffer: TensorDictBase | None = None
         context = torch.multiprocessing.get_context("spawn")  # forking a process with MuJoCo and torch threads is unsafe
         self._connection, child = context.Pipe()
@@ -1371,7 +1377,7 @@ class LearnerProcess:
         """Starts the update on ``data`` (collected in PPO iteration ``iteration``) in the worker; returns at once."""
         if self._pending:
             raise RuntimeError("submit() while an update is running: call result() first")
-        inputs = learner_inputs(data, self._advantage, self._loss_module, self._imitation)
+        inputs = learner_inputs(data, self._advantage, self._loss_module, self._extra_keys)
         if self._buffer is None:
             self._buffer = inputs.clone().share_memory_()
             self._call("buffer", self._buffer)

@@ -1,13 +1,14 @@
 """What a tracking arm would score on a stage-1 policy's legs: the policy walks, an IK solver drives the arm.
 
-For every EE position command (trunk frame) a damped-least-squares IK on the robot's own compiled model (trunk
+For every EE pose command (trunk frame) a damped-least-squares IK (position, then orientation as far as the
+position allows) on the robot's own compiled model (trunk
 fixed, legs at the default pose, joint limits, restarts) gives arm joint targets, which replace the policy's arm
 actions; the legs, the gripper and the rest of the episode are the policy's. The report says whether the EE target
 is within reach of the arm's PD tracking while the robot walks, and what moving the arm costs the legs::
 
     python scripts/ik_arm_rollout.py checkpoints/reference/policy.pt --episodes 16 --seconds 20
 
-Position only: the orientation command is ignored (its error is reported). A diagnostic, not a controller of
+Before session 15 the IK matched the position only (the session-14 figures). A diagnostic, not a controller of
 the recipes: the IK runs in Python once per new command and env.
 """
 
@@ -54,11 +55,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     def policy_with_ik_arm(tensordict):
         tensordict = policy(tensordict)
         commands = tensordict["commands", "ee_pos"].cpu().numpy().astype(np.float64)
+        orientations = tensordict["commands", "ee_quat"].cpu().numpy().astype(np.float64)
         action = tensordict["action"].clone()
-        for k, command in enumerate(commands):
-            key = tuple(np.round(command, 6))
+        for k, (command, orientation) in enumerate(zip(commands, orientations)):
+            key = tuple(np.round(np.r_[command, orientation], 6))
             if key not in solutions:
-                solutions[key] = ik.solve(command)
+                solutions[key] = ik.solve(command, orientation)
             targets = default_targets.copy()
             targets[ARM_ACTIONS] = solutions[key][1]
             action[k, ARM_ACTIONS] = torch.as_tensor(layout.joint_targets_to_action(targets)[ARM_ACTIONS],

@@ -42,6 +42,7 @@ def test_loss_is_the_weighted_squared_error_of_the_deterministic_actions():
     torch.testing.assert_close(out["loss_action_imitation"], 0.5 * expected)
     torch.testing.assert_close(out["action_imitation_rmse"], expected.sqrt())
     assert set(loss.in_keys) == {"observation", "teacher"} and "loc" not in batch.keys()  # the input is left as it was
+    assert not loss.functional and {id(p) for p in loss.parameters()} <= {id(p) for p in actor.parameters()}
     out["loss_action_imitation"].backward()
     has_grad = {name: parameter.grad is not None for name, parameter in actor.named_parameters()}
     std = [name for name in has_grad if name.endswith(_common.ACTION_STD_PARAMETER)]
@@ -78,7 +79,9 @@ def test_bad_input_is_named():
             ActionImitationLoss(actor, action_dims=ARM, coeff=coeff)
     loss = ActionImitationLoss(actor, action_dims=ARM)
     batch = _batch().rename_key_("teacher", "target_action")
-    with pytest.raises(ValueError, match=r"'target_action' has 5 entries per step, action_dims 6"):
+    with pytest.raises(TypeError, match=r"action_dims=\[12, 13\.5\] must be ints"):
+        ActionImitationLoss(actor, action_dims=[12, 13.5])
+    with pytest.raises(ValueError, match=r"'target_action' has shape \(64, 5\), expected \(64, 6\)"):
         loss(batch.set("target_action", batch["target_action"][:, :5]))
     with pytest.raises(ValueError, match=r"action_dims=\[30\] exceed the policy's 19 action dimensions"):
         ActionImitationLoss(actor, action_dims=[30])(batch.set("target_action", batch["target_action"][:, :1]))

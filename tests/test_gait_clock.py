@@ -332,7 +332,7 @@ def test_arm_ik_share_moves_the_arm_targets_towards_the_commanded_reach_on_real_
     LocomotionTask.set_arm_ik_share([task], 0.5)
     with pytest.raises(ValueError, match=r"actions have shape \(1, 18\), expected \(1, 19\)"):
         env.step(action[:18])
-    with pytest.raises(ValueError, match=r"action of env 0 has non-finite entries at indices \[13\]"):
+    with pytest.raises(ValueError, match=r"action of env 0 has non-finite entries at indices \[13\]"):  # the check now runs before the blend
         env.step(np.where(np.arange(layout.NUM_ACTIONS) == 13, np.nan, action))
 
 

@@ -224,3 +224,29 @@ def test_arm_ik_reaches_commands_that_the_ee_sensor_then_reads():
         np.testing.assert_allclose(ee_pos, target, atol=0.003)
     with pytest.raises(ValueError, match=r"target must be a finite \(3,\) position, got array\(\[0\.4, nan"):
         ik.solve(np.array([0.4, np.nan, 0.2]))
+
+
+def test_arm_ik_turns_the_tip_to_a_commanded_orientation_that_the_ee_sensor_then_reads():
+    """With a target orientation the solution keeps the position and matches the orientation (real ``ee_quat``)."""
+    from pamp.robots.arm_ik import ArmIK
+    from pamp.tasks.geometry import quat_distance, quat_from_euler
+
+    robot, physics = _build()
+    ik = ArmIK(physics, robot)
+    arm_joints = [robot.joints[i] for i in layout.ARM_INDICES]
+    for target, pitch in (([0.45, 0.0, 0.25], 0.0), ([0.35, 0.3, 0.2], 0.1), ([0.5, -0.25, 0.3], -0.1)):
+        quat = quat_from_euler(np.pi / 2, pitch, 0.0)  # the EE commands' orientations (CommandConfig)
+        position_only = ik.solve(np.array(target))[1]
+        residual, arm_q = ik.solve(np.array(target), quat)
+        assert residual < 0.003, (target, residual)
+        with physics.reset_context():
+            physics.bind(list(robot.joints)).qpos = layout.DEFAULT_JOINT_POS
+            physics.bind(arm_joints).qpos = arm_q
+        ee_pos, ee_quat = robot.ee_pose_in_base(physics)
+        np.testing.assert_allclose(ee_pos, target, atol=0.003)
+        assert quat_distance(ee_quat, quat) < 0.01, (target, quat_distance(ee_quat, quat))
+        assert ik.orientation_error(arm_q, quat) == pytest.approx(quat_distance(ee_quat, quat), abs=1e-6)
+        if target != [0.45, 0.0, 0.25]:  # the default pose's tip, which holds the command's orientation already
+            assert ik.orientation_error(position_only, quat) > 0.1  # the position alone leaves the wrist anywhere
+    with pytest.raises(ValueError, match=r"target_quat must be a finite, non-zero \(4,\) quaternion .*got array\(\[0\., 0\."):
+        ik.solve(np.array([0.4, 0.0, 0.2]), np.zeros(4))

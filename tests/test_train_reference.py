@@ -1179,10 +1179,12 @@ def test_arm_imitation_pulls_the_arm_towards_the_ik_actions_in_an_update(tmp_pat
     for coeff_on in (False, True):
         torch.manual_seed(1)
         copies = _common.make_ppo_models(config.model, 77, _common.bounded_action_spec([-1.0] * 19, [1.0] * 19))
-        copies.actor.load_state_dict(models.actor.state_dict()), copies.critic.load_state_dict(models.critic.state_dict())
+        copies.actor.load_state_dict(models.actor.state_dict())
+        copies.critic.load_state_dict(models.critic.state_dict())
         advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, copies.actor, copies.critic)
         imitation = train_reference.make_arm_imitation_loss(config, copies.actor) if coeff_on else None
-        batch = train_reference.learner_inputs(data.clone(), advantage, loss_module, imitation)
+        batch = train_reference.learner_inputs(data.clone(), advantage, loss_module,
+                                               train_reference.imitation_target_keys(config) if coeff_on else ())
         for _ in range(10):
             stats = train_reference.ppo_update(batch.clone(), advantage, loss_module, optimizer,
                                                train_reference.optimized_parameters(optimizer), config, 3, imitation)
@@ -1213,3 +1215,14 @@ def test_overlapped_arm_imitation_run_logs_it_and_resumes_exactly(tmp_path):
                                     "--output-dir", str(tmp_path / "resumed")])
     assert resumed.counters.iterations == 4
     assert_same_training_state(load_checkpoint(resumed.checkpoint), load_checkpoint(checkpoints / "latest.pt"))
+
+
+def test_in_process_arm_imitation_run_keeps_measuring_the_error_once_annealed_out(tmp_path):
+    """The on-policy learner trains with the loss on the collecting actor; at weight 0 the error is still logged."""
+    config = smoke_config(tmp_path, **{"loss.arm_imitation.coeff": 1.0, "loss.arm_imitation.iterations": [0, 2]})
+    assert train_reference.train(config).counters.iterations == 3
+    assert [v for _, v in read_scalar(tmp_path, "loss/arm_imitation_coeff")] == [1.0, 0.5, 0.0]
+    losses = [v for _, v in read_scalar(tmp_path, "loss/loss_action_imitation")]
+    errors = [v for _, v in read_scalar(tmp_path, "train/arm_imitation_rmse")]
+    assert len(errors) == 3 and all(0 < v < 2 for v in errors)
+    assert losses[0] > 0 and losses[2] == 0.0

@@ -1,4 +1,5 @@
-"""Position IK of the gripper tip in the trunk frame over the six arm joints (damped least squares).
+"""IK of the gripper tip in the trunk frame over the six arm joints: position, and orientation as far as the
+position allows (damped least squares, the orientation in the position's null space).
 
 Used by stage 1's arm scaffold (``LocomotionConfig.arm_ik_share``) and by ``scripts/ik_arm_rollout.py``.
 Solves on its own ``MjData`` of an env's live ``MjModel`` (never writing to the env's data) with the trunk fixed
@@ -17,10 +18,29 @@ from pamp.robots import layout
 from pamp.robots.legged_manipulator import LeggedManipulator
 
 _ARM = list(layout.ARM_INDICES)
+_ORIENTATION_TOLERANCE = 2e-3  # rad
+_ORIENTATION_DAMPING = 1e-2  # larger than the position's: the null-space Jacobian is often near singular
+_ORIENTATION_GOOD_ENOUGH = 0.02  # rad: a solution this close ends the search over starts
+_MAX_ROTATION_STEP = 0.5  # rad of orientation error one step aims to close (the linearization holds)
+
+
+def _unit_quat(quat: np.ndarray) -> np.ndarray:
+    """``quat`` as a unit (w, x, y, z) float64 array; ValueError naming it unless finite, (4,) and non-zero."""
+    quat = np.asarray(quat, dtype=np.float64)
+    norm = float(np.linalg.norm(quat)) if quat.shape == (4,) else 0.0
+    if not (np.isfinite(quat).all() and norm > 1e-9):
+        raise ValueError(f"target_quat must be a finite, non-zero (4,) quaternion (w, x, y, z), got {quat!r}")
+    return quat / norm
+
+
+def _clipped_norm(vector: np.ndarray, limit: float) -> np.ndarray:
+    norm = float(np.linalg.norm(vector))
+    return vector if norm <= limit else vector * (limit / norm)
 
 
 class ArmIK:
-    """Position IK of the gripper tip in the trunk frame over the six arm joints, on a scratch ``MjData``."""
+    """IK of the gripper tip (position, then orientation) in the trunk frame over the six arm joints, on a scratch
+    ``MjData``."""
 
     def __init__(self, physics: mjcf.Physics, robot: LeggedManipulator, *, restarts: int = 6, iterations: int = 100,
                  damping: float = 1e-4, tolerance: float = 1e-3) -> None:
@@ -61,27 +81,72 @@ class ArmIK:
         rotation = data.xmat[self._trunk].reshape(3, 3)
         return rotation.T @ (data.site_xpos[self._site] - data.xpos[self._trunk]), rotation
 
-    def solve(self, target: np.ndarray) -> tuple[float, np.ndarray]:
-        """(residual m, arm joint positions (6,)) of the best solution for ``target`` (trunk frame, (3,))."""
+    def _rotation_error(self, rotation: np.ndarray, target_quat: np.ndarray) -> np.ndarray:
+        """The rotation vector (trunk frame, rad) from the tip's current orientation to ``target_quat``'s."""
+        site_in_trunk, site_quat, error = np.zeros(4), np.zeros(4), np.zeros(3)
+        mujoco.mju_mat2Quat(site_in_trunk, (rotation.T @ self._data.site_xmat[self._site].reshape(3, 3)).ravel())
+        mujoco.mju_negQuat(site_quat, site_in_trunk)
+        error_quat = np.zeros(4)
+        mujoco.mju_mulQuat(error_quat, target_quat, site_quat)
+        mujoco.mju_quat2Vel(error, error_quat if error_quat[0] >= 0 else -error_quat, 1.0)
+        return error
+
+    def orientation_error(self, arm_q: np.ndarray, target_quat: np.ndarray) -> float:
+        """The angle (rad) between the tip's orientation at ``arm_q`` and ``target_quat`` (w, x, y, z; trunk frame)."""
+        _, rotation = self._kinematics(arm_q)
+        return float(np.linalg.norm(self._rotation_error(rotation, _unit_quat(target_quat))))
+
+    def solve(self, target: np.ndarray, target_quat: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+        """(position residual m, arm joint positions (6,)) of the best solution for ``target`` (trunk frame, (3,)).
+
+        With ``target_quat`` (w, x, y, z; trunk frame, like the EE command's) the solution also turns the tip towards
+        that orientation, as far as the position allows: from each start's position solution, steps move the
+        orientation only in the null space of the position's Jacobian, and among the solutions that reach the
+        position the best-oriented one wins, so the position residual is never worse than without ``target_quat``.
+        """
         target = np.asarray(target, dtype=np.float64)
         if target.shape != (3,) or not np.isfinite(target).all():
             raise ValueError(f"target must be a finite (3,) position, got {target!r}")
-        best: tuple[float, np.ndarray] | None = None
-        low, high = self._ranges.T
+        if target_quat is not None:
+            target_quat = _unit_quat(target_quat)
+        best: tuple[tuple[float, float], float, np.ndarray] | None = None
         for start in self._starts:
-            q = start.copy()
-            for _ in range(self._iterations):
-                tip, rotation = self._kinematics(q)
-                error = target - tip
-                if np.linalg.norm(error) < self._tolerance:
-                    break
-                mujoco.mj_jacSite(self._model, self._data, self._jacobian, None, self._site)
-                jacobian = rotation.T @ self._jacobian[:, self._dofs]
-                step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + self._damping * np.eye(3), error)
-                q = np.clip(q + step, low, high)
-            residual = float(np.linalg.norm(target - self.tip(q)))
-            if best is None or residual < best[0]:
-                best = (residual, q)
-            if residual < 5 * self._tolerance:
+            q = self._descend(start.copy(), target, None)
+            candidates = [q]
+            if target_quat is not None and np.linalg.norm(target - self.tip(q)) < 5 * self._tolerance:
+                candidates.append(self._descend(q.copy(), target, target_quat))  # turn it, keeping the position
+            for candidate in candidates:
+                residual = float(np.linalg.norm(target - self.tip(candidate)))
+                angle = 0.0 if target_quat is None else self.orientation_error(candidate, target_quat)
+                # Positions within a few tolerances count as reached; among those the orientation decides.
+                rank = (max(residual, 5 * self._tolerance), angle)
+                if best is None or rank < best[0]:
+                    best = (rank, residual, candidate)
+            if best[0][0] == 5 * self._tolerance and best[0][1] < _ORIENTATION_GOOD_ENOUGH:
                 break
-        return best
+        return best[1], best[2]
+
+    def _descend(self, q: np.ndarray, target: np.ndarray, target_quat: np.ndarray | None) -> np.ndarray:
+        """Damped least-squares steps from ``q`` towards the target (the orientation second), within the ranges."""
+        low, high = self._ranges.T
+        jacobian_rot = np.zeros((3, self._model.nv))
+        for _ in range(self._iterations):
+            tip, rotation = self._kinematics(q)
+            error = target - tip
+            rotation_error = None if target_quat is None else self._rotation_error(rotation, target_quat)
+            if np.linalg.norm(error) < self._tolerance and (
+                    rotation_error is None or np.linalg.norm(rotation_error) < _ORIENTATION_TOLERANCE):
+                break
+            mujoco.mj_jacSite(self._model, self._data, self._jacobian, jacobian_rot, self._site)
+            jacobian = rotation.T @ self._jacobian[:, self._dofs]
+            pseudo_inverse = jacobian.T @ np.linalg.inv(jacobian @ jacobian.T + self._damping * np.eye(3))
+            step = pseudo_inverse @ error
+            if rotation_error is not None:
+                # Task priority: the orientation step lives in the position's null space.
+                null_space = np.eye(len(q)) - pseudo_inverse @ jacobian
+                projected = (rotation.T @ jacobian_rot[:, self._dofs]) @ null_space
+                wanted = _clipped_norm(rotation_error, _MAX_ROTATION_STEP) - projected @ step
+                step = step + null_space @ (projected.T @ np.linalg.solve(
+                    projected @ projected.T + _ORIENTATION_DAMPING * np.eye(3), wanted))
+            q = np.clip(q + step, low, high)
+        return q

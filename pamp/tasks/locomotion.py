@@ -411,23 +411,25 @@ class LocomotionTask(RobotTask):
         return offsets
 
     def _arm_ik_solution(self, physics: mjcf.Physics) -> np.ndarray:
-        """Arm joint positions (6,) rad of the IK solution of the current EE command, solved once per command."""
+        """Arm joint positions (6,) rad of the IK solution of the current EE command (its position, then its
+        orientation as far as the position allows; session 15), solved once per command."""
         model = physics.model.ptr
         if getattr(self, "_arm_ik_model", None) is not model:  # a recompile brings a new model
             from pamp.robots.arm_ik import ArmIK  # only the scaffold needs it
 
             self._arm_ik, self._arm_ik_model, self._arm_ik_solved = ArmIK(physics, self._robot), model, {}
-        key = self._command.ee_pos.tobytes()
+        key = self._command.ee_pos.tobytes() + self._command.ee_quat.tobytes()
         if key not in self._arm_ik_solved:
             if len(self._arm_ik_solved) > 64:  # commands rarely repeat: keep the cache small
                 self._arm_ik_solved.clear()
-            self._arm_ik_solved[key] = self._arm_ik.solve(self._command.ee_pos)[1]
+            self._arm_ik_solved[key] = self._arm_ik.solve(self._command.ee_pos, self._command.ee_quat)[1]
         return self._arm_ik_solved[key]
 
     def _arm_ik_action(self, physics: mjcf.Physics) -> np.ndarray:
         """The IK solution of the current EE command as the 6 arm actions that target it (in [-1, 1])."""
-        solution = self._arm_ik_solution(physics)
-        return np.clip((solution - _ARM_DEFAULT_TARGETS) / _ARM_ACTION_SCALE, -1.0, 1.0)  # ArmIK keeps to the box
+        targets = layout.action_to_joint_targets(layout.default_action())
+        targets[list(layout.ARM_ACTUATORS)] = self._arm_ik_solution(physics)
+        return np.clip(layout.joint_targets_to_action(targets)[list(layout.ARM_ACTUATORS)], -1.0, 1.0)  # ArmIK keeps to the box
 
     def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._time >= self._next_resample:
@@ -745,8 +747,6 @@ _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)
 _CALF = np.array(layout.CALF_INDICES)
 _LEG = np.array(layout.LEG_INDICES)
-_ARM_DEFAULT_TARGETS = layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)]  # the arm actions' zero
-_ARM_ACTION_SCALE = layout.ACTION_SCALE[list(layout.ARM_ACTUATORS)]
 
 
 def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
