@@ -8,7 +8,8 @@ is within reach of the arm's PD tracking while the robot walks, and what moving 
 
     python scripts/ik_arm_rollout.py checkpoints/reference/policy.pt --episodes 16 --seconds 20
 
-Before session 15 the IK matched the position only (the session-14 figures). A diagnostic, not a controller of
+The arm's PD targets hold it at the solution under gravity (``ArmIK.holding_targets``). Before session 15 the IK
+matched the position only and the targets were the solution itself (the session-14 figures). A diagnostic, not a controller of
 the recipes: the IK runs in Python once per new command and env.
 """
 
@@ -62,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             if key not in solutions:
                 solutions[key] = ik.solve(command, orientation)
             targets = default_targets.copy()
-            targets[ARM_ACTIONS] = solutions[key][1]
+            targets[ARM_ACTIONS] = ik.holding_targets(solutions[key][1])  # the PD's gravity sag included
             action[k, ARM_ACTIONS] = torch.as_tensor(layout.joint_targets_to_action(targets)[ARM_ACTIONS],
                                                      dtype=action.dtype)
         tensordict["action"] = action

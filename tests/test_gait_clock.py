@@ -320,8 +320,9 @@ def test_arm_ik_share_moves_the_arm_targets_towards_the_commanded_reach_on_real_
                                        (1.0 - share) * layout.action_to_joint_targets(other)[arm] + share * solution)
             env.step(action)
         reached[share] = np.linalg.norm(task.robot.ee_pose_in_base(env.physics)[0] - target)
-    # The default pose's tip is ~0.29 m from the target; the full share brings it within a few cm, half in between.
-    assert reached[0.0] > 0.2 and reached[1.0] < 0.03 and reached[1.0] < reached[0.5] < reached[0.0]
+    # The default pose's tip is ~0.29 m from the target; the full share, whose targets include the PD's gravity sag
+    # (ArmIK.holding_targets; 1.8 cm at this target without), brings it within a few mm, half the share in between.
+    assert reached[0.0] > 0.2 and reached[1.0] < 0.005 and reached[1.0] < reached[0.5] < reached[0.0]
     # Annealed to 0 (the recipe's set_arm_ik_share): the plain targets again.
     LocomotionTask.set_arm_ik_share([task], 0.0)
     env.step(action)

@@ -246,6 +246,8 @@ def test_arm_ik_turns_the_tip_to_a_commanded_orientation_that_the_ee_sensor_then
         np.testing.assert_allclose(ee_pos, target, atol=0.003)
         assert quat_distance(ee_quat, quat) < 0.01, (target, quat_distance(ee_quat, quat))
         assert ik.orientation_error(arm_q, quat) == pytest.approx(quat_distance(ee_quat, quat), abs=1e-6)
+        holding = ik.holding_targets(arm_q)  # above the solution against gravity, within the ranges
+        assert 0.005 < np.abs(holding - arm_q).max() < 0.2 and np.all((holding >= ik.ranges[:, 0]) & (holding <= ik.ranges[:, 1]))
         if target != [0.45, 0.0, 0.25]:  # the default pose's tip, which holds the command's orientation already
             assert ik.orientation_error(position_only, quat) > 0.1  # the position alone leaves the wrist anywhere
     with pytest.raises(ValueError, match=r"target_quat must be a finite, non-zero \(4,\) quaternion .*got array\(\[0\., 0\."):

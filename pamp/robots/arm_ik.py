@@ -55,6 +55,7 @@ class ArmIK:
         joint_range = np.asarray(joints.range)[_ARM]
         self._ranges = np.stack([np.maximum(joint_range[:, 0], action_range[:, 0]),
                                  np.minimum(joint_range[:, 1], action_range[:, 1])], axis=1)
+        self._kp = np.array([gains.kp for gains in layout.PD_GAINS])[list(layout.ARM_ACTUATORS)]
         self._site = int(physics.bind(robot.ee_site).element_id)
         self._trunk = int(physics.bind(robot.base_body).element_id)
         self._data.qpos[:] = self._model.qpos0
@@ -72,6 +73,19 @@ class ArmIK:
     def tip(self, arm_q: np.ndarray) -> np.ndarray:
         """The gripper tip (trunk frame, m) at arm joint positions ``arm_q`` (6,)."""
         return self._kinematics(arm_q)[0]
+
+    def holding_targets(self, arm_q: np.ndarray) -> np.ndarray:
+        """PD targets (6,) rad at which the arm comes to rest at ``arm_q`` under gravity, the trunk upright and still.
+
+        A PD joint at rest holds its load only ``g(q) / kp`` away from its target: over the EE command box that sag
+        moves the tip by 2.2 cm on average (4.9 cm at most; session 15), half the 5 cm EE target. So the targets are
+        ``arm_q + g(arm_q) / kp`` (one step: the gravity torque changes little over the offset), within the ranges.
+        """
+        model, data = self._model, self._data
+        data.qpos[self._qpos] = arm_q
+        data.qvel[:] = 0.0
+        mujoco.mj_forward(model, data)  # at rest, qfrc_bias is the gravity torque
+        return np.clip(arm_q + data.qfrc_bias[self._dofs] / self._kp, *self._ranges.T)
 
     def _kinematics(self, arm_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         model, data = self._model, self._data

@@ -411,8 +411,9 @@ class LocomotionTask(RobotTask):
         return offsets
 
     def _arm_ik_solution(self, physics: mjcf.Physics) -> np.ndarray:
-        """Arm joint positions (6,) rad of the IK solution of the current EE command (its position, then its
-        orientation as far as the position allows; session 15), solved once per command."""
+        """Arm PD targets (6,) rad that hold the arm at the IK solution of the current EE command (its position, then
+        its orientation as far as the position allows; under gravity, :meth:`ArmIK.holding_targets`; session 15),
+        solved once per command."""
         model = physics.model.ptr
         if getattr(self, "_arm_ik_model", None) is not model:  # a recompile brings a new model
             from pamp.robots.arm_ik import ArmIK  # only the scaffold needs it
@@ -422,7 +423,8 @@ class LocomotionTask(RobotTask):
         if key not in self._arm_ik_solved:
             if len(self._arm_ik_solved) > 64:  # commands rarely repeat: keep the cache small
                 self._arm_ik_solved.clear()
-            self._arm_ik_solved[key] = self._arm_ik.solve(self._command.ee_pos, self._command.ee_quat)[1]
+            solution = self._arm_ik.solve(self._command.ee_pos, self._command.ee_quat)[1]
+            self._arm_ik_solved[key] = self._arm_ik.holding_targets(solution)
         return self._arm_ik_solved[key]
 
     def _arm_ik_action(self, physics: mjcf.Physics) -> np.ndarray:
