@@ -1,7 +1,8 @@
 """IK of the gripper tip in the trunk frame over the six arm joints: position, and orientation as far as the
 position allows (damped least squares, the orientation in the position's null space).
 
-Used by stage 1's arm scaffold (``LocomotionConfig.arm_ik_share``) and by ``scripts/ik_arm_rollout.py``.
+Used by stage 1's arm scaffold (``LocomotionConfig.arm_ik_share``), its arm imitation target
+(``LocomotionConfig.arm_ik_observation``) and ``scripts/ik_arm_rollout.py``.
 Solves on its own ``MjData`` of an env's live ``MjModel`` (never writing to the env's data) with the trunk fixed
 and the legs at the default pose, from the default arm pose and a few seeded random starts, within the joint
 limits *and* the arm's action range (default pose +- ``layout.ACTION_SCALE``), so that a policy's own arm
