@@ -1108,9 +1108,9 @@ def imitation_target_keys(config: ReferenceTrainConfig) -> tuple[NestedKey, ...]
 
 def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss,
                    extra_keys: Sequence[NestedKey] = ()) -> TensorDictBase:
-    """The entries of a collected batch that GAE, ``ClipPPOLoss``, the imitation loss, the KL and the normalizer
-    update read, plus ``extra_keys`` (:func:`imitation_target_keys`): what :class:`LearnerProcess` ships, ~10 of
-    the ~95 entries the collector logs."""
+    """The entries of a collected batch that GAE, ``ClipPPOLoss``, the KL and the normalizer update read, plus
+    ``extra_keys`` (the imitation loss's target, :func:`imitation_target_keys`): what :class:`LearnerProcess` ships,
+    ~10 of the ~95 entries the collector logs."""
     value_keys, adv, loss = loss_module.critic_network.in_keys, advantage.tensor_keys, loss_module.tensor_keys
     keys = {*loss_module.actor_network.in_keys, *value_keys, loss.action, loss.sample_log_prob, *DIST_PARAM_KEYS,
             *extra_keys,
