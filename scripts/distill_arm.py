@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import torch
 import tqdm
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -95,8 +95,6 @@ def collect(config: train_reference.ReferenceTrainConfig, actor: torch.nn.Module
 
 def deterministic_actions(actor: torch.nn.Module, observation: torch.Tensor) -> torch.Tensor:
     """The actor's deterministic actions (its distribution's ``deterministic_sample``) for ``observation``."""
-    from tensordict import TensorDict
-
     return actor.get_dist(TensorDict(observation=observation, batch_size=observation.shape[:1])).deterministic_sample
 
 

@@ -51,7 +51,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     composer_env = base_batched_env(env).composer_envs[0]
     ik = ArmIK(composer_env.physics, composer_env.task.robot)
     solutions: dict[tuple, tuple[float, np.ndarray]] = {}
-    default_targets = layout.DEFAULT_JOINT_POS[list(layout.ACTUATED_INDICES)]
+    arm_actions: dict[tuple, torch.Tensor] = {}  # per command: the actions that hold the arm at its solution
 
     def policy_with_ik_arm(tensordict):
         tensordict = policy(tensordict)
@@ -62,10 +62,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
             key = tuple(np.round(np.r_[command, orientation], 6))
             if key not in solutions:
                 solutions[key] = ik.solve(command, orientation)
-            targets = default_targets.copy()
-            targets[ARM_ACTIONS] = ik.holding_targets(solutions[key][1])  # the PD's gravity sag included
-            action[k, ARM_ACTIONS] = torch.as_tensor(layout.joint_targets_to_action(targets)[ARM_ACTIONS],
-                                                     dtype=action.dtype)
+                arm_actions[key] = torch.as_tensor(  # the PD's gravity sag included
+                    layout.arm_targets_to_action(ik.holding_targets(solutions[key][1])), dtype=action.dtype)
+            action[k, ARM_ACTIONS] = arm_actions[key]
         tensordict["action"] = action
         return tensordict
 

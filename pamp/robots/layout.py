@@ -139,6 +139,13 @@ def joint_targets_to_action(targets: np.ndarray) -> np.ndarray:
     return action
 
 
+def arm_targets_to_action(arm_targets: np.ndarray) -> np.ndarray:
+    """The 6 arm actions (``ARM_ACTUATORS`` order) that set the arm's PD targets to ``arm_targets`` (6,) rad."""
+    targets = DEFAULT_JOINT_POS[list(ACTUATED_INDICES)].copy()
+    targets[list(ARM_ACTUATORS)] = arm_targets
+    return joint_targets_to_action(targets)[list(ARM_ACTUATORS)]
+
+
 def default_action() -> np.ndarray:
     """The action that holds the default pose with the gripper closed."""
     return joint_targets_to_action(DEFAULT_JOINT_POS[list(ACTUATED_INDICES)])

@@ -414,6 +414,14 @@ class LocomotionTask(RobotTask):
         """Arm PD targets (6,) rad that hold the arm at the IK solution of the current EE command (its position, then
         its orientation as far as the position allows; under gravity, :meth:`ArmIK.holding_targets`; session 15),
         solved once per command."""
+        return self._arm_ik_entry(physics)[0]
+
+    def _arm_ik_action(self, physics: mjcf.Physics) -> np.ndarray:
+        """The IK solution of the current EE command as the 6 arm actions that target it (in [-1, 1])."""
+        return self._arm_ik_entry(physics)[1]
+
+    def _arm_ik_entry(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
+        """(PD targets, actions) of the current EE command's IK solution, solved and converted once per command."""
         model = physics.model.ptr
         if getattr(self, "_arm_ik_model", None) is not model:  # a recompile brings a new model
             from pamp.robots.arm_ik import ArmIK  # only the scaffold needs it
@@ -424,14 +432,10 @@ class LocomotionTask(RobotTask):
             if len(self._arm_ik_solved) > 64:  # commands rarely repeat: keep the cache small
                 self._arm_ik_solved.clear()
             solution = self._arm_ik.solve(self._command.ee_pos, self._command.ee_quat)[1]
-            self._arm_ik_solved[key] = self._arm_ik.holding_targets(solution)
+            targets = self._arm_ik.holding_targets(solution)
+            action = np.clip(layout.arm_targets_to_action(targets), -1.0, 1.0)  # ArmIK keeps to the box
+            self._arm_ik_solved[key] = (targets, action)
         return self._arm_ik_solved[key]
-
-    def _arm_ik_action(self, physics: mjcf.Physics) -> np.ndarray:
-        """The IK solution of the current EE command as the 6 arm actions that target it (in [-1, 1])."""
-        targets = layout.action_to_joint_targets(layout.default_action())
-        targets[list(layout.ARM_ACTUATORS)] = self._arm_ik_solution(physics)
-        return np.clip(layout.joint_targets_to_action(targets)[list(layout.ARM_ACTUATORS)], -1.0, 1.0)  # ArmIK keeps to the box
 
     def _resample_command_if_due(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         if self._time >= self._next_resample:
