@@ -22,7 +22,13 @@ from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-__all__ = ["ActionImitationLoss"]
+__all__ = ["ActionImitationLoss", "check_coeff"]
+
+
+def check_coeff(coeff: object, name: str = "coeff") -> None:
+    """Raises ValueError naming ``name`` unless ``coeff`` is a finite real number (not a bool) >= 0."""
+    if isinstance(coeff, bool) or not isinstance(coeff, (int, float)) or not (0 <= coeff < math.inf):
+        raise ValueError(f"{name}={coeff!r} must be a finite number >= 0")
 
 
 class ActionImitationLoss(LossModule):
@@ -79,8 +85,7 @@ class ActionImitationLoss(LossModule):
 
     def set_coeff(self, coeff: float) -> None:
         """Sets the weight of the next forward passes (>= 0, finite)."""
-        if isinstance(coeff, bool) or not isinstance(coeff, (int, float)) or not (0 <= coeff < math.inf):
-            raise ValueError(f"coeff={coeff!r} must be a finite number >= 0")
+        check_coeff(coeff)
         self._coeff = float(coeff)
 
     @property

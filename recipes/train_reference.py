@@ -69,7 +69,7 @@ from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from losses.action_imitation import ActionImitationLoss
+from losses.action_imitation import ActionImitationLoss, check_coeff
 from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
@@ -383,8 +383,7 @@ class ArmImitationSection:
     iterations: tuple[int, int]
 
     def __post_init__(self) -> None:
-        if isinstance(self.coeff, bool) or not isinstance(self.coeff, (int, float)) or not 0 <= self.coeff < math.inf:
-            raise ValueError(f"loss.arm_imitation.coeff={self.coeff!r} must be a finite number >= 0")
+        check_coeff(self.coeff, "loss.arm_imitation.coeff")
         _check_annealing("loss.arm_imitation.coeff", self.coeff, "loss.arm_imitation.iterations", self.iterations)
 
     @property
