@@ -10,18 +10,16 @@ from tensordict import TensorDict
 
 from losses import ActionImitationLoss
 from pamp.robots import layout
-from recipes import _common, train_reference
+from recipes import _common
 
-from tests.test_train_reference import SMOKE_CONFIG
+from tests.test_advantage_mixing import _models
 
 ARM = list(layout.ARM_ACTUATORS)
 
 
 def _actor() -> torch.nn.Module:
-    config = _common.load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig)
-    box = _common.bounded_action_spec([-1.0] * layout.NUM_ACTIONS, [1.0] * layout.NUM_ACTIONS)
     torch.manual_seed(0)
-    return _common.make_ppo_models(config.model, 77, box).actor
+    return _models(value_size=1).actor
 
 
 def _batch(size: int = 64, seed: int = 0) -> TensorDict:
