@@ -66,6 +66,12 @@ __all__ = [
     "NORMALIZED_OBSERVATION_KEY",
     "OBSERVATION_KEY",
     "PPOModels",
+    "PRIVILEGED_CRITIC_INPUTS",
+    "PRIVILEGED_NORMALIZED_KEY",
+    "PrivilegedInputNormalizer",
+    "add_privileged_critic_inputs",
+    "privileged_input_key",
+    "update_input_normalizers",
     "RunningMeanStd",
     "amp_state_layout",
     "bounded_action_spec",
@@ -97,6 +103,38 @@ __all__ = [
 
 OBSERVATION_KEY = "observation"
 NORMALIZED_OBSERVATION_KEY = "observation_normalized"
+#: Where the critic's privileged-input normalizer writes the normalized, concatenated privileged inputs.
+PRIVILEGED_NORMALIZED_KEY = "privileged_normalized"
+#: The env entries a critic may read beside the policy observation (``[model] critic_privileged_inputs``), with
+#: their sizes: noise-free simulator state that the paper's proprioceptive actor does not observe (an asymmetric
+#: actor-critic: the critic only exists during training, so it may see what deployment cannot). The stage-1 env
+#: reports all of them (its ``robot``, ``commands`` and ``terrain_level`` entries); a dot separates nesting.
+PRIVILEGED_CRITIC_INPUTS: dict[str, int] = {
+    "robot.base_lin_vel": 3,  # what lin-vel tracking pays for, and no proprioceptive entry measures
+    "robot.base_ang_vel": 3,
+    "robot.projected_gravity": 3,
+    "robot.base_height": 1,  # above the ground under the trunk
+    "robot.foot_contact_force": 4,  # N, per foot (the gait's phase)
+    "robot.joint_pos": robot_layout.NUM_JOINTS,
+    "robot.joint_vel": robot_layout.NUM_JOINTS,  # the observation's copy carries +-1.5 rad/s of noise
+    "robot.ee_pos": 3,
+    "robot.ee_quat": 4,
+    "commands.lin_vel": 2,  # the commands without the observation's noise
+    "commands.yaw_rate": 1,
+    "commands.ee_pos": 3,
+    "commands.ee_quat": 4,
+    "terrain_level": 1,
+}
+
+
+def privileged_input_key(name: str) -> str | tuple[str, ...]:
+    """The tensordict key of a :data:`PRIVILEGED_CRITIC_INPUTS` name (``"robot.base_lin_vel"`` -> a nested key)."""
+    if name not in PRIVILEGED_CRITIC_INPUTS:
+        raise KeyError(f"unknown privileged critic input {name!r}; valid: {sorted(PRIVILEGED_CRITIC_INPUTS)}")
+    parts = tuple(name.split("."))
+    return parts[0] if len(parts) == 1 else parts
+
+
 #: Where the actor writes its pre-tanh Gaussian parameters (the collector stores them with each step).
 DIST_PARAM_KEYS: tuple[str, str] = ("loc", "scale")
 #: Version tag of the checkpoint dict layout written by :func:`save_checkpoint`.
@@ -239,6 +277,9 @@ class ModelConfig:
     #: The policy's leg actions are bounded to +-this (hip, thigh, calf) inside the env's [-1, 1]
     #: box, i.e. PD targets within bound x ``layout.ACTION_SCALE`` of the default pose; 1 = the whole box.
     leg_action_bound: tuple[float, float, float]
+    #: Env entries the critic reads beside the observation (names of :data:`PRIVILEGED_CRITIC_INPUTS`), normalized
+    #: by a second normalizer of their own; empty: the critic reads what the actor does. Not in the paper.
+    critic_privileged_inputs: tuple[str, ...]
 
     def __post_init__(self) -> None:
         for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
@@ -261,6 +302,17 @@ class ModelConfig:
         if len(self.leg_action_bound) != 3 or not all(0 < bound <= 1 for bound in self.leg_action_bound):
             raise ValueError(f"model.leg_action_bound={list(self.leg_action_bound)} must lie in (0, 1] "
                              f"(hip, thigh, calf)")
+        unknown = [name for name in self.critic_privileged_inputs if name not in PRIVILEGED_CRITIC_INPUTS]
+        if unknown:
+            raise ValueError(f"model.critic_privileged_inputs has unknown entries {unknown}; "
+                             f"valid: {sorted(PRIVILEGED_CRITIC_INPUTS)}")
+        if len(set(self.critic_privileged_inputs)) != len(self.critic_privileged_inputs):
+            raise ValueError(f"model.critic_privileged_inputs={list(self.critic_privileged_inputs)} repeats an entry")
+
+    @property
+    def privileged_input_size(self) -> int:
+        """How many privileged entries the critic reads beside the observation (0: none)."""
+        return sum(PRIVILEGED_CRITIC_INPUTS[name] for name in self.critic_privileged_inputs)
 
     def policy_action_spec(self, env_action_spec: Bounded) -> Bounded:
         """The box the policy acts in: the env's, with each leg joint's range shrunk by its bound about the centre."""
@@ -281,7 +333,7 @@ class ModelConfig:
 
 #: ``[model]`` settings that checkpoints written before them predate, as those checkpoints ran.
 MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0], "min_action_std": 1e-4,
-                                         "arm_init_std_factor": 1.0}
+                                         "arm_init_std_factor": 1.0, "critic_privileged_inputs": []}
 
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -344,6 +396,22 @@ class RunningMeanStd(nn.Module):
         return f"size={self.size}, clip={self.clip}, count={int(self.count)}, frozen={self.frozen}"
 
 
+class PrivilegedInputNormalizer(RunningMeanStd):
+    """A :class:`RunningMeanStd` over several inputs, concatenated in order (the critic's privileged entries)."""
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """The concatenated inputs, normalized and clipped."""
+        return super().forward(torch.cat(inputs, dim=-1))
+
+
+def update_input_normalizers(normalizer: RunningMeanStd, critic: TensorDictModuleBase, data: TensorDictBase) -> None:
+    """Merges a collected batch into the observation normalizer and into the critic's privileged-input one, if any."""
+    normalizer.update(data[OBSERVATION_KEY])
+    for module in critic.modules():
+        if isinstance(module, TensorDictModule) and isinstance(module.module, PrivilegedInputNormalizer):
+            module.module.update(torch.cat([data[key] for key in module.in_keys], dim=-1))
+
+
 #: The actor's log-std parameter (``AddStateIndependentNormalScale``'s), as named in its state dict.
 ACTION_STD_PARAMETER = "state_independent_scale"
 
@@ -369,7 +437,8 @@ def make_ppo_models(
     Actor: normalizer -> MLP -> (loc, state-independent scale) -> ``TanhNormal(low, high)`` over
     ``config.policy_action_spec(action_spec)``; its deterministic action is ``tanh(loc)`` mapped into
     that box. Critic: normalizer -> MLP -> state value (``value_size`` of them: one per objective under
-    advantage mixing).
+    advantage mixing); with ``config.critic_privileged_inputs`` the MLP also reads those entries, concatenated and
+    normalized by a :class:`PrivilegedInputNormalizer` of the critic's own (in its state dict).
     """
     if isinstance(value_size, bool) or not isinstance(value_size, int) or value_size < 1:
         raise ValueError(f"value_size={value_size!r} must be a positive int")
@@ -400,12 +469,19 @@ def make_ppo_models(
         return_log_prob=return_log_prob,
         default_interaction_type=InteractionType.DETERMINISTIC,
     )
+    critic_modules: list[TensorDictModuleBase] = [normalize]
+    critic_in_keys = [NORMALIZED_OBSERVATION_KEY]
+    if config.critic_privileged_inputs:
+        privileged = PrivilegedInputNormalizer(config.privileged_input_size, clip=config.observation_clip)
+        critic_modules.append(TensorDictModule(privileged, out_keys=[PRIVILEGED_NORMALIZED_KEY],
+                                               in_keys=[privileged_input_key(n) for n in config.critic_privileged_inputs]))
+        critic_in_keys.append(PRIVILEGED_NORMALIZED_KEY)
     critic = TensorDictSequential(
-        normalize,
-        ValueOperator(
-            MLP(in_features=observation_size, out_features=value_size, num_cells=list(config.critic_hidden_sizes),
-                activation_class=activation),
-            in_keys=[NORMALIZED_OBSERVATION_KEY],
+        *critic_modules,
+        ValueOperator(  # torchrl's MLP concatenates its inputs
+            MLP(in_features=observation_size + config.privileged_input_size, out_features=value_size,
+                num_cells=list(config.critic_hidden_sizes), activation_class=activation),
+            in_keys=critic_in_keys,
         ),
     )
     return PPOModels(actor, critic, normalizer)
@@ -577,6 +653,43 @@ def widen_value_head(state: Mapping[str, torch.Tensor], template: Mapping[str, t
             value = torch.cat([value, value.new_zeros((target.shape[0] - 1, *value.shape[1:]))])
         widened[name] = value
     return widened
+
+
+def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Mapping[str, torch.Tensor],
+                                 observation_size: int, *, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """A critic's state dict without privileged inputs for the critic ``template`` (a state dict) that has them.
+
+    The observation normalizer (the sequence's first module) is kept; the privileged normalizer starts as the
+    template's (no statistics yet: the first batch sets them); the value MLP (second module, third in the
+    template) keeps its weights, and its input layer gets columns for the privileged entries, drawn like PyTorch's
+    default ``nn.Linear`` initialization from ``generator``: the critic re-fits its values within a few updates,
+    and zero columns would grow only as fast as the learning rate allows (session 11). Any other mismatch is a
+    ValueError.
+    """
+    source_value = [name for name in state if name.startswith("module.1.")]
+    target_value = [name for name in template if name.startswith("module.2.")]
+    renamed = {"module.2." + name[len("module.1."):]: name for name in source_value}
+    if set(renamed) != set(target_value) or any(not name.startswith(("module.0.", "module.1."))
+                                                 for name in state):
+        raise ValueError(f"critic entries {sorted(state)} do not match a critic without privileged inputs for "
+                         f"{sorted(template)}")
+    result = {}
+    for name, target in template.items():
+        if name.startswith("module.0."):
+            value = state[name]
+        elif name.startswith("module.1."):
+            value = target.clone()
+        else:
+            value = state[renamed[name]]
+            if value.ndim == 2 and value.shape[1] == observation_size and target.shape[1] > observation_size:
+                extra = target.shape[1] - observation_size
+                bound = 1.0 / math.sqrt(target.shape[1])
+                columns = torch.rand(value.shape[0], extra, generator=generator, dtype=value.dtype) * 2 - 1
+                value = torch.cat([value, bound * columns], dim=1)
+        if value.shape != target.shape:
+            raise ValueError(f"critic entry {name!r}: shape {tuple(value.shape)} cannot become {tuple(target.shape)}")
+        result[name] = value
+    return result
 
 
 def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: ObservationLayout,

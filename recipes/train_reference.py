@@ -88,6 +88,8 @@ from recipes._common import (
     MODEL_LEGACY_DEFAULTS,
     ModelConfig,
     PPOModels,
+    PRIVILEGED_CRITIC_INPUTS,
+    add_privileged_critic_inputs,
     bounded_action_spec,
     call_with_tasks,
     checkpoint_observation_layout,
@@ -103,12 +105,14 @@ from recipes._common import (
     load_curriculum_states,
     make_logger,
     make_ppo_models,
+    privileged_input_key,
     repo_relative,
     restore_rng_states,
     rng_states,
     save_checkpoint,
     saved_model_config,
     set_command_config,
+    update_input_normalizers,
     set_arm_ik_share,
     set_swing_lift,
     widen_value_head,
@@ -696,6 +700,19 @@ def objective_reward_split(config: ReferenceTrainConfig) -> RewardSplit:
                        out_key=OBJECTIVE_REWARD_KEY)
 
 
+def check_privileged_inputs(env: EnvBase, model: ModelConfig) -> None:
+    """Raises ValueError unless ``env`` reports every privileged critic input of ``model`` with its size."""
+    spec = env.observation_spec
+    for name in model.critic_privileged_inputs:
+        key = privileged_input_key(name)
+        if key not in spec.keys(include_nested=True):
+            raise ValueError(f"model.critic_privileged_inputs: the env reports no {name!r} entry")
+        size = spec[key].shape[-1]
+        if size != PRIVILEGED_CRITIC_INPUTS[name]:
+            raise ValueError(f"model.critic_privileged_inputs: the env's {name!r} has {size} entries, "
+                             f"expected {PRIVILEGED_CRITIC_INPUTS[name]}")
+
+
 def value_size(config: ReferenceTrainConfig) -> int:
     """The critic's outputs: one value, or one per objective under advantage mixing."""
     return len(MIXING_OBJECTIVES) if config.loss.advantage_mixing.enabled else 1
@@ -782,12 +799,16 @@ class InitialWeights:
     reset_action_std: bool  # the new run's config sets another initial std: start from it, not the learned one
     observation_layout: ObservationLayout  # the source's; the new run's may append components (the gait clock)
     appended_input_scale: float = 0.0  # the actor's initial weights on appended inputs (extend_observation_inputs)
+    adds_privileged_inputs: bool = False  # the source's critic reads no privileged inputs, the new run's does
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
 #: which the new run then starts from (session 6: a learned std barely moves in runs of a few M steps,
 #: so a walking policy's arm noise can only be lowered by resetting it).
 EXPLORATION_STD_SETTINGS: tuple[str, ...] = ("model.init_action_std", "model.arm_init_std_factor")
+#: The ``[model]`` setting a warm start may add (from none): the critic's privileged inputs
+#: (:func:`add_privileged_critic_inputs` widens the source's critic).
+PRIVILEGED_INPUTS_SETTING = "model.critic_privileged_inputs"
 
 
 def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appended_input_scale: float = 0.0) -> InitialWeights:
@@ -814,10 +835,16 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
         raise ValueError(f"init_from {path} lies inside the new run's output_dir {config.output_dir!r}, whose "
                          f"checkpoints would overwrite it; give the new run another --output-dir")
     saved_model, requested_model = saved_model_config(meta), config_to_dict(config.model)
-    differences = config_differences(saved_model, requested_model, prefix="model.", ignore=EXPLORATION_STD_SETTINGS)
+    saved_privileged = list(saved_model["critic_privileged_inputs"])
+    adds_privileged = not saved_privileged and bool(config.model.critic_privileged_inputs)
+    ignored = (*EXPLORATION_STD_SETTINGS, *((PRIVILEGED_INPUTS_SETTING,) if adds_privileged else ()))
+    differences = config_differences(saved_model, requested_model, prefix="model.", ignore=ignored)
     if differences:
-        raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences))
-    std_changes = config_differences(saved_model, requested_model, prefix="model.")
+        raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences)
+                         + ("" if adds_privileged else f" (a warm start may add {PRIVILEGED_INPUTS_SETTING} to a critic "
+                            f"without them, not change them)"))
+    std_changes = config_differences(saved_model, requested_model, prefix="model.",
+                                     ignore=(PRIVILEGED_INPUTS_SETTING,))
     provenance = {"path": repo_relative(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
                   "init_from": meta.get("init_from"), "action_std_reset": std_changes}
@@ -828,9 +855,14 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     if appended:
         provenance["observation_appended"] = appended
         provenance["appended_input_scale"] = float(appended_input_scale)
+    if adds_privileged:
+        if appended:
+            raise ValueError(f"init_from {path}: a warm start either appends observation inputs ({appended}) or adds "
+                             f"privileged critic inputs, not both at once")
+        provenance["critic_privileged_inputs_added"] = list(config.model.critic_privileged_inputs)
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
-                          source_layout, float(appended_input_scale))
+                          source_layout, float(appended_input_scale), adds_privileged)
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -845,6 +877,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     layout = config.task.locomotion_config(config.env.episode_length).observation_layout
     if observation_size != layout.size:
         raise ValueError(f"env observation has size {observation_size}, the config's stage-1 layout {layout.size}")
+    check_privileged_inputs(env, config.model)
     action_spec = env.action_spec_unbatched.to(device)
     actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec,
                                                 value_size=value_size(config))
@@ -874,6 +907,9 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                                                      init_scale=initial.appended_input_scale if name == "actor" else 0.0,
                                                      generator=generator)
                      for name in ("actor", "critic", "normalizer")}
+            if initial.adds_privileged_inputs:
+                state["critic"] = add_privileged_critic_inputs(state["critic"], critic.state_dict(), observation_size,
+                                                               generator=generator)
             actor_state = state["actor"]
             if initial.reset_action_std:  # keep this config's freshly initialized std
                 actor_state.update({name: value for name, value in actor.state_dict().items()
@@ -1282,7 +1318,7 @@ class InProcessLearner:
         data, self._data = self._data, None
         stats = ppo_update(data, self._advantage, self._loss_module, self._optimizer, self._parameters, self._config,
                            self._iteration, self._imitation)
-        self._normalizer.update(data["observation"])
+        update_input_normalizers(self._normalizer, self._loss_module.critic_network, data)
         self._collector.update_policy_weights_()
         return stats
 
@@ -1472,7 +1508,7 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
                 start = time.perf_counter()
                 data = overlapped_update_batch(buffer.clone(), actor, loss_module, config)  # the buffer refills meanwhile
                 stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload, imitation)
-                models.normalizer.update(data["observation"])
+                update_input_normalizers(models.normalizer, critic, data)
                 stats["time/learner_update_s"] = time.perf_counter() - start
                 connection.send(("update", (stats, actor.state_dict())))
             elif command == "state":

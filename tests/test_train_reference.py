@@ -1226,3 +1226,78 @@ def test_in_process_arm_imitation_run_keeps_measuring_the_error_once_annealed_ou
     errors = [v for _, v in read_scalar(tmp_path, "train/arm_imitation_rmse")]
     assert len(errors) == 3 and all(0 < v < 2 for v in errors)
     assert losses[0] > 0 and losses[2] == 0.0
+
+
+ALL_PRIVILEGED = list(_common.PRIVILEGED_CRITIC_INPUTS)
+
+
+def test_privileged_critic_reads_the_simulator_state_and_resumes_exactly(tmp_path):
+    """``[model] critic_privileged_inputs``: the critic's value moves with the env's noise-free base velocity (which
+    the actor cannot see), its own normalizer absorbs every batch, and an overlapped run resumes bit for bit."""
+    overrides = {"model.critic_privileged_inputs": ALL_PRIVILEGED, "collector.overlap_update": True,
+                 "collector.total_frames": 128}
+    summary = train_reference.train(smoke_config(tmp_path / "run", **overrides), config_source="privileged")
+    checkpoints = tmp_path / "run" / "checkpoints"
+    final = load_checkpoint(checkpoints / "latest.pt")
+    size = sum(_common.PRIVILEGED_CRITIC_INPUTS.values())
+    assert size == 72
+    assert final["critic"]["module.1.module.mean"].shape == (size,)
+    assert final["critic"]["module.2.module.0.weight"].shape == (512, 77 + size)
+    # Four batches of 32 steps: the privileged normalizer has seen them as the observation normalizer has.
+    assert final["critic"]["module.1.module.count"].item() == final["normalizer"]["count"].item() == 128
+    assert summary.counters.iterations == 4
+
+    config = smoke_config(tmp_path / "run", **overrides)
+    models = _common.make_ppo_models(config.model, 77, _common.bounded_action_spec([-1.0] * 19, [1.0] * 19),
+                                     value_size=train_reference.value_size(config))
+    models.critic.load_state_dict(final["critic"])
+    assert ("robot", "base_lin_vel") in models.critic.in_keys and "observation" in models.critic.in_keys
+    batch = TensorDict({key: torch.zeros(3, _common.PRIVILEGED_CRITIC_INPUTS[name]) for name in ALL_PRIVILEGED
+                        for key in [_common.privileged_input_key(name)]}, batch_size=[3])
+    batch["observation"] = torch.zeros(3, 77)
+    standing = models.critic(batch.clone())["state_value"]
+    batch["robot", "base_lin_vel"][:, 0] = 0.5
+    walking = models.critic(batch.clone())["state_value"]
+    assert not torch.allclose(standing, walking)
+
+    resumed = train_reference.main(["--resume", str(checkpoints / "iteration_000002.pt"),
+                                    "--output-dir", str(tmp_path / "resumed")])
+    assert_same_training_state(load_checkpoint(resumed.checkpoint), final)
+
+
+def test_init_from_adds_privileged_inputs_to_the_critic_only(smoke_run, tmp_path, monkeypatch):
+    """A warm start may add privileged critic inputs: the actor and the critic's weights on the observation are the
+    source's, the new input columns are drawn, and the list cannot change once a critic has one."""
+    run_dir, _ = smoke_run
+    source_path = run_dir / "checkpoints" / "latest.pt"
+    source = load_checkpoint(source_path)
+    monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
+    names = ["robot.base_lin_vel", "robot.foot_contact_force"]
+    config = smoke_config(tmp_path / "warm", **{"model.critic_privileged_inputs": names, "collector.total_frames": 32})
+    warm = load_checkpoint(train_reference.train(config, init_from=source_path).checkpoint)
+    for name, value in source["actor"].items():
+        if not name.endswith(("count", "mean", "var")):
+            assert torch.equal(warm["actor"][name], value), name
+    first = warm["critic"]["module.2.module.0.weight"]
+    assert first.shape == (512, 77 + 7)
+    assert torch.equal(first[:, :77], source["critic"]["module.1.module.0.weight"])
+    assert first[:, 77:].abs().max() > 0 and first[:, 77:].abs().max() <= 1 / math.sqrt(84)
+    for layer in ("2", "4", "6"):
+        assert torch.equal(warm["critic"][f"module.2.module.{layer}.weight"], source["critic"][f"module.1.module.{layer}.weight"])
+    assert warm["critic"]["module.1.module.count"].item() == 32  # one batch since the fresh start
+    assert warm["meta"]["init_from"]["critic_privileged_inputs_added"] == names
+
+    monkeypatch.undo()
+    other = smoke_config(tmp_path / "other", **{"model.critic_privileged_inputs": ["robot.base_lin_vel"]})
+    with pytest.raises(ValueError, match=r"init_from .*latest\.pt.*model\.critic_privileged_inputs: checkpoint "
+                                         r"\['robot\.base_lin_vel', 'robot\.foot_contact_force'\] vs \['robot\.base_lin_vel'\]"):
+        train_reference.train(other, init_from=tmp_path / "warm" / "checkpoints" / "latest.pt")
+
+
+@pytest.mark.parametrize("names, pattern", [
+    (["robot.base_lin_velocity"], r"unknown entries \['robot\.base_lin_velocity'\]; valid: \["),
+    (["terrain_level", "terrain_level"], r"critic_privileged_inputs=\['terrain_level', 'terrain_level'\] repeats"),
+])
+def test_bad_privileged_inputs_are_named(tmp_path, names, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        smoke_config(tmp_path, **{"model.critic_privileged_inputs": names})
