@@ -68,3 +68,15 @@ def test_fidelity_quick(tmp_path):
     assert all(row["position_m"] >= 0 and row["orientation_rad"] >= 0 for row in divergence.values())
     assert set(report["max_qacc"]) == {"training", "evaluation"}
     assert "stability" in out
+
+
+def test_arm_ik_quick(tmp_path):
+    out, report = _run_quick("arm_ik", tmp_path)
+    for name in ("stall test", "no stall test"):
+        assert re.search(rf"\[arm_ik\] {name} +: solve median +{NUMBER} ms, mean +{NUMBER} ms", out), out
+        result = report["results"][name]
+        assert result["median_ms"] > 0 and 0 <= result["capped_descents"] <= 1 and result["mean_residual_m"] >= 0
+    assert report["commands"] == 10 and report["mean_time_ratio"] > 0
+    # The stall test ends descents early, never later, and reaches the same positions.
+    assert report["results"]["stall test"]["capped_descents"] <= report["results"]["no stall test"]["capped_descents"]
+    assert report["max_residual_difference_m"] < 1e-3

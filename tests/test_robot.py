@@ -224,6 +224,8 @@ def test_arm_ik_reaches_commands_that_the_ee_sensor_then_reads():
         np.testing.assert_allclose(ee_pos, target, atol=0.003)
     with pytest.raises(ValueError, match=r"target must be a finite \(3,\) position, got array\(\[0\.4, nan"):
         ik.solve(np.array([0.4, np.nan, 0.2]))
+    with pytest.raises(ValueError, match=r"stall_step=-0\.1 must be >= 0 rad"):
+        ArmIK(physics, robot, stall_step=-0.1)
 
 
 def test_arm_ik_turns_the_tip_to_a_commanded_orientation_that_the_ee_sensor_then_reads():

@@ -23,6 +23,10 @@ _ORIENTATION_TOLERANCE = 2e-3  # rad
 _ORIENTATION_DAMPING = 1e-2  # larger than the position's: the null-space Jacobian is often near singular
 _ORIENTATION_GOOD_ENOUGH = 0.02  # rad: a solution this close ends the search over starts
 _MAX_ROTATION_STEP = 0.5  # rad of orientation error one step aims to close (the linearization holds)
+#: rad: a descent whose joints all moved less than this in one step has stalled (an unreachable target, or one held
+#: at a joint's range). Without the test 38 % of position and 68 % of orientation descents ran all their iterations,
+#: and a solve took twice as long on average for the same positions (``benchmarks/arm_ik.py``; session 16).
+STALL_STEP = 1e-4
 
 
 def _unit_quat(quat: np.ndarray) -> np.ndarray:
@@ -44,8 +48,11 @@ class ArmIK:
     ``MjData``."""
 
     def __init__(self, physics: mjcf.Physics, robot: LeggedManipulator, *, restarts: int = 6, iterations: int = 100,
-                 damping: float = 1e-4, tolerance: float = 1e-3) -> None:
-        """Reads ids, joint addresses and limits from ``physics`` (an env's); never writes to it."""
+                 damping: float = 1e-4, tolerance: float = 1e-3, stall_step: float = STALL_STEP) -> None:
+        """Reads ids, joint addresses and limits from ``physics`` (an env's); never writes to it. A descent ends at
+        ``iterations`` steps, at ``tolerance`` (m) or once no joint moves by ``stall_step`` (rad; 0: never)."""
+        if not stall_step >= 0:
+            raise ValueError(f"stall_step={stall_step!r} must be >= 0 rad")
         self._model = physics.model.ptr
         self._data = mujoco.MjData(self._model)
         joints = physics.bind(list(robot.joints))
@@ -64,7 +71,7 @@ class ArmIK:
         self._jacobian = np.zeros((3, self._model.nv))
         rng = np.random.default_rng(0)
         self._starts = [layout.DEFAULT_JOINT_POS[_ARM]] + [rng.uniform(*self._ranges.T) for _ in range(restarts)]
-        self._iterations, self._damping, self._tolerance = iterations, damping, tolerance
+        self._iterations, self._damping, self._tolerance, self._stall_step = iterations, damping, tolerance, stall_step
 
     @property
     def ranges(self) -> np.ndarray:
@@ -163,5 +170,7 @@ class ArmIK:
                 wanted = _clipped_norm(rotation_error, _MAX_ROTATION_STEP) - projected @ step
                 step = step + null_space @ (projected.T @ np.linalg.solve(
                     projected @ projected.T + _ORIENTATION_DAMPING * np.eye(3), wanted))
-            q = np.clip(q + step, low, high)
+            previous, q = q, np.clip(q + step, low, high)
+            if np.max(np.abs(q - previous)) < self._stall_step:
+                break
         return q
