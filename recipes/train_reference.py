@@ -229,6 +229,7 @@ class TaskSection:
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
     feet_air_time_target: float  # s of swing the feet_air_time term pays above (legged_gym: 0.5)
+    feet_swing_height_target: float  # m of swing peak height at which the feet_swing_height term pays in full
     gait_clock_frequency: float  # Hz of the trot clock in the observation (GaitClockConfig); 0: no clock, 77-d
     gait_duty_factor: float  # share of the clock's cycle each foot is scheduled to stand
     #: The clock's training scaffold (GaitClockConfig.swing_lift): rad of calf lift on the swinging feet's
@@ -250,6 +251,10 @@ class TaskSection:
         if isinstance(self.feet_air_time_target, bool) or not isinstance(self.feet_air_time_target, (int, float)) \
                 or not 0 < self.feet_air_time_target < math.inf:
             raise ValueError(f"task.feet_air_time_target={self.feet_air_time_target!r} must be a positive number of seconds")
+        if isinstance(self.feet_swing_height_target, bool) or not isinstance(self.feet_swing_height_target, (int, float)) \
+                or not 0 < self.feet_swing_height_target < math.inf:
+            raise ValueError(f"task.feet_swing_height_target={self.feet_swing_height_target!r} must be a positive "
+                             f"height in m")
         clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
         check_unit_share("task.gait_swing_lift", self.gait_swing_lift, "rad")
         if self.gait_swing_lift and clock is None:
@@ -298,6 +303,7 @@ class TaskSection:
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
                                 reward_weights=weights, commands=self.commands_at(0),
                                 feet_air_time_target=float(self.feet_air_time_target),
+                                feet_swing_height_target=float(self.feet_swing_height_target),
                                 gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0))
 
     def gait_clock_at(self, iteration: int) -> GaitClockConfig | None:
@@ -565,6 +571,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
+             "feet_swing_height_target": 0.12,  # before session 16 no such term (its weight was 0)
              "arm_ik_share": 0.0, "arm_ik_share_iterations": [0, 0],  # before session 14: no arm scaffold
              **GAIT_CLOCK_LEGACY_DEFAULTS,  # before session 11: no gait clock
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},

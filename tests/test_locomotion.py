@@ -137,6 +137,45 @@ def test_gait_clock_times_a_drop_on_real_physics():
     assert touchdowns[0][0] > 0  # longer in the air than the 0.25 s target
 
 
+def test_swing_height_pays_each_swings_peak_at_touchdown_on_real_physics():
+    """Dropped from 0.35 m, each foot's touchdown pays the highest its sphere centre was above the ground (flat: z)."""
+    target = 1.0  # above the drop, so that the term measures the peak instead of saturating
+    config = _config(randomization=RandomizationConfig(enabled=False), observation_noise=False,
+                     feet_swing_height_target=target)
+    env = _env(config)
+    env.reset()
+    task: LocomotionTask = env.task
+    task.set_command(LocomotionCommand(lin_vel=np.array([0.5, 0.0]), heading=0.0, ee_pos=np.array([0.4, 0.0, 0.2]),
+                                       ee_quat=quat_from_euler(np.pi / 2, 0.0, 0.0)))
+    standing = task.robot.read_batch([task.robot], [env.physics]).foot_position[0, :, 2]
+    # Spawned with the feet just above the floor: the spheres' centres a radius (2.2 cm) and a little higher.
+    assert np.all((standing > 0.022) & (standing < 0.05)), standing
+    position = task.robot.base_position(env.physics) + np.array([0.0, 0.0, 0.35])
+    task.robot.set_pose(env.physics, position=position, quaternion=[1.0, 0.0, 0.0, 0.0])
+    peak, landed, paid = np.zeros(4), np.zeros(4, dtype=bool), []
+    for _ in range(60):
+        env.step(layout.default_action())
+        state = task.robot.read_batch([task.robot], [env.physics])
+        in_contact = state.foot_force[0] > rewards.FOOT_CONTACT_THRESHOLD
+        peak = np.where(landed, peak, np.maximum(peak, state.foot_position[0, :, 2]))
+        landing = in_contact & ~landed
+        if landing.any():
+            paid.append((task._terms["feet_swing_height"], np.sum(peak[landing]) / target))
+        landed |= in_contact
+        if landed.all():
+            break
+    assert landed.all() and paid
+    assert all(term == pytest.approx(expected) for term, expected in paid)
+    assert all(0.3 < expected for _, expected in paid)  # ~0.37 m per foot at the start of the fall
+    # Saturates at the target, and pays nothing for a stand command.
+    assert rewards.feet_swing_height(np.array([0.05, 0.3, 0.0, 0.0]), np.array([True, True, False, False]), 0.5,
+                                     0.1) == pytest.approx(1.5)
+    assert rewards.feet_swing_height(np.array([0.05, 0.3, 0.0, 0.0]), np.array([True, True, False, False]), 0.0,
+                                     0.1) == 0.0
+    with pytest.raises(ValueError, match=r"feet_swing_height_target=0\.0 must be a positive height"):
+        _config(feet_swing_height_target=0.0)
+
+
 def test_task_reward_terms_on_constructed_state(env):
     env.reset()
     task: LocomotionTask = env.task
@@ -156,7 +195,7 @@ def test_task_reward_terms_on_constructed_state(env):
         "ee_pos": np.array([0.3, 0.1, 0.25]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
         # FL and RR land together after 0.3 s in the air; FR is down, RL up: one diagonal pair disagrees
         "feet_in_contact": np.array([True, True, False, True]), "feet_touchdown": np.array([True, False, False, True]),
-        "feet_swing_time": np.array([0.3, 0.0, 0.0, 0.3]),
+        "feet_swing_time": np.array([0.3, 0.0, 0.0, 0.3]), "feet_swing_peak": np.array([0.06, 0.0, 0.0, 0.2]),
     }
     terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.full(19, 0.5), dt=1 / 60)
     assert set(terms) == set(LOCOMOTION_REWARD_WEIGHTS)
@@ -182,6 +221,7 @@ def test_task_reward_terms_on_constructed_state(env):
     assert terms["feet_air_time"] == pytest.approx(2 * (0.3 - 0.25))
     assert terms["diagonal_contact_mismatch"] == 1.0
     assert terms["trot_stance"] == 0.0  # three feet down
+    assert terms["feet_swing_height"] == pytest.approx(0.06 / 0.12 + 1.0)  # RR's 0.2 m saturates at the 0.12 target
 
 
 def test_tracking_sharpness_is_configurable():
@@ -198,7 +238,7 @@ def test_tracking_sharpness_is_configurable():
         "actuated_qvel": np.zeros(19), "foot_forces": np.zeros(4),
         "ee_pos": np.array([0.4, 0.0, 0.2]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
         "feet_in_contact": np.zeros(4, dtype=bool), "feet_touchdown": np.zeros(4, dtype=bool),
-        "feet_swing_time": np.zeros(4),
+        "feet_swing_time": np.zeros(4), "feet_swing_peak": np.zeros(4),
     }
     terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.zeros(19), dt=1 / 60)
     assert terms["track_lin_vel"] == pytest.approx(np.exp(-4 * 0.25))  # not exp(-16 * 0.25)

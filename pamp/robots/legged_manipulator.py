@@ -378,6 +378,7 @@ class LeggedManipulator(composer.Entity):
         xmat, xpos = np.empty((count, 9)), np.empty((count, 3))
         sensors = np.empty((count, _SENSOR_COLUMNS.stop))
         torque = np.empty((count, layout.NUM_ACTIONS))
+        foot_pos = np.empty((count, len(layout.FOOT_NAMES), 3))
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
             robot._synced(env_physics)  # the recompute a binding read would trigger, before the views are read
             views = robot._views(env_physics)
@@ -388,11 +389,12 @@ class LeggedManipulator(composer.Entity):
             xpos[k] = views.base_xpos
             views.sensordata.take(views.sensors, out=sensors[k])
             views.actuator_force.take(views.actuators, out=torque[k])
+            views.geom_xpos.take(views.feet, axis=0, out=foot_pos[k])
         columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
         foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
         return RobotStateBatch(
             qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque,
-            foot_force=foot_force, **columns
+            foot_force=foot_force, foot_position=foot_pos, **columns
         )
 
 
@@ -427,6 +429,7 @@ class RobotStateBatch:
     ee_pos: np.ndarray  # (N, 3) gripper tip position (trunk frame)
     ee_quat: np.ndarray  # (N, 4) gripper tip orientation (trunk frame)
     torque: np.ndarray  # (N, 19) actuator forces
+    foot_position: np.ndarray  # (N, 4, 3) centres of the foot spheres FL, FR, RL, RR (world)
 
     def observations(self) -> dict[str, np.ndarray]:
         """Every :class:`LeggedManipulatorObservables` value, by observable name, stacked over envs."""
@@ -455,6 +458,7 @@ class _ModelIndices:
     joint_dof: np.ndarray
     actuators: np.ndarray
     base: int
+    feet: np.ndarray  # geom ids of the foot spheres FL, FR, RL, RR
     gyro: np.ndarray
     velocimeter: np.ndarray
     foot_force: np.ndarray  # 3 entries per foot
@@ -483,6 +487,7 @@ class _ModelIndices:
             joint_dof=np.array(physics.bind(robot._joints).dofadr),
             actuators=np.array(physics.bind(robot._actuators).element_id),
             base=int(physics.bind(robot._base).element_id),
+            feet=np.array(physics.bind(list(robot._foot_geoms)).element_id),
             sensors=np.concatenate([sensors[name] for name in _SENSOR_LAYOUT]),
             **sensors,
         )
@@ -500,6 +505,8 @@ class _DataViews:
     actuator_force: np.ndarray
     base_xmat: np.ndarray  # (9,) view of the trunk's row of xmat
     base_xpos: np.ndarray  # (3,) view of the trunk's row of xpos
+    geom_xpos: np.ndarray  # (ngeom, 3)
+    feet: np.ndarray
     joint_qpos: np.ndarray
     joint_dof: np.ndarray
     actuators: np.ndarray
@@ -510,7 +517,7 @@ class _DataViews:
         """The views of ``data`` for a robot with ``indices`` (ids in ``data``'s model)."""
         return cls(data=data, qpos=data.qpos, qvel=data.qvel, ctrl=data.ctrl, sensordata=data.sensordata,
                    actuator_force=data.actuator_force, base_xmat=data.xmat[indices.base],
-                   base_xpos=data.xpos[indices.base], joint_qpos=indices.joint_qpos, joint_dof=indices.joint_dof,
+                   base_xpos=data.xpos[indices.base], geom_xpos=data.geom_xpos, feet=indices.feet, joint_qpos=indices.joint_qpos, joint_dof=indices.joint_dof,
                    actuators=indices.actuators, sensors=indices.sensors)
 
 

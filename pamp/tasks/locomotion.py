@@ -63,6 +63,8 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     "trot_stance": 0.0,
     # The gait clock's contact schedule (LocomotionConfig.gait_clock; 0 without a clock).
     "gait_schedule": 0.0,
+    # Swing-foot clearance (not in the paper): off by default; config_reference_swing_height.toml weights it.
+    "feet_swing_height": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -137,6 +139,9 @@ class LocomotionConfig:
     #: Swing time (s) above which a touchdown earns the feet-air-time term: legged_gym's 0.5 s is for
     #: ANYmal's ~0.5 m legs; the Go2's ~0.2 m thigh and calf swing in about half that at a trot.
     feet_air_time_target: float = 0.25
+    #: m: the foot sphere centre's height above the ground under it at which a swing's ``feet_swing_height`` pays in
+    #: full (the sphere's radius is 2.2 cm, so 0.12 is ~10 cm of clearance: the grid boxes' steps are 5-20 cm).
+    feet_swing_height_target: float = 0.12
     #: A trot clock in the observation (79 entries instead of 77) and the reward's contact schedule;
     #: None: the paper's 77-d observation, ``gait_schedule`` is 0.
     gait_clock: GaitClockConfig | None = None
@@ -160,6 +165,8 @@ class LocomotionConfig:
             raise ValueError(f"episode_length={self.episode_length} must be positive")
         if not self.feet_air_time_target > 0:
             raise ValueError(f"feet_air_time_target={self.feet_air_time_target} must be positive")
+        if not 0 < self.feet_swing_height_target < np.inf:
+            raise ValueError(f"feet_swing_height_target={self.feet_swing_height_target} must be a positive height (m)")
         unknown = sorted(set(self.reward_weights) - set(LOCOMOTION_REWARD_WEIGHTS))
         if unknown:
             raise ValueError(f"reward_weights has unknown terms {unknown}; valid: {sorted(LOCOMOTION_REWARD_WEIGHTS)}")
@@ -339,6 +346,7 @@ class LocomotionTask(RobotTask):
         self._steps_in_episode = 0
         self._last_base_xy = self._spawn_xy.copy()
         self._feet_air_time = np.zeros(len(layout.FOOT_NAMES))
+        self._feet_peak_height = np.zeros(len(layout.FOOT_NAMES))
         self._scheduled_contact = np.ones(len(layout.FOOT_NAMES))
         if self._config.gait_clock is not None:  # drawn last: this reset's other draws are those without a clock
             self._gait_phase = random_state.uniform(0.0, 1.0)
@@ -450,7 +458,7 @@ class LocomotionTask(RobotTask):
         self._commanded_distance += self._command.speed * dt
         state = self._state(physics)
         clocks = self._advance_gait_clocks([self], state["foot_forces"][None], np.array([self._command.speed]),
-                                           np.array([state["yaw_rate_cmd"]]))
+                                           np.array([state["yaw_rate_cmd"]]), state["foot_heights"][None])
         state.update({name: value[0] for name, value in clocks.items()})
         self._terminated = self._check_termination(physics, state)
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action, dt=dt)
@@ -497,6 +505,8 @@ class LocomotionTask(RobotTask):
         headings = (commands or _CommandBatch.of(tasks)).heading
         yaw = yaw_from_rotation(robot.rotation)
         ground = _ground_heights(tasks, robot.base_position[:, 0], robot.base_position[:, 1])
+        feet = robot.foot_position
+        feet_ground = _ground_heights(tasks, feet[:, :, 0], feet[:, :, 1])
         return {
             **robot_state_batch(tasks, robot),
             "yaw": yaw,
@@ -504,6 +514,7 @@ class LocomotionTask(RobotTask):
             # Batched tasks share one config (batched_after_step checks it).
             "yaw_rate_cmd": np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, headings, yaw)),
             "base_height": robot.base_position[:, 2] - ground,
+            "foot_heights": feet[:, :, 2] - feet_ground,
             "robot": robot,
         }
 
@@ -544,17 +555,21 @@ class LocomotionTask(RobotTask):
             "trot_stance": rewards.trot_stance(state["feet_in_contact"], commands.speed),
             "gait_schedule": rewards.gait_schedule_mismatch(state["scheduled_contact"], state["foot_forces"])
             if cfg.gait_clock is not None else np.zeros(len(tasks)),
+            "feet_swing_height": rewards.feet_swing_height(state["feet_swing_peak"], state["feet_touchdown"],
+                                                           commands.speed, cfg.feet_swing_height_target),
         }
 
     @staticmethod
     def _advance_gait_clocks(
-        tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray, command_speed: np.ndarray, yaw_rate_cmd: np.ndarray
+        tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray, command_speed: np.ndarray, yaw_rate_cmd: np.ndarray,
+        foot_heights: np.ndarray,
     ) -> dict[str, np.ndarray]:
-        """One control step of every task's per-foot air-time clock and gait-clock phase, from (N, 4) net foot forces
-        and the (N,) commanded speeds and yaw rates of the step.
+        """One control step of every task's per-foot air-time clock, swing peak height and gait-clock phase, from
+        (N, 4) net foot forces and foot heights above the ground and the (N,) commanded speeds and yaw rates.
 
         Returns (N, 4) ``feet_in_contact``, ``feet_touchdown`` (in contact now, in the air before),
-        ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere) and
+        ``feet_swing_time`` (how long each touching-down foot was in the air, s; 0 elsewhere),
+        ``feet_swing_peak`` (the highest each touching-down foot was during its swing, m; 0 elsewhere) and
         ``scheduled_contact`` (the gait clock's desired contact per foot: all four down for a stand
         command, i.e. below :data:`rewards.STILL_COMMAND_SPEED` and :data:`rewards.STILL_YAW_RATE_COMMAND`;
         all ones without a clock). Tasks batched together share one config.
@@ -575,10 +590,13 @@ class LocomotionTask(RobotTask):
         air_time = np.stack([task._feet_air_time for task in tasks])
         touchdown = in_contact & (air_time > 0)
         elapsed = air_time + dt[:, None]
-        for task, air_clock in zip(tasks, np.where(in_contact, 0.0, elapsed)):
+        peak = np.maximum(np.stack([task._feet_peak_height for task in tasks]), foot_heights)
+        for task, air_clock, swing_peak in zip(tasks, np.where(in_contact, 0.0, elapsed), np.where(in_contact, 0.0, peak)):
             task._feet_air_time = air_clock
+            task._feet_peak_height = swing_peak
         return {"feet_in_contact": in_contact, "feet_touchdown": touchdown,
-                "feet_swing_time": np.where(touchdown, elapsed, 0.0), "scheduled_contact": scheduled}
+                "feet_swing_time": np.where(touchdown, elapsed, 0.0),
+                "feet_swing_peak": np.where(touchdown, peak, 0.0), "scheduled_contact": scheduled}
 
     @staticmethod
     def _tracking_batch(state: Mapping[str, np.ndarray], commands: "_CommandBatch") -> "TrackingBatch":
@@ -708,7 +726,8 @@ class LocomotionTask(RobotTask):
             task._time += dt
             task._commanded_distance += speed * dt
         state = cls._state_batch(tasks, physics, commands)
-        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"]))
+        state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"],
+                                              state["foot_heights"]))
         terminated = cls._termination_batch(tasks, physics, state)
         action = np.stack([task._last_action for task in tasks])
         previous_action = np.stack([task._previous_action for task in tasks])
@@ -745,9 +764,9 @@ class LocomotionTask(RobotTask):
 
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
-               "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
+               "base_height", "foot_heights", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
-_GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "scheduled_contact")
+_GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "feet_swing_peak", "scheduled_contact")
 _ACTUATED = np.array(layout.ACTUATED_INDICES)
 _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)
@@ -756,12 +775,12 @@ _LEG = np.array(layout.LEG_INDICES)
 
 
 def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``task.terrain.height_at(x[k], y[k])`` of every env.
+    """``task.terrain.height_at(x[k], y[k])`` of every env (``x``, ``y``: (N,) or (N, points) world coordinates).
 
     Envs whose arenas hold the same heights (same terrain config and seed, the default) share one
     vectorized query; the content comparison runs only when an arena's height map changes.
     """
-    heights = np.empty(len(tasks))
+    heights = np.empty(np.shape(x))  # (N,) or (N, points)
     groups: dict[int, list[int]] = {}
     representatives: dict[int, TerrainArena] = {}
     for k, task in enumerate(tasks):

@@ -138,6 +138,20 @@ def feet_air_time(
     return np.sum((np.asarray(swing_time) - target) * touchdown, axis=-1) * _walking(command_speed, threshold)
 
 
+def feet_swing_height(
+    swing_peak: np.ndarray, touchdown: np.ndarray, command_speed: np.ndarray, target: float,
+    threshold: float = STILL_COMMAND_SPEED,
+) -> np.ndarray:
+    """sum over the feet touching down of min(peak swing height / target, 1), while walking; 0 for a stand command.
+
+    Paid at touchdown like ``feet_air_time``: a swing that lifted its foot ``target`` m above the ground under it
+    earns 1, a shuffle little. The shipped policy's swings peak at 6.8 cm median (1.7 cm at the 10th percentile) on
+    flat ground, below the grid boxes' 5-20 cm steps (session 16). Not in the paper.
+    """
+    reached = np.minimum(np.asarray(swing_peak) / target, 1.0)
+    return np.sum(reached * touchdown, axis=-1) * _walking(command_speed, threshold)
+
+
 def diagonal_contact_mismatch(
     in_contact: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED
 ) -> np.ndarray:
