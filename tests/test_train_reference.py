@@ -21,6 +21,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale
 from torchrl.collectors import Collector
+from dm_control import composer
 from torchrl.envs import ExplorationType, set_exploration_type
 
 from losses import ReferenceProvenance, ReferenceTransitions
@@ -28,7 +29,8 @@ from pamp.arenas import TerrainConfig, TerrainCurriculum
 from pamp.robots import layout
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.observation_layout import LOCOMOTION_CLOCK_OBSERVATION, LOCOMOTION_OBSERVATION
-from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, GaitClockConfig, LocomotionConfig
+from pamp.tasks.locomotion import (LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, GaitClockConfig, LocomotionConfig,
+                                   LocomotionTask)
 from recipes import _common, collect_reference, evaluate_reference, train_reference
 from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, load_config, load_policy
 
@@ -1301,3 +1303,29 @@ def test_init_from_adds_privileged_inputs_to_the_critic_only(smoke_run, tmp_path
 def test_bad_privileged_inputs_are_named(tmp_path, names, pattern):
     with pytest.raises(ValueError, match=pattern):
         smoke_config(tmp_path, **{"model.critic_privileged_inputs": names})
+
+
+def test_fall_report_classifies_ground_contacts_and_reports_each_fall(smoke_run, tmp_path):
+    """scripts/fall_report.py: a trunk laid on the floor is a trunk contact; a rollout's report adds up."""
+    import fall_report  # scripts/ is on sys.path (see package_reference above)
+
+    task = LocomotionTask(dataclasses.replace(LocomotionConfig(), terrain=dataclasses.replace(LocomotionConfig().terrain,
+                                                                                              flat=True)),
+                          render_meshes=False)
+    env = composer.Environment(task, strip_singleton_obs_buffer_dim=True)
+    env.reset()
+    classes = fall_report._GeomClasses(task, env.physics)
+    assert classes.ground_contacts(env.physics.data).count("trunk") == 0
+    np.testing.assert_allclose(classes.foot_radius, 0.022, atol=0.005)
+    task.robot.set_pose(env.physics, position=[0.0, 0.0, 0.04], quaternion=[1.0, 0.0, 0.0, 0.0])
+    env.physics.forward()
+    assert "trunk" in classes.ground_contacts(env.physics.data)
+
+    run_dir, _ = smoke_run
+    report = fall_report.main([str(run_dir / "checkpoints" / "latest.pt"), "--terrain", "rough", "--num-envs", "2",
+                               "--seconds", "1", "--output", str(tmp_path / "falls.json")])
+    assert sum(episodes for _, episodes in report["falls_by_terrain_type"].values()) == 2
+    assert report["falls"] == len(report["fall_records"]) == sum(report["falls_by_reason"].values()) <= 2
+    assert all(record["reason"] in ("tilt", "low", "trunk_contact") and 0 < record["time_s"] <= 1.05
+               for record in report["fall_records"])
+    assert json.loads((tmp_path / "falls.json").read_text())["falls"] == report["falls"]
