@@ -278,7 +278,7 @@ def test_parallel_env_matches_in_process_env():
 ACC_STAGE_KEYS = {
     ("robot", "foot_contact_force"), ("reward_terms", "torque"), ("reward_terms", "mechanical_power"),
     ("reward_terms", "foot_contact_force"), ("reward_terms", "feet_slide"), ("reward_terms", "feet_air_time"),
-    ("reward_terms", "diagonal_contact_mismatch"), ("reward_terms", "trot_stance"), ("reward_terms", "feet_swing_height"),
+    ("reward_terms", "diagonal_contact_mismatch"), ("reward_terms", "trot_stance"), ("reward_terms", "swing_height_shortfall"),
     "reward",
 }
 _INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION

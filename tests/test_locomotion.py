@@ -137,8 +137,9 @@ def test_gait_clock_times_a_drop_on_real_physics():
     assert touchdowns[0][0] > 0  # longer in the air than the 0.25 s target
 
 
-def test_swing_height_pays_each_swings_peak_at_touchdown_on_real_physics():
-    """Dropped from 0.35 m, each foot's touchdown pays the highest its sphere centre was above the ground (flat: z)."""
+def test_swing_height_shortfall_charges_each_swings_peak_at_touchdown_on_real_physics():
+    """Dropped from 0.35 m, each foot's touchdown is charged 1 - the highest its sphere centre was above the ground
+    (flat: z) / the target."""
     target = 1.0  # above the drop, so that the term measures the peak instead of saturating
     config = _config(randomization=RandomizationConfig(enabled=False), observation_noise=False,
                      feet_swing_height_target=target)
@@ -160,18 +161,19 @@ def test_swing_height_pays_each_swings_peak_at_touchdown_on_real_physics():
         peak = np.where(landed, peak, np.maximum(peak, state.foot_position[0, :, 2]))
         landing = in_contact & ~landed
         if landing.any():
-            paid.append((task._terms["feet_swing_height"], np.sum(peak[landing]) / target))
+            paid.append((task._terms["swing_height_shortfall"], np.sum(1.0 - peak[landing] / target), landing.sum()))
         landed |= in_contact
         if landed.all():
             break
     assert landed.all() and paid
-    assert all(term == pytest.approx(expected) for term, expected in paid)
-    assert all(0.3 < expected for _, expected in paid)  # ~0.37 m per foot at the start of the fall
-    # Saturates at the target, and pays nothing for a stand command.
-    assert rewards.feet_swing_height(np.array([0.05, 0.3, 0.0, 0.0]), np.array([True, True, False, False]), 0.5,
-                                     0.1) == pytest.approx(1.5)
-    assert rewards.feet_swing_height(np.array([0.05, 0.3, 0.0, 0.0]), np.array([True, True, False, False]), 0.0,
-                                     0.1) == 0.0
+    assert all(term == pytest.approx(expected) for term, expected, _ in paid)
+    # Each foot's peak was its height at the start of the fall, ~0.37 m: a shortfall of ~0.63 of the 1 m target.
+    assert all(0.55 < expected / feet < 0.7 for _, expected, feet in paid)
+    # No shortfall once the target is reached, and none for a stand command.
+    assert rewards.swing_height_shortfall(np.array([0.05, 0.3, 0.0, 0.0]), np.array([True, True, False, False]), 0.5,
+                                          0.1) == pytest.approx(0.5)
+    assert rewards.swing_height_shortfall(np.array([0.05, 0.3, 0.0, 0.0]), np.array([True, True, False, False]), 0.0,
+                                          0.1) == 0.0
     with pytest.raises(ValueError, match=r"feet_swing_height_target=0\.0 must be a positive height"):
         _config(feet_swing_height_target=0.0)
 
@@ -221,7 +223,7 @@ def test_task_reward_terms_on_constructed_state(env):
     assert terms["feet_air_time"] == pytest.approx(2 * (0.3 - 0.25))
     assert terms["diagonal_contact_mismatch"] == 1.0
     assert terms["trot_stance"] == 0.0  # three feet down
-    assert terms["feet_swing_height"] == pytest.approx(0.06 / 0.12 + 1.0)  # RR's 0.2 m saturates at the 0.12 target
+    assert terms["swing_height_shortfall"] == pytest.approx(1.0 - 0.06 / 0.12)  # RR's 0.2 m clears the 0.12 target
 
 
 def test_tracking_sharpness_is_configurable():

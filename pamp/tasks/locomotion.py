@@ -64,7 +64,7 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     # The gait clock's contact schedule (LocomotionConfig.gait_clock; 0 without a clock).
     "gait_schedule": 0.0,
     # Swing-foot clearance (not in the paper): off by default; config_reference_swing_height.toml weights it.
-    "feet_swing_height": 0.0,
+    "swing_height_shortfall": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -139,8 +139,8 @@ class LocomotionConfig:
     #: Swing time (s) above which a touchdown earns the feet-air-time term: legged_gym's 0.5 s is for
     #: ANYmal's ~0.5 m legs; the Go2's ~0.2 m thigh and calf swing in about half that at a trot.
     feet_air_time_target: float = 0.25
-    #: m: the foot sphere centre's height above the ground under it at which a swing's ``feet_swing_height`` pays in
-    #: full (the sphere's radius is 2.2 cm, so 0.12 is ~10 cm of clearance: the grid boxes' steps are 5-20 cm).
+    #: m: the foot sphere centre's height above the ground under it from which a swing's ``swing_height_shortfall`` is
+    #: 0 (the sphere's radius is 2.2 cm, so 0.12 is ~10 cm of clearance: the grid boxes' steps are 5-20 cm).
     feet_swing_height_target: float = 0.12
     #: A trot clock in the observation (79 entries instead of 77) and the reward's contact schedule;
     #: None: the paper's 77-d observation, ``gait_schedule`` is 0.
@@ -555,8 +555,8 @@ class LocomotionTask(RobotTask):
             "trot_stance": rewards.trot_stance(state["feet_in_contact"], commands.speed),
             "gait_schedule": rewards.gait_schedule_mismatch(state["scheduled_contact"], state["foot_forces"])
             if cfg.gait_clock is not None else np.zeros(len(tasks)),
-            "feet_swing_height": rewards.feet_swing_height(state["feet_swing_peak"], state["feet_touchdown"],
-                                                           commands.speed, cfg.feet_swing_height_target),
+            "swing_height_shortfall": rewards.swing_height_shortfall(state["feet_swing_peak"], state["feet_touchdown"],
+                                                                     commands.speed, cfg.feet_swing_height_target),
         }
 
     @staticmethod

@@ -138,18 +138,20 @@ def feet_air_time(
     return np.sum((np.asarray(swing_time) - target) * touchdown, axis=-1) * _walking(command_speed, threshold)
 
 
-def feet_swing_height(
+def swing_height_shortfall(
     swing_peak: np.ndarray, touchdown: np.ndarray, command_speed: np.ndarray, target: float,
     threshold: float = STILL_COMMAND_SPEED,
 ) -> np.ndarray:
-    """sum over the feet touching down of min(peak swing height / target, 1), while walking; 0 for a stand command.
+    """sum over the feet touching down of 1 - min(peak swing height / target, 1), while walking; 0 for a stand command.
 
-    Paid at touchdown like ``feet_air_time``: a swing that lifted its foot ``target`` m above the ground under it
-    earns 1, a shuffle little. The shipped policy's swings peak at 6.8 cm median (1.7 cm at the 10th percentile) on
-    flat ground, below the grid boxes' 5-20 cm steps (session 16). Not in the paper.
+    Charged at touchdown: a swing that lifted its foot ``target`` m above the ground under it costs nothing, a shuffle
+    up to 1. A penalty, not a bonus per touchdown: session 16's first form, min(peak / target, 1) paid per
+    touchdown (run v47), paid for cadence instead of height (the policy walked faster, 0.65 m/s for 0.1-0.3 m/s
+    commands, with the same 5.5 cm swings). The shipped policy's swings peak at 4.9 cm median above the ground
+    (1.2 cm at the 10th percentile) on the rough mix, below the grid boxes' 5-20 cm steps. Not in the paper.
     """
-    reached = np.minimum(np.asarray(swing_peak) / target, 1.0)
-    return np.sum(reached * touchdown, axis=-1) * _walking(command_speed, threshold)
+    shortfall = 1.0 - np.minimum(np.asarray(swing_peak) / target, 1.0)
+    return np.sum(shortfall * touchdown, axis=-1) * _walking(command_speed, threshold)
 
 
 def diagonal_contact_mismatch(
