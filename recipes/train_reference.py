@@ -72,6 +72,7 @@ from torchrl.objectives.value import GAE
 from losses.action_imitation import ActionImitationLoss, check_coeff
 from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE
 from pamp import physics as pamp_physics
+from pamp.arenas import TerrainConfig
 from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
@@ -242,6 +243,9 @@ class TaskSection:
     arm_ik_share_iterations: tuple[int, int]
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
     reward_weight_overrides: dict[str, float]
+    #: Column shares of the training terrain's types (a TOML table of ``pamp.arenas.TERRAIN_TYPES`` names summing to
+    #: 1; empty: the paper's mix). Evaluation's rough mix stays the paper's whatever a run trained on.
+    terrain_proportions: dict[str, float]
     commands: CommandSection  # the ranges trained on (at the end of the command curriculum)
     command_curriculum: CommandCurriculumSection
 
@@ -265,6 +269,13 @@ class TaskSection:
         check_unit_share("task.arm_ik_share", self.arm_ik_share)
         _check_annealing("task.arm_ik_share", self.arm_ik_share, "task.arm_ik_share_iterations",
                          self.arm_ik_share_iterations)
+        if not isinstance(self.terrain_proportions, dict):
+            raise TypeError(f"task.terrain_proportions must be a table, got {self.terrain_proportions!r}")
+        if self.terrain_proportions:
+            try:
+                self.training_terrain()
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"task.terrain_proportions={self.terrain_proportions}: {err}") from None
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -301,10 +312,17 @@ class TaskSection:
                      "track_yaw_rate": self.yaw_rate_tracking_sharpness}
         weights = {**LOCOMOTION_REWARD_WEIGHTS, **{k: float(v) for k, v in self.reward_weight_overrides.items()}}
         return LocomotionConfig(episode_length=episode_length, tracking_sharpness=sharpness,
+                                terrain=self.training_terrain(),
                                 reward_weights=weights, commands=self.commands_at(0),
                                 feet_air_time_target=float(self.feet_air_time_target),
                                 feet_swing_height_target=float(self.feet_swing_height_target),
                                 gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0))
+
+    def training_terrain(self) -> TerrainConfig:
+        """The terrain layout trained on: the paper's, with ``terrain_proportions`` if given."""
+        if not self.terrain_proportions:
+            return TerrainConfig()
+        return TerrainConfig(proportions={name: float(share) for name, share in self.terrain_proportions.items()})
 
     def gait_clock_at(self, iteration: int) -> GaitClockConfig | None:
         """The gait clock of PPO iteration ``iteration`` (its swing lift annealed), or None without one."""
@@ -570,6 +588,7 @@ _PAPER_COMMANDS = config_to_dict(CommandSection(**{f.name: getattr(CommandConfig
 LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
+             "terrain_proportions": {},  # before session 16: the paper's terrain mix
              "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
              "feet_swing_height_target": 0.12,  # before session 16 no such term (its weight was 0)
              "arm_ik_share": 0.0, "arm_ik_share_iterations": [0, 0],  # before session 14: no arm scaffold

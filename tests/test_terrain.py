@@ -15,6 +15,7 @@ import torch  # noqa: E402
 from dm_control import composer, mjcf  # noqa: E402
 
 from pamp.arenas import (  # noqa: E402
+    FLAT,
     GRID_BOXES,
     HFIELD_BASE_DEPTH,
     PAPER_PARAMETER_RANGES,
@@ -146,8 +147,8 @@ def test_paper_proportions_map_to_columns():
     config = TerrainConfig()
     assert dict(config.proportions) == dict(PAPER_TERRAIN_PROPORTIONS)
     types = config.column_types
-    # 20 columns x (0.42, 0.24, 0.17, 0.17) = (8.4, 4.8, 3.4, 3.4): largest remainders give 9, 5, 3, 3.
-    assert [types.count(t) for t in TERRAIN_TYPES] == [9, 5, 3, 3]
+    # 20 columns x (0.42, 0.24, 0.17, 0.17, 0) = (8.4, 4.8, 3.4, 3.4, 0): largest remainders give 9, 5, 3, 3, 0.
+    assert [types.count(t) for t in TERRAIN_TYPES] == [9, 5, 3, 3, 0]
     assert types == tuple(sorted(types, key=TERRAIN_TYPES.index))  # contiguous blocks
     for num_columns in (4, 7, 10, 13, 50):
         types = TerrainConfig(num_columns=num_columns).column_types
@@ -372,7 +373,8 @@ def test_curriculum_starts_low_and_spreads_columns():
     assert curriculum.levels.min() >= 0 and curriculum.levels.max() <= 2
     assert set(TerrainCurriculum(TerrainConfig(), num_envs=64).levels) == {0}
     columns = TerrainCurriculum(TerrainConfig(), num_envs=8).columns
-    assert {TerrainConfig().column_types[c] for c in columns} == set(TERRAIN_TYPES)
+    # Every type with columns (the paper's four; flat has none by default).
+    assert {TerrainConfig().column_types[c] for c in columns} == set(TERRAIN_TYPES) - {FLAT}
     assert np.all(np.diff(columns) > 0)
 
 
@@ -440,3 +442,20 @@ def test_curriculum_state_round_trips_through_a_torch_checkpoint():
         TerrainCurriculum(TerrainConfig(num_levels=5), num_envs=32).load_state_dict(state)
     with pytest.raises(ValueError, match="levels"):
         TerrainCurriculum(config, num_envs=16).load_state_dict(state)
+
+
+def test_flat_columns_are_level_at_every_difficulty_and_leave_the_other_columns_alone():
+    """A training mix with flat tiles: their columns are level at every level; the paper mix's columns are unchanged."""
+    mixed = TerrainConfig(num_levels=3, num_columns=5, border=2.0,
+                          proportions={GRID_BOXES: 0.4, ROUGH: 0.2, SINE_WAVES: 0.2, FLAT: 0.2})
+    assert mixed.column_types == (GRID_BOXES, GRID_BOXES, ROUGH, SINE_WAVES, FLAT)
+    height_map = TerrainHeightMap.generate(mixed, np.random.default_rng(0))
+    n, border = mixed.samples_per_tile, mixed.border_samples
+    def tile(level: int, column: int) -> np.ndarray:  # columns run along y, levels along x
+        return height_map.heights[border + column * n: border + (column + 1) * n, border + level * n: border + (level + 1) * n]
+
+    for level in range(mixed.num_levels):
+        np.testing.assert_array_equal(tile(level, 4), 0.0)
+        assert np.abs(tile(level, 0)).max() > 0.04  # the grid boxes' column is not level
+    assert TerrainConfig().column_types == TerrainConfig(proportions=dict(PAPER_TERRAIN_PROPORTIONS)).column_types
+    assert FLAT not in TerrainConfig().column_types

@@ -1329,3 +1329,19 @@ def test_fall_report_classifies_ground_contacts_and_reports_each_fall(smoke_run,
     assert all(record["reason"] in ("tilt", "low", "trunk_contact") and 0 < record["time_s"] <= 1.05
                for record in report["fall_records"])
     assert json.loads((tmp_path / "falls.json").read_text())["falls"] == report["falls"]
+
+
+def test_terrain_proportions_reach_the_training_envs_and_bad_shares_are_named(tmp_path):
+    """``[task.terrain_proportions]`` lays out the training terrain (flat columns included); evaluation keeps the paper's."""
+    config = smoke_config(tmp_path, **{"env.terrain": "rough", "env.num_envs": 4,
+                                       "task.terrain_proportions": {"grid_boxes": 0.5, "flat": 0.5}})
+    env = train_reference.make_train_env(config)
+    try:
+        assert _common.terrain_types(env) == ["grid_boxes", "grid_boxes", "flat", "flat"]
+    finally:
+        env.close()
+    assert "flat" not in set(TerrainConfig().column_types)  # what evaluate_reference's rough mix is built from
+    with pytest.raises(ValueError, match=r"task\.terrain_proportions=\{'grid_boxes': 0\.5, 'flat': 0\.4\}: .*sum to 1"):
+        smoke_config(tmp_path, **{"task.terrain_proportions": {"grid_boxes": 0.5, "flat": 0.4}})
+    with pytest.raises(ValueError, match=r"unknown terrain types \['stairs'\]"):
+        smoke_config(tmp_path, **{"task.terrain_proportions": {"stairs": 1.0}})

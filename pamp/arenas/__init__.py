@@ -2,6 +2,7 @@
 
 from pamp.arenas.terrain import HFIELD_BASE_DEPTH, TerrainArena, TerrainCurriculum
 from pamp.arenas.terrain_generators import (
+    FLAT,
     GRID_BOXES,
     PAPER_PARAMETER_RANGES,
     PAPER_TERRAIN_PROPORTIONS,
@@ -13,6 +14,7 @@ from pamp.arenas.terrain_generators import (
     TerrainConfig,
     TerrainHeightMap,
     TileSample,
+    flat_tile,
     generate_tile,
     grid_boxes_tile,
     interpolate_parameter,
@@ -22,6 +24,7 @@ from pamp.arenas.terrain_generators import (
 )
 
 __all__ = [
+    "FLAT",
     "GRID_BOXES",
     "HFIELD_BASE_DEPTH",
     "PAPER_PARAMETER_RANGES",
@@ -36,6 +39,7 @@ __all__ = [
     "TerrainCurriculum",
     "TerrainHeightMap",
     "TileSample",
+    "flat_tile",
     "generate_tile",
     "grid_boxes_tile",
     "interpolate_parameter",

@@ -15,7 +15,11 @@ grid_boxes     0.42   box height   0.05-0.10 m
 rough          0.24   noise amp.   0.02-0.10 m
 sine_waves     0.17   wave amp.    0.02-0.08 m
 pyramids       0.17   slope grade  0.0-0.2
+flat           0      (none)       0
 =============  =====  ===========  ============
+
+``flat`` tiles are not in the paper's table (proportion 0 by default): a training mix may give them columns so that
+a policy also trains on the flat ground it is evaluated on and collects its reference motions on.
 
 Height arrays follow MuJoCo's ``hfield_data`` layout: ``heights[iy, ix]``, the first index runs
 along y and the second along x, samples are grid vertices spaced by the horizontal resolution.
@@ -38,20 +42,22 @@ GRID_BOXES = "grid_boxes"
 ROUGH = "rough"
 SINE_WAVES = "sine_waves"
 PYRAMIDS = "pyramids"
-#: Every terrain type, in the order their columns are laid out.
-TERRAIN_TYPES: tuple[str, ...] = (GRID_BOXES, ROUGH, SINE_WAVES, PYRAMIDS)
+FLAT = "flat"
+#: Every terrain type, in the order their columns are laid out (flat last: configs without it keep their layout).
+TERRAIN_TYPES: tuple[str, ...] = (GRID_BOXES, ROUGH, SINE_WAVES, PYRAMIDS, FLAT)
 
 #: Column proportions, paper Table "Terrain randomization configuration".
 PAPER_TERRAIN_PROPORTIONS: Mapping[str, float] = types.MappingProxyType(
-    {GRID_BOXES: 0.42, ROUGH: 0.24, SINE_WAVES: 0.17, PYRAMIDS: 0.17}
+    {GRID_BOXES: 0.42, ROUGH: 0.24, SINE_WAVES: 0.17, PYRAMIDS: 0.17, FLAT: 0.0}
 )
 #: Difficulty-scaled parameter range per type (m, except the dimensionless slope grade), same table.
 PAPER_PARAMETER_RANGES: Mapping[str, tuple[float, float]] = types.MappingProxyType(
-    {GRID_BOXES: (0.05, 0.10), ROUGH: (0.02, 0.10), SINE_WAVES: (0.02, 0.08), PYRAMIDS: (0.0, 0.2)}
+    {GRID_BOXES: (0.05, 0.10), ROUGH: (0.02, 0.10), SINE_WAVES: (0.02, 0.08), PYRAMIDS: (0.0, 0.2), FLAT: (0.0, 0.0)}
 )
 #: What the difficulty-scaled parameter of each type is, for logs and error messages.
 PARAMETER_NAMES: Mapping[str, str] = types.MappingProxyType(
-    {GRID_BOXES: "box_height", ROUGH: "noise_amplitude", SINE_WAVES: "wave_amplitude", PYRAMIDS: "slope_grade"}
+    {GRID_BOXES: "box_height", ROUGH: "noise_amplitude", SINE_WAVES: "wave_amplitude", PYRAMIDS: "slope_grade",
+     FLAT: "height"}
 )
 
 # Tolerance for "is this length a whole number of samples" checks on floats such as 4.0 / 0.1.
@@ -347,6 +353,13 @@ def pyramid_tile(config: TerrainConfig, difficulty: float, rng: np.random.Genera
     return TileSample(heights=heights, parameter=slope, pad_height=slope * run)
 
 
+def flat_tile(config: TerrainConfig, difficulty: float, rng: np.random.Generator) -> TileSample:
+    """A level tile at the pad height (every difficulty alike): the flat ground of evaluation, inside the grid."""
+    _check_rng(rng)
+    height = interpolate_parameter(config.parameter_ranges[FLAT], difficulty)
+    return TileSample(heights=np.full((config.samples_per_tile,) * 2, height), parameter=height, pad_height=height)
+
+
 @dataclass(frozen=True)
 class _TerrainSpec:
     generate: Callable[[TerrainConfig, float, np.random.Generator], TileSample]
@@ -367,6 +380,7 @@ _TERRAIN_SPECS: Mapping[str, _TerrainSpec] = types.MappingProxyType(
             pyramid_tile,
             lambda c: (0.0, c.parameter_ranges[PYRAMIDS][1] * (c.tile_size - c.spawn_pad_size) / 2),
         ),
+        FLAT: _TerrainSpec(flat_tile, lambda c: (0.0, c.parameter_ranges[FLAT][1])),
     }
 )
 assert set(_TERRAIN_SPECS) == set(TERRAIN_TYPES)
