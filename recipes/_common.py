@@ -663,8 +663,9 @@ def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Ma
     template's (no statistics yet: the first batch sets them); the value MLP (second module, third in the
     template) keeps its weights, and its input layer gets columns for the privileged entries, drawn like PyTorch's
     default ``nn.Linear`` initialization from ``generator``: the critic re-fits its values within a few updates,
-    and zero columns would grow only as fast as the learning rate allows (session 11). Any other mismatch is a
-    ValueError.
+    and zero columns would grow only as fast as the learning rate allows (session 11). The other layers pass through
+    as they are (:func:`widen_value_head` then widens a one-value head for advantage mixing); entries that do not
+    match a critic without privileged inputs are a ValueError.
     """
     source_value = [name for name in state if name.startswith("module.1.")]
     target_value = [name for name in template if name.startswith("module.2.")]
@@ -686,7 +687,7 @@ def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Ma
                 bound = 1.0 / math.sqrt(target.shape[1])
                 columns = torch.rand(value.shape[0], extra, generator=generator, dtype=value.dtype) * 2 - 1
                 value = torch.cat([value, bound * columns], dim=1)
-        if value.shape != target.shape:
+        if name.startswith(("module.0.", "module.1.")) and value.shape != target.shape:
             raise ValueError(f"critic entry {name!r}: shape {tuple(value.shape)} cannot become {tuple(target.shape)}")
         result[name] = value
     return result

@@ -35,7 +35,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.env_throughput import base_batched_env  # noqa: E402
 from pamp import physics as pamp_physics  # noqa: E402
 from recipes import evaluate_reference  # noqa: E402
-from recipes._common import checkpoint_gait_clock, get_tasks, load_checkpoint, policy_from_checkpoint, terrain_types  # noqa: E402
+from recipes._common import (  # noqa: E402
+    checkpoint_gait_clock,
+    get_tasks,
+    load_checkpoint,
+    policy_from_checkpoint,
+    terrain_types,
+)
 
 #: Seconds of contacts kept before a fall.
 HISTORY_S = 0.5

@@ -1288,6 +1288,14 @@ def test_init_from_adds_privileged_inputs_to_the_critic_only(smoke_run, tmp_path
         assert torch.equal(warm["critic"][f"module.2.module.{layer}.weight"], source["critic"][f"module.1.module.{layer}.weight"])
     assert warm["critic"]["module.1.module.count"].item() == 32  # one batch since the fresh start
     assert warm["meta"]["init_from"]["critic_privileged_inputs_added"] == names
+    # At once with advantage mixing's second value: the input layer widens, then the one-value head.
+    mixing = {"loss.advantage_mixing.arm_terms": ["track_ee_pos"], "loss.advantage_mixing.beta": [0.0, 1.0],
+              "loss.advantage_mixing.iterations": [0, 2]}
+    both = smoke_config(tmp_path / "both", **{"model.critic_privileged_inputs": names, "collector.total_frames": 32},
+                        **mixing)
+    critic = load_checkpoint(train_reference.train(both, init_from=source_path).checkpoint)["critic"]
+    assert critic["module.2.module.0.weight"].shape == (512, 84) and critic["module.2.module.6.weight"].shape == (2, 128)
+    assert torch.equal(critic["module.2.module.6.weight"][:1], source["critic"]["module.1.module.6.weight"])
 
     monkeypatch.undo()
     other = smoke_config(tmp_path / "other", **{"model.critic_privileged_inputs": ["robot.base_lin_vel"]})

@@ -517,7 +517,8 @@ class _DataViews:
         """The views of ``data`` for a robot with ``indices`` (ids in ``data``'s model)."""
         return cls(data=data, qpos=data.qpos, qvel=data.qvel, ctrl=data.ctrl, sensordata=data.sensordata,
                    actuator_force=data.actuator_force, base_xmat=data.xmat[indices.base],
-                   base_xpos=data.xpos[indices.base], geom_xpos=data.geom_xpos, feet=indices.feet, joint_qpos=indices.joint_qpos, joint_dof=indices.joint_dof,
+                   base_xpos=data.xpos[indices.base], geom_xpos=data.geom_xpos, feet=indices.feet,
+                   joint_qpos=indices.joint_qpos, joint_dof=indices.joint_dof,
                    actuators=indices.actuators, sensors=indices.sensors)
 
 

@@ -591,7 +591,8 @@ class LocomotionTask(RobotTask):
         touchdown = in_contact & (air_time > 0)
         elapsed = air_time + dt[:, None]
         peak = np.maximum(np.stack([task._feet_peak_height for task in tasks]), foot_heights)
-        for task, air_clock, swing_peak in zip(tasks, np.where(in_contact, 0.0, elapsed), np.where(in_contact, 0.0, peak)):
+        clocks = zip(tasks, np.where(in_contact, 0.0, elapsed), np.where(in_contact, 0.0, peak))
+        for task, air_clock, swing_peak in clocks:
             task._feet_air_time = air_clock
             task._feet_peak_height = swing_peak
         return {"feet_in_contact": in_contact, "feet_touchdown": touchdown,
@@ -764,7 +765,8 @@ class LocomotionTask(RobotTask):
 
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
-               "base_height", "foot_heights", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos", "ee_quat")
+               "base_height", "foot_heights", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos",
+               "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
 _GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "feet_swing_peak", "scheduled_contact")
 _ACTUATED = np.array(layout.ACTUATED_INDICES)

@@ -147,8 +147,9 @@ def swing_height_shortfall(
     Charged at touchdown: a swing that lifted its foot ``target`` m above the ground under it costs nothing, a shuffle
     up to 1. A penalty, not a bonus per touchdown: session 16's first form, min(peak / target, 1) paid per
     touchdown (run v47), paid for cadence instead of height (the policy walked faster, 0.65 m/s for 0.1-0.3 m/s
-    commands, with the same 5.5 cm swings). The shipped policy's swings peak at 4.9 cm median above the ground
-    (1.2 cm at the 10th percentile) on the rough mix, below the grid boxes' 5-20 cm steps. Not in the paper.
+    commands, with the same swings). The shipped policy's swings lift the feet' bottoms 4.9 cm above the ground at
+    the median (1.2 cm at the 10th percentile; ``scripts/fall_report.py``, rough mix), below the grid boxes' 5-20 cm
+    steps. Not in the paper.
     """
     shortfall = 1.0 - np.minimum(np.asarray(swing_peak) / target, 1.0)
     return np.sum(shortfall * touchdown, axis=-1) * _walking(command_speed, threshold)
