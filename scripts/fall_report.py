@@ -34,6 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.env_throughput import base_batched_env  # noqa: E402
 from pamp import physics as pamp_physics  # noqa: E402
+from pamp.tasks import rewards  # noqa: E402
+from pamp.tasks.locomotion import pose_terminations  # noqa: E402
 from recipes import evaluate_reference  # noqa: E402
 from recipes._common import (  # noqa: E402
     checkpoint_gait_clock,
@@ -106,8 +108,7 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
             td = env.step(policy(td))
         nxt = td["next"]
         gravity = nxt["robot", "projected_gravity"].numpy()
-        base_height = nxt["robot", "base_height"].numpy()[:, 0]
-        in_air = nxt["robot", "foot_contact_force"].numpy() < 1.0
+        in_air = nxt["robot", "foot_contact_force"].numpy() < rewards.FOOT_CONTACT_THRESHOLD
         walking = nxt["commands", "lin_vel"].numpy()[:, 0] >= WALKING_SPEED
         for k in np.flatnonzero(~ended):
             physics = composer_envs[k].physics
@@ -125,10 +126,11 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
                     swing_peak[k, foot], swing_steps[k, foot], swing_walking[k, foot] = 0.0, 0, True
             if bool(nxt["terminated"][k]):
                 g = gravity[k]
-                tilt = float(np.arccos(np.clip(-g[2], -1.0, 1.0)))
-                limits = tasks[k].config.termination
-                reason = ("tilt" if tilt > limits.max_tilt else "low" if base_height[k] < limits.min_base_height
-                          else "trunk_contact")
+                base = tasks[k].robot.base_position(physics)
+                # The task's own tests; the env's robot/base_height is the world height, the test's is above the ground.
+                too_low, tilted = pose_terminations(tasks[k].config.termination, g[None],
+                                                    np.array([base[2] - tasks[k].terrain.height_at(base[0], base[1])]))
+                reason = "tilt" if tilted[0] else "low" if too_low[0] else "trunk_contact"
                 touched = collections.Counter(kind for step in history[k] for kind in set(step))
                 falls.append({"env": int(k), "terrain_type": types[k],
                               "time_s": (step + 1) * pamp_physics.CONTROL_TIMESTEP, "reason": reason,

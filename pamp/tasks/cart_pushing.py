@@ -83,6 +83,7 @@ from pamp.tasks.locomotion import (
     TerminationConfig,
     TrackingBatch,
     noisy_policy_observations,
+    pose_terminations,
     proprioception_parts,
     robot_state_batch,
     shared_regularization_terms,
@@ -1320,8 +1321,8 @@ class CartPushingTask(RobotTask):
         """:meth:`_termination_reason` of several envs sharing one config (after their grasp timers' update)."""
         first = tasks[0]
         cfg = first._config.termination
-        tilt = np.arccos(np.clip(-state["projected_gravity"][:, 2], -1.0, 1.0))
-        fallen = (state["base_height"] < cfg.robot.min_base_height) | (tilt > cfg.robot.max_tilt)
+        too_low, tilted = pose_terminations(cfg.robot, state["projected_gravity"], state["base_height"])
+        fallen = too_low | tilted
         grasp_lost = np.array([task._contact_loss_time for task in tasks]) > cfg.max_contact_loss_time
         height_error = np.abs(state["handle_height"] - first._cart.nominal_handle_height)
         tipped = (height_error > cfg.max_handle_height_deviation) | (state["cart_tilt"] > cfg.max_cart_tilt)

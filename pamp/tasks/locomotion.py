@@ -643,9 +643,7 @@ class LocomotionTask(RobotTask):
         tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], state: Mapping[str, np.ndarray]
     ) -> np.ndarray:
         """:meth:`_check_termination` of several envs sharing one config: (N,) bool."""
-        cfg = tasks[0]._config.termination
-        too_low = state["base_height"] < cfg.min_base_height
-        tilted = np.arccos(np.clip(-state["projected_gravity"][:, 2], -1.0, 1.0)) > cfg.max_tilt
+        too_low, tilted = pose_terminations(tasks[0]._config.termination, state["projected_gravity"], state["base_height"])
         terminated = too_low | tilted
         for k, (task, env_physics) in enumerate(zip(tasks, physics)):
             if not terminated[k]:
@@ -774,6 +772,16 @@ _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)
 _CALF = np.array(layout.CALF_INDICES)
 _LEG = np.array(layout.LEG_INDICES)
+
+
+def pose_terminations(
+    termination: TerminationConfig, projected_gravity: np.ndarray, base_height: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(too low, tilted): the termination tests on the trunk's pose, (N,) bool each, from (N, 3) projected gravity and
+    (N,) base heights above the ground under the trunk (the third test, a trunk contact, needs the physics)."""
+    too_low = np.asarray(base_height) < termination.min_base_height
+    tilted = np.arccos(np.clip(-np.asarray(projected_gravity)[:, 2], -1.0, 1.0)) > termination.max_tilt
+    return too_low, tilted
 
 
 def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
