@@ -655,6 +655,15 @@ def widen_value_head(state: Mapping[str, torch.Tensor], template: Mapping[str, t
     return widened
 
 
+def _with_input_columns(weight: torch.Tensor, extra: int, scale: float,
+                        generator: torch.Generator | None) -> torch.Tensor:
+    """An input layer's ``weight`` (out, in) with ``extra`` new input columns: ``scale`` times PyTorch's default
+    ``nn.Linear`` initialization for the widened layer (uniform in +-1/sqrt(inputs)), drawn from ``generator``."""
+    bound = scale / math.sqrt(weight.shape[1] + extra)
+    columns = torch.rand(weight.shape[0], extra, generator=generator, dtype=weight.dtype) * 2 - 1
+    return torch.cat([weight, bound * columns], dim=1)
+
+
 def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Mapping[str, torch.Tensor],
                                  observation_size: int, *, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """A critic's state dict without privileged inputs for the critic ``template`` (a state dict) that has them.
@@ -683,10 +692,7 @@ def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Ma
         else:
             value = state[renamed[name]]
             if value.ndim == 2 and value.shape[1] == observation_size and target.shape[1] > observation_size:
-                extra = target.shape[1] - observation_size
-                bound = 1.0 / math.sqrt(target.shape[1])
-                columns = torch.rand(value.shape[0], extra, generator=generator, dtype=value.dtype) * 2 - 1
-                value = torch.cat([value, bound * columns], dim=1)
+                value = _with_input_columns(value, target.shape[1] - observation_size, 1.0, generator)
         if name.startswith(("module.0.", "module.1.")) and value.shape != target.shape:
             raise ValueError(f"critic entry {name!r}: shape {tuple(value.shape)} cannot become {tuple(target.shape)}")
         result[name] = value
@@ -717,9 +723,7 @@ def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: Observa
     extended, first_layers = {}, 0
     for name, value in state.items():
         if value.ndim == 2 and value.shape[1] == old:  # an MLP's input layer (out, in)
-            bound = init_scale / math.sqrt(target.size)
-            columns = torch.rand(value.shape[0], extra, generator=generator, dtype=value.dtype) * 2 - 1
-            value = torch.cat([value, bound * columns], dim=1)
+            value = _with_input_columns(value, extra, init_scale, generator)
             first_layers += 1
         elif value.ndim == 1 and value.shape[0] == old and name.rsplit(".", 1)[-1] in ("mean", "var"):
             fill = APPENDED_INPUT_MEAN if name.endswith("mean") else APPENDED_INPUT_VAR

@@ -202,6 +202,12 @@ class CommandCurriculumSection:
         return (iteration - first) / (last - first)
 
 
+def _check_positive(name: str, value: object, what: str) -> None:
+    """Raises ValueError naming the config key ``name`` unless ``value`` is a finite number (not a bool) > 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+        raise ValueError(f"{name}={value!r} must be a positive {what}")
+
+
 def _check_annealing(name: str, value: float, iterations_name: str, iterations: tuple[int, int]) -> None:
     """A training scaffold's ``value`` and its annealing ``iterations`` (full until the first, 0 from the last);
     the errors name the config keys ``name`` and ``iterations_name``."""
@@ -230,7 +236,7 @@ class TaskSection:
     lin_vel_tracking_sharpness: float  # k of exp(-k |v_cmd - v|^2); paper 16
     yaw_rate_tracking_sharpness: float  # k of exp(-k (w_cmd - w)^2); paper 4
     feet_air_time_target: float  # s of swing the feet_air_time term pays above (legged_gym: 0.5)
-    feet_swing_height_target: float  # m of swing peak height at which the feet_swing_height term pays in full
+    feet_swing_height_target: float  # m of swing peak height from which the swing_height_shortfall term is 0
     gait_clock_frequency: float  # Hz of the trot clock in the observation (GaitClockConfig); 0: no clock, 77-d
     gait_duty_factor: float  # share of the clock's cycle each foot is scheduled to stand
     #: The clock's training scaffold (GaitClockConfig.swing_lift): rad of calf lift on the swinging feet's
@@ -252,13 +258,8 @@ class TaskSection:
     def __post_init__(self) -> None:
         if not (self.lin_vel_tracking_sharpness > 0 and self.yaw_rate_tracking_sharpness > 0):
             raise ValueError(f"task tracking sharpness must be positive, got {self}")
-        if isinstance(self.feet_air_time_target, bool) or not isinstance(self.feet_air_time_target, (int, float)) \
-                or not 0 < self.feet_air_time_target < math.inf:
-            raise ValueError(f"task.feet_air_time_target={self.feet_air_time_target!r} must be a positive number of seconds")
-        if isinstance(self.feet_swing_height_target, bool) or not isinstance(self.feet_swing_height_target, (int, float)) \
-                or not 0 < self.feet_swing_height_target < math.inf:
-            raise ValueError(f"task.feet_swing_height_target={self.feet_swing_height_target!r} must be a positive "
-                             f"height in m")
+        _check_positive("task.feet_air_time_target", self.feet_air_time_target, "number of seconds")
+        _check_positive("task.feet_swing_height_target", self.feet_swing_height_target, "height in m")
         clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
         check_unit_share("task.gait_swing_lift", self.gait_swing_lift, "rad")
         if self.gait_swing_lift and clock is None:
