@@ -61,10 +61,11 @@ class _GeomClasses:
     def __init__(self, task: Any, physics: Any) -> None:
         robot = task.robot
         ids = lambda elements: set(np.atleast_1d(physics.bind(list(elements)).element_id).tolist())  # noqa: E731
-        self.ground, self.trunk, self.feet = ids(task.terrain.ground_geoms), ids(robot.trunk_geoms), ids(robot.foot_geoms)
+        feet = physics.bind(list(robot.foot_geoms))
+        self.foot_ids = np.atleast_1d(feet.element_id)
+        self.foot_radius = np.asarray(feet.size)[:, 0]  # spheres: size[0] is the radius
+        self.ground, self.trunk, self.feet = ids(task.terrain.ground_geoms), ids(robot.trunk_geoms), set(self.foot_ids.tolist())
         self.arm = ids(geom for body in robot.arm_bodies for geom in body.find_all("geom"))
-        self.foot_ids = np.atleast_1d(physics.bind(list(robot.foot_geoms)).element_id)
-        self.foot_radius = np.asarray(physics.bind(list(robot.foot_geoms)).size)[:, 0]  # spheres: size[0] is the radius
 
     def ground_contacts(self, data: Any) -> list[str]:
         """The kinds of robot-ground contacts active in ``data``."""
