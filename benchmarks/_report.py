@@ -34,6 +34,13 @@ def comma_list(text: str, cast: Callable[[str], Any] = str) -> list:
         raise argparse.ArgumentTypeError(f"bad item in {text!r}: {error}") from None
 
 
+def on_off(text: str) -> bool:
+    """``"on"`` -> True, ``"off"`` -> False; anything else is a ValueError naming it."""
+    if text not in ("on", "off"):
+        raise ValueError(f"{text!r} is neither 'on' nor 'off'")
+    return text == "on"
+
+
 def benchmark_parser(doc: str, quick_help: str) -> argparse.ArgumentParser:
     """A parser described by the first paragraph of ``doc``, with ``--quick`` and ``--json``."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])

@@ -88,12 +88,12 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from benchmarks._report import benchmark_parser, comma_list, format_load, load_average, run_benchmark
+from benchmarks._report import benchmark_parser, comma_list, format_load, load_average, on_off, run_benchmark
 from benchmarks.env_throughput import LAYOUTS, RawPhysics, ReferenceEnv, make_stage_env, measure_raw
 from pamp.robots import layout as robot_layout
 from recipes._common import PPOModels, load_config, make_ppo_models
 from recipes.train_reference import (DEFAULT_CONFIG, LearnerProcess, ReferenceTrainConfig, epoch_minibatches,
-                                     minibatch_source, ppo_step, with_overrides)
+                                     make_ppo_loss, minibatch_source, ppo_step, with_overrides)
 
 LOOPS = ("sync", "thread", "async", "overlap", "multisync")
 MINIBATCH_LAYOUTS = ("index", "shuffle")
@@ -126,10 +126,13 @@ class Learner:
     optimizer: torch.optim.Optimizer
     minibatch_layout: str = "index"
     bfloat16: bool = False
+    #: The collectors run a ``torch.compile``d copy of the actor (the recipe's ``collector.compile_policy``).
+    compile_policy: bool = False
 
     @classmethod
     def build(
-        cls, config: ReferenceTrainConfig, action_spec, minibatch_layout: str, update_dtype: str, adam: str = "default"
+        cls, config: ReferenceTrainConfig, action_spec, minibatch_layout: str, update_dtype: str, adam: str = "default",
+        compile_policy: bool = False,
     ) -> "Learner":
         """Models and loss as ``recipes/train_reference.py`` builds them from ``config``.
 
@@ -145,15 +148,12 @@ class Learner:
         torch.manual_seed(config.seed)
         observation_size = config.task.locomotion_config(config.env.episode_length).observation_layout.size
         actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec)
-        loss = config.loss
-        advantage = GAE(gamma=loss.gamma, lmbda=loss.gae_lambda, value_network=critic, average_gae=False)
-        loss_module = ClipPPOLoss(actor, critic, clip_epsilon=loss.clip_epsilon, entropy_coeff=loss.entropy_coeff,
-                                  critic_coeff=loss.critic_coeff, loss_critic_type=loss.loss_critic_type,
-                                  normalize_advantage=loss.normalize_advantage, clip_value=loss.clip_value)
-        optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps,
-                                     fused=adam == "fused" or None)
+        advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
+        if adam == "fused":
+            optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps,
+                                         fused=True)
         return cls(config, actor, critic, normalizer, advantage, loss_module, optimizer, minibatch_layout,
-                   update_dtype == "bfloat16")
+                   update_dtype == "bfloat16", compile_policy)
 
     def update(self, data: TensorDictBase) -> tuple[float, float]:
         """GAE, the PPO epochs and the normalizer update on ``data``; wall and CPU seconds of this thread."""
@@ -220,7 +220,7 @@ def process_cpu_seconds(pid: int) -> float:
 def sync_loop(env: EnvBase, learner: Learner, frames: int) -> Iterator[Iteration]:
     """The recipe's loop: collect a batch with the current policy, then update."""
     collector = Collector(env, learner.actor, frames_per_batch=frames, total_frames=-1, max_frames_per_traj=-1,
-                          auto_register_policy_transforms=False)
+                          compile_policy=learner.compile_policy or None, auto_register_policy_transforms=False)
     try:
         iterator = iter(collector)
         while True:
@@ -244,7 +244,8 @@ def thread_loop(env: EnvBase, learner: Learner, frames: int, switch_interval: fl
     """
     # The collector's own copy: its weights change only between iterations, never during a batch.
     collector = Collector(env, copy.deepcopy(learner.actor), frames_per_batch=frames, total_frames=-1,
-                          max_frames_per_traj=-1, auto_register_policy_transforms=False)
+                          max_frames_per_traj=-1, compile_policy=learner.compile_policy or None,
+                          auto_register_policy_transforms=False)
     pool = ThreadPoolExecutor(1, thread_name_prefix="ppo-update")
     previous_interval = sys.getswitchinterval()
     sys.setswitchinterval(switch_interval)
@@ -271,7 +272,7 @@ def thread_loop(env: EnvBase, learner: Learner, frames: int, switch_interval: fl
 def overlap_loop(env: EnvBase, learner: Learner, frames: int) -> Iterator[Iteration]:
     """The recipe's ``collector.overlap_update``: a ``LearnerProcess`` updates batch k while batch k+1 is collected."""
     collector = Collector(env, learner.actor, frames_per_batch=frames, total_frames=-1, max_frames_per_traj=-1,
-                          auto_register_policy_transforms=False)
+                          compile_policy=learner.compile_policy or None, auto_register_policy_transforms=False)
     config = with_overrides(learner.config, torch_num_threads=torch.get_num_threads())
     process = LearnerProcess(config, PPOModels(learner.actor, learner.critic, learner.normalizer), learner.optimizer,
                              collector, learner.normalizer.size, env.action_spec_unbatched, torch.get_rng_state(),
@@ -518,6 +519,7 @@ def run(
     minibatch_layouts: Sequence[str] = ("index",),
     update_dtypes: Sequence[str] = ("float32",),
     adams: Sequence[str] = ("default",),
+    compile_policies: Sequence[bool] = (False,),
     switch_intervals: Sequence[float] = (5e-3,),
     num_envs: int = 32,
     steps_per_env: int = 24,
@@ -563,14 +565,16 @@ def run(
         make_env = functools.partial(make_stage_env, "locomotion", num_envs, layout, terrain, physics, seed,
                                      acc_refresh)
         try:
-            for loop, threads, minibatches, minibatch_layout, update_dtype, adam, switch_interval in itertools.product(
-                loops, torch_threads, minibatch_counts, minibatch_layouts, update_dtypes, adams, switch_intervals
-            ):
+            for (loop, threads, minibatches, minibatch_layout, update_dtype, adam, compile_policy,
+                 switch_interval) in itertools.product(loops, torch_threads, minibatch_counts, minibatch_layouts,
+                                                       update_dtypes, adams, compile_policies, switch_intervals):
                 if loop != "thread" and switch_interval != switch_intervals[0]:
                     continue  # only the thread loop depends on it
+                if compile_policy and loop in ("async", "multisync"):
+                    continue  # their worker processes get the eager policy
                 torch.set_num_threads(threads)
                 learner = Learner.build(configs[minibatches], env.action_spec_unbatched, minibatch_layout,
-                                        update_dtype, adam)
+                                        update_dtype, adam, compile_policy)
                 if loop == "multisync":
                     if halves is None:
                         halves = HalfEnvs.build(num_envs, terrain, physics, seed, acc_refresh)
@@ -582,10 +586,12 @@ def run(
                                           switch_interval=switch_interval)
                 result = {"loop": loop, "layout": layout, "torch_threads": threads, "minibatches": minibatches,
                           "minibatch": minibatch_layout, "update_dtype": update_dtype, "adam": adam,
+                          "compile_policy": compile_policy,
                           "switch_interval_s": switch_interval if loop == "thread" else None, **result}
                 report["results"].append(result)
                 print(f"[train] {loop:9s} {layout:9s} torch threads {threads} minibatches {minibatches} "
-                      f"{minibatch_layout:7s} {update_dtype:8s} adam {adam:7s}"
+                      f"{minibatch_layout:7s} {update_dtype:8s} adam {adam:7s} policy "
+                      f"{'compiled' if compile_policy else 'eager'}"
                       + (f" GIL switch {switch_interval * 1e3:g} ms" if loop == "thread" else "")
                       + f": {result['env_steps_per_s']:7.1f} env steps/s, "
                       f"update {result['update_share']:5.1%} of the time, collection {result['collection_share']:5.1%}"
@@ -624,6 +630,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--update-dtype", type=comma_list, default="float32", help="comma-separated: float32, "
                         "bfloat16")
     parser.add_argument("--adam", type=comma_list, default="default", help="comma-separated: default, fused")
+    parser.add_argument("--compile-policy", type=functools.partial(comma_list, cast=on_off), default="off",
+                        help="comma-separated: off (eager policy, the recipe's default), on (torch.compile'd in the "
+                        "collector: collector.compile_policy)")
     parser.add_argument("--switch-interval", type=functools.partial(comma_list, cast=float), default="0.005",
                         help="comma-separated GIL switch intervals (s) of the thread loop (Python's default: 0.005)")
     parser.add_argument("--num-envs", type=int, default=32)
@@ -634,7 +643,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     options = dict(loops=args.loops, layouts=args.layouts, torch_threads=args.torch_threads,
                    minibatch_counts=args.minibatches, minibatch_layouts=args.minibatch,
-                   update_dtypes=args.update_dtype, adams=args.adam, switch_intervals=args.switch_interval,
+                   update_dtypes=args.update_dtype, adams=args.adam, compile_policies=args.compile_policy,
+                   switch_intervals=args.switch_interval,
                    num_envs=args.num_envs,
                    steps_per_env=args.steps_per_env, iterations=args.iterations, warmup=args.warmup,
                    terrain=args.terrain)

@@ -488,12 +488,46 @@ def gaussian_kl(minibatch: TensorDictBase, actor: ProbabilisticTensorDictSequent
     """
     with torch.no_grad():
         current = actor.get_dist_params(minibatch.select(*actor.in_keys).clone())
-        loc_key, scale_key = DIST_PARAM_KEYS
-        loc_old, scale_old = minibatch[loc_key], minibatch[scale_key]
-        loc_new, scale_new = current[loc_key], current[scale_key]
-        kl = (torch.log(scale_new / scale_old)
-              + (scale_old.square() + (loc_old - loc_new).square()) / (2.0 * scale_new.square()) - 0.5)
-        return kl.sum(-1).mean().item()
+        return _gaussian_kl(minibatch, *(current[key] for key in DIST_PARAM_KEYS))
+
+
+def gaussian_kl_of(minibatch: TensorDictBase, distribution: torch.distributions.Distribution | None) -> float:
+    """:func:`gaussian_kl` with the current policy's ``TanhNormal`` already at hand (a loss's forward pass made it)."""
+    if distribution is None:
+        raise ValueError("no current distribution: the loss's forward pass did not run the actor")
+    with torch.no_grad():
+        return _gaussian_kl(minibatch, distribution.loc, distribution.scale)
+
+
+def _gaussian_kl(minibatch: TensorDictBase, loc_new: torch.Tensor, scale_new: torch.Tensor) -> float:
+    loc_old, scale_old = (minibatch[key] for key in DIST_PARAM_KEYS)
+    kl = (torch.log(scale_new / scale_old)
+          + (scale_old.square() + (loc_old - loc_new).square()) / (2.0 * scale_new.square()) - 0.5)
+    return kl.sum(-1).mean().item()
+
+
+class _KeepsCurrentDistribution:
+    """Mixin for ``ClipPPOLoss`` classes: keeps the current policy's distribution of the last forward pass.
+
+    ``ppo_step`` reads the adaptive schedule's KL from it instead of running the actor once more per minibatch
+    (the same parameters and inputs, so the same values; ~10 % of an update).
+    """
+
+    current_distribution: torch.distributions.Distribution | None = None
+
+    def _get_cur_log_prob(self, tensordict: TensorDictBase, params: Any = None):
+        log_prob, distribution, is_composite = super()._get_cur_log_prob(tensordict, params)
+        if params is None:  # the current parameters, not a proximal policy's
+            self.current_distribution = distribution
+        return log_prob, distribution, is_composite
+
+
+class RecipeClipPPOLoss(_KeepsCurrentDistribution, ClipPPOLoss):
+    """``ClipPPOLoss`` that keeps the current policy's distribution of its last forward pass."""
+
+
+class RecipeAdvantageMixingPPOLoss(_KeepsCurrentDistribution, AdvantageMixingPPOLoss):
+    """``AdvantageMixingPPOLoss`` that keeps the current policy's distribution of its last forward pass."""
 
 
 def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
@@ -1134,12 +1168,12 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
         advantage = MultiObjectiveGAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic,
                                       average_gae=False)
         advantage.set_keys(reward=OBJECTIVE_REWARD_KEY)
-        loss_module = AdvantageMixingPPOLoss(actor, critic, action_groups=MIXING_ACTION_GROUPS,
+        loss_module = RecipeAdvantageMixingPPOLoss(actor, critic, action_groups=MIXING_ACTION_GROUPS,
                                              beta=loss_cfg.advantage_mixing.beta_at(0),
                                              standardize=loss_cfg.advantage_mixing.standardize, **settings)
     else:
         advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
-        loss_module = ClipPPOLoss(actor, critic, **settings)
+        loss_module = RecipeClipPPOLoss(actor, critic, **settings)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps)
     return advantage, loss_module, optimizer
 
@@ -1215,20 +1249,25 @@ def ppo_step(
     loss_context: Callable[[], ContextManager] = contextlib.nullcontext,
     imitation: ActionImitationLoss | None = None,
 ) -> dict[str, float]:
-    """One ClipPPOLoss step on ``minibatch`` (the adaptive lr set first); its losses, KL and gradient norm.
+    """One ClipPPOLoss step on ``minibatch`` (the adaptive lr set before the step); its losses, KL and gradient norm.
 
+    ``loss_module``: :func:`make_ppo_loss`'s (it keeps the distribution the KL is read from).
     ``loss_context`` wraps the loss's forward pass (benchmarks/train_throughput.py measures autocast).
     ``imitation`` (at a weight above 0) adds its loss to PPO's, through the same actor.
     """
+    if not isinstance(loss_module, _KeepsCurrentDistribution):
+        raise TypeError(f"ppo_step needs make_ppo_loss's loss module (it keeps the current distribution), got "
+                        f"{type(loss_module).__name__}")
     stats: dict[str, float] = {}
+    loss_module.current_distribution = None  # so that a forward pass that left none fails below, not a stale one
+    with loss_context():
+        losses = loss_module(minibatch)
     if config.optim.lr_schedule == "adaptive":
-        # rsl_rl's order: the KL of the current policy from the collecting one sets this step's lr.
-        stats["optim/kl_gaussian"] = gaussian_kl(minibatch, loss_module.actor_network)
+        # rsl_rl's order: the KL of the current policy (before this step) from the collecting one sets this step's lr.
+        stats["optim/kl_gaussian"] = gaussian_kl_of(minibatch, loss_module.current_distribution)
         adapt_learning_rate(optimizer, stats["optim/kl_gaussian"], config.optim.desired_kl,
                             config.optim.adaptive_lr_bounds)
     stats["optim/lr"] = optimizer.param_groups[0]["lr"]  # this step's
-    with loss_context():
-        losses = loss_module(minibatch)
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
     if imitation is not None:
         # At weight 0 (annealed out) the error is still measured: whether the arm keeps the reach on its own.

@@ -23,6 +23,7 @@ from tensordict.nn import AddStateIndependentNormalScale
 from torchrl.collectors import Collector
 from dm_control import composer
 from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
 
 from losses import ReferenceProvenance, ReferenceTransitions
 from pamp.arenas import TerrainConfig, TerrainCurriculum
@@ -1131,6 +1132,31 @@ def test_update_logs_the_learning_rates_it_ran_with(tmp_path):
     assert stats["optim/kl_update"] == pytest.approx(train_reference.gaussian_kl(
         train_reference.minibatch_source(data, loss_module), models.actor))
     assert stats["optim/kl_update"] > stats["optim/kl_gaussian"] > 0
+
+
+def test_ppo_step_reads_the_kl_from_the_losss_own_forward_pass(tmp_path):
+    """The adaptive lr's KL comes from the distribution the loss computed, equal to a separate actor pass's."""
+    config = smoke_config(tmp_path, **{"optim.lr_schedule": "adaptive"})
+    models, data = fresh_models_and_batch(config)
+    advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
+    with torch.no_grad():
+        advantage(data)
+    minibatch = train_reference.minibatch_source(data, loss_module)
+    with torch.no_grad():  # move the policy away from the collecting one, so that the KL is not 0
+        for parameter in models.actor.parameters():
+            parameter.add_(0.01 * torch.randn_like(parameter))
+    loss_module(minibatch)
+    kept = loss_module.current_distribution
+    assert train_reference.gaussian_kl_of(minibatch, kept) == train_reference.gaussian_kl(minibatch, models.actor) > 0
+    stats = train_reference.ppo_step(minibatch, loss_module, optimizer, train_reference.optimized_parameters(optimizer),
+                                     config)
+    assert stats["optim/kl_gaussian"] == train_reference.gaussian_kl_of(minibatch, kept)
+    assert loss_module.current_distribution is not kept  # this step's own forward pass
+    with pytest.raises(ValueError, match="did not run the actor"):
+        train_reference.gaussian_kl_of(minibatch, None)
+    plain = ClipPPOLoss(models.actor, models.critic)
+    with pytest.raises(TypeError, match="got ClipPPOLoss"):
+        train_reference.ppo_step(minibatch, plain, optimizer, train_reference.optimized_parameters(optimizer), config)
 
 
 def test_checkpoints_record_repo_relative_paths(tmp_path):
