@@ -286,6 +286,10 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
         summary["survival_by_level"] = _survival_by(records, "terrain_level")
     if all("terrain_type" in r for r in records):
         summary["survival_by_terrain_type"] = _survival_by(records, "terrain_type")
+        if len(levels) > 1:  # where on each tile type's levels the policy fails
+            summary["survival_by_terrain_type_and_level"] = {
+                terrain_type: _survival_by([r for r in records if r["terrain_type"] == terrain_type], "terrain_level")
+                for terrain_type in summary["survival_by_terrain_type"]}
     return summary
 
 
@@ -444,6 +448,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 rates = ", ".join(f"{group} {100 * stat['mean']:.1f} [{100 * stat['wilson95'][0]:.1f}, "
                                   f"{100 * stat['wilson95'][1]:.1f}] ({stat['n']})" for group, stat in result[key].items())
                 print(f"  survival % [Wilson 95 %] (episodes) by {label}: {rates}")
+        for terrain_type, by_level in result.get("survival_by_terrain_type_and_level", {}).items():
+            rates = ", ".join(f"{level} {100 * stat['mean']:.0f} ({stat['n']})" for level, stat in by_level.items())
+            print(f"  survival % (episodes) on {terrain_type} by level: {rates}")
     print(f"wrote {output}")
     return report
 

@@ -523,6 +523,9 @@ def test_episode_records_take_each_envs_first_episode(monkeypatch):
     assert summary["survival_by_level"]["5"]["wilson95"] == [pytest.approx(0.2065, abs=1e-3), 1.0]  # 1 of 1
     assert {t: (stat["mean"], stat["n"]) for t, stat in summary["survival_by_terrain_type"].items()} == {
         "grid_boxes": (0.0, 1), "pyramids": (1.0, 1)}
+    by_type_and_level = {t: {level: (stat["mean"], stat["n"]) for level, stat in by_level.items()}
+                         for t, by_level in summary["survival_by_terrain_type_and_level"].items()}
+    assert by_type_and_level == {"grid_boxes": {"3": (0.0, 1)}, "pyramids": {"5": (1.0, 1)}}
     assert summary["speed_by_command"]["0.30-0.50"] == {"steps": 5, "command_mean": pytest.approx(0.4),
                                                         "speed_mean": pytest.approx(0.5), "speed_std": pytest.approx(0.0, abs=1e-6)}
     with pytest.raises(ValueError, match="terrain_types has 1 entries for a rollout of 2 envs"):
@@ -612,7 +615,7 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
     # 0.25 s episodes end within the settling second: every speed bin is empty.
     assert [stat["steps"] for stat in flat["speed_by_command"].values()] == [0] * 6
     assert [stat["steps"] for stat in flat["ee_error_by_reach"].values()] == [0] * 3
-    assert "survival_by_level" not in flat and "survival_by_terrain_type" not in flat  # one level, no tile types
+    assert not {"survival_by_level", "survival_by_terrain_type", "survival_by_terrain_type_and_level"} & set(flat)  # one level
     assert flat["episodes"] == 3
     assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
     assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
@@ -635,6 +638,10 @@ def test_evaluate_reports_survival_by_level_and_terrain_type_on_the_rough_mix(sm
     assert set(by_type) == expected_types and len(expected_types) == 3
     assert sum(stat["n"] for stat in by_type.values()) == 4 == sum(stat["n"] for stat in by_level.values())
     assert {level: stat["n"] for level, stat in by_level.items()} == rough["terrain_levels"]
+    cells = rough["survival_by_terrain_type_and_level"]
+    assert set(cells) == expected_types
+    assert {t: sum(stat["n"] for stat in levels.values()) for t, levels in cells.items()} == {
+        t: stat["n"] for t, stat in by_type.items()}
     assert all(0.0 <= stat["mean"] <= 1.0 for stat in (*by_type.values(), *by_level.values()))
 
 
