@@ -249,6 +249,9 @@ class TaskSection:
     arm_ik_share_iterations: tuple[int, int]
     #: Reward weights that replace ``LOCOMOTION_REWARD_WEIGHTS`` entries (a TOML table; empty: the defaults).
     reward_weight_overrides: dict[str, float]
+    #: Whether a fall moves an env down the terrain curriculum whatever distance it walked (the rule of every run
+    #: before session 17); false: legged_gym's rule, the distance alone (``LocomotionConfig.curriculum_falls_demote``).
+    curriculum_falls_demote: bool
     #: Column shares of the training terrain's types (a TOML table of ``pamp.arenas.TERRAIN_TYPES`` names summing to
     #: 1; empty: the paper's mix). Evaluation's rough mix stays the paper's whatever a run trained on.
     terrain_proportions: dict[str, float]
@@ -277,6 +280,8 @@ class TaskSection:
                 self.training_terrain()
             except (TypeError, ValueError) as err:
                 raise ValueError(f"task.terrain_proportions={self.terrain_proportions}: {err}") from None
+        if not isinstance(self.curriculum_falls_demote, bool):
+            raise TypeError(f"task.curriculum_falls_demote must be true or false, got {self.curriculum_falls_demote!r}")
         if not isinstance(self.reward_weight_overrides, dict):
             raise TypeError(f"task.reward_weight_overrides must be a table, got {self.reward_weight_overrides!r}")
         # LocomotionConfig checks the names too; here the error names the TOML key.
@@ -317,7 +322,8 @@ class TaskSection:
                                 reward_weights=weights, commands=self.commands_at(0),
                                 feet_air_time_target=float(self.feet_air_time_target),
                                 feet_swing_height_target=float(self.feet_swing_height_target),
-                                gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0))
+                                gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0),
+                                curriculum_falls_demote=self.curriculum_falls_demote)
 
     def training_terrain(self) -> TerrainConfig:
         """The terrain layout trained on: the paper's, with ``terrain_proportions`` if given."""
@@ -624,6 +630,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "env": {"num_workers": 1, "acc_refresh": True},
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "terrain_proportions": {},  # before session 16: the paper's terrain mix
+             "curriculum_falls_demote": True,  # before session 17: a fall always moved the env down
              "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
              "feet_swing_height_target": 0.12,  # before session 16 no such term (its weight was 0)
              "arm_ik_share": 0.0, "arm_ik_share_iterations": [0, 0],  # before session 14: no arm scaffold

@@ -135,6 +135,8 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
                 touched = collections.Counter(kind for step in history[k] for kind in set(step))
                 falls.append({"env": int(k), "terrain_type": types[k],
                               "time_s": (step + 1) * pamp_physics.CONTROL_TIMESTEP, "reason": reason,
+                              "start_tile": list(tasks[k].curriculum_tile),
+                              "fall_tile": _fall_tile(tasks[k].terrain, base[0], base[1]),
                               "roll_rad": float(np.arctan2(g[1], -g[2])), "pitch_rad": float(np.arctan2(-g[0], -g[2])),
                               "touched_in_last_0.5s": dict(touched)})
         ended |= nxt["done"].numpy()[:, 0]
@@ -150,6 +152,11 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
         "checkpoint": checkpoint_path, "terrain": terrain, "episodes": num_envs, "seconds": seconds, "seed": seed,
         "falls": len(falls), "falls_by_terrain_type": {t: [fell[t], episodes[t]] for t in sorted(episodes)},
         "falls_by_reason": dict(collections.Counter(fall["reason"] for fall in falls)),
+        # Falls where the robot had walked onto the flat border around the tile grid, or beyond it (off the heightfield).
+        "falls_off_the_grid": dict(collections.Counter(fall["fall_tile"] for fall in falls
+                                                       if fall["fall_tile"] in ("border", "beyond"))),
+        "falls_on_another_tile": sum(isinstance(fall["fall_tile"], list) and fall["fall_tile"] != fall["start_tile"]
+                                     for fall in falls),
         "nose_down_falls": sum(fall["pitch_rad"] < -abs(fall["roll_rad"]) for fall in falls),
         "falls_touching_before": dict(touched),
         "swings": len(peaks), "swing_clearance_m": {"median": float(np.median(peaks_array)),
@@ -157,6 +164,19 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
                                                     "p90": float(np.percentile(peaks_array, 90))},
         "fall_records": falls,
     }
+
+
+def _fall_tile(terrain: Any, x: float, y: float) -> list[int] | str:
+    """[level, column] of the tile under (x, y), ``"border"`` on the flat border around the grid, ``"beyond"`` past it
+    (``"flat"`` in a flat arena)."""
+    if terrain.config.flat:
+        return "flat"
+    if not terrain.height_map.contains(x, y):
+        return "beyond"
+    try:
+        return list(terrain.tile_of(x, y))
+    except ValueError:  # over the border
+        return "border"
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -177,6 +197,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
           f"{report['falls_by_terrain_type']}")
     print(f"  reasons {report['falls_by_reason']}, nose down in {report['nose_down_falls']}; touching the ground "
           f"in the last {HISTORY_S} s: {report['falls_touching_before']}")
+    print(f"  where: off the tile grid {report['falls_off_the_grid']}, on another tile than the start "
+          f"{report['falls_on_another_tile']}")
     print(f"  {report['swings']} walking swings: foot clearance median {100 * clearance['median']:.1f} cm, "
           f"10th percentile {100 * clearance['p10']:.1f}, 90th {100 * clearance['p90']:.1f}")
     if args.output:

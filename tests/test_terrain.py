@@ -392,6 +392,17 @@ def test_curriculum_promotes_demotes_and_holds():
     assert curriculum.tile(0) == (2, curriculum.columns[0])
 
 
+def test_curriculum_without_falls_demote_reads_only_the_distance():
+    """legged_gym's rule: a fall after half a tile still promotes, one that walked enough stays, a short one demotes."""
+    curriculum = TerrainCurriculum(TerrainConfig(), num_envs=3, seed=0, falls_demote=False)
+    _walk(curriculum, [0, 1, 2], walked=2.5)  # all to level 1
+    np.testing.assert_array_equal(_walk(curriculum, [0], walked=3.0, terminated=True), [2])  # fell far: up
+    np.testing.assert_array_equal(_walk(curriculum, [1], walked=1.5, commanded=2.0, terminated=True), [1])  # stays
+    np.testing.assert_array_equal(_walk(curriculum, [2], walked=0.5, commanded=2.0, terminated=True), [0])  # down
+    with pytest.raises(TypeError, match="falls_demote must be a bool, got 0"):
+        TerrainCurriculum(TerrainConfig(), num_envs=3, falls_demote=0)
+
+
 def test_curriculum_resamples_a_random_level_when_the_top_is_solved():
     config = TerrainConfig()
     curriculum = TerrainCurriculum(config, num_envs=200, seed=1)

@@ -1370,6 +1370,29 @@ def test_fall_report_classifies_ground_contacts_and_reports_each_fall(smoke_run,
     assert all(record["reason"] in ("tilt", "low", "trunk_contact") and 0 < record["time_s"] <= 1.05
                for record in report["fall_records"])
     assert json.loads((tmp_path / "falls.json").read_text())["falls"] == report["falls"]
+    assert report["falls_on_another_tile"] + sum(report["falls_off_the_grid"].values()) <= report["falls"]
+    # Where a fall happened: a tile of the grid, its flat border, or past the heightfield.
+    terrain = LocomotionTask(LocomotionConfig(), render_meshes=False).terrain
+    level, column = 3, 5
+    x, y, _ = terrain.spawn_position(level, column)
+    assert fall_report._fall_tile(terrain, x, y) == [level, column]
+    half_x, half_y = terrain.height_map.half_extent
+    assert fall_report._fall_tile(terrain, half_x - 0.5, half_y - 0.5) == "border"
+    assert fall_report._fall_tile(terrain, half_x + 1.0, 0.0) == "beyond"
+    assert fall_report._fall_tile(task.terrain, 0.0, 0.0) == "flat"
+
+
+def test_curriculum_falls_demote_reaches_the_training_envs(tmp_path):
+    """``[task] curriculum_falls_demote = false`` gives every training env's curriculum legged_gym's rule."""
+    config = smoke_config(tmp_path, **{"task.curriculum_falls_demote": False})
+    env = train_reference.make_train_env(config)
+    try:
+        assert [task.curriculum.falls_demote for task in _common.get_tasks(env)] == [False] * config.env.num_envs
+    finally:
+        env.close()
+    assert load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig).task.curriculum_falls_demote is True
+    with pytest.raises(TypeError, match="'task.curriculum_falls_demote' must be bool, got 'no'"):
+        smoke_config(tmp_path, **{"task.curriculum_falls_demote": "no"})
 
 
 def test_terrain_proportions_reach_the_training_envs_and_bad_shares_are_named(tmp_path):

@@ -239,10 +239,12 @@ class TerrainCurriculum:
 
     Columns are fixed per env and spread over the grid (env ``i`` of ``N`` gets column
     ``floor(i * num_columns / N)``), so terrain types are trained in their column proportions.
-    Levels start in ``[0, max_initial_level]``.
+    Levels start in ``[0, max_initial_level]``. ``falls_demote=False`` drops the failure terms of
+    :meth:`update` (legged_gym's rule reads only the distance walked).
     """
 
-    def __init__(self, config: TerrainConfig, num_envs: int, *, max_initial_level: int = 0, seed: int = 0) -> None:
+    def __init__(self, config: TerrainConfig, num_envs: int, *, max_initial_level: int = 0, seed: int = 0,
+                 falls_demote: bool = True) -> None:
         if not isinstance(config, TerrainConfig):
             raise TypeError(f"config must be a TerrainConfig, got {type(config).__name__}")
         if not _is_int(num_envs) or num_envs < 1:
@@ -251,6 +253,10 @@ class TerrainCurriculum:
             raise ValueError(f"max_initial_level must be an int in [0, {config.num_levels}), got {max_initial_level!r}")
         if not _is_int(seed):
             raise TypeError(f"seed must be an int, got {seed!r}")
+        if not isinstance(falls_demote, bool):
+            raise TypeError(f"falls_demote must be a bool, got {falls_demote!r}")
+        #: Whether a failed episode moves its env down (and cannot move it up) whatever distance it walked.
+        self.falls_demote = falls_demote
         self._num_levels = config.num_levels
         self._num_columns = config.num_columns
         #: Walked distance (m) that promotes an env: half a tile, as in legged_gym.
@@ -296,8 +302,9 @@ class TerrainCurriculum:
 
         An env moves up when it walked more than half a tile without failing, and down when it
         walked less than half the commanded distance (command speed times episode time) or failed
-        (``terminated``, as opposed to a time-out). Moving up from the top level sends the env to a
-        uniformly random level, so solved envs keep visiting the whole grid (legged_gym).
+        (``terminated``, as opposed to a time-out). Without :attr:`falls_demote` a failure counts for
+        neither: the distance alone decides, as in legged_gym. Moving up from the top level sends the env
+        to a uniformly random level, so solved envs keep visiting the whole grid (legged_gym).
         """
         env_ids = np.asarray(env_ids)
         if env_ids.ndim != 1 or (env_ids.size and not np.issubdtype(env_ids.dtype, np.integer)):
@@ -315,8 +322,9 @@ class TerrainCurriculum:
         if terminated.shape != env_ids.shape or terminated.dtype != np.bool_:
             raise ValueError(f"terminated must be a bool array of shape {env_ids.shape}, got {terminated!r}")
 
-        move_up = (walked > self.promotion_distance) & ~terminated
-        move_down = ((walked < 0.5 * commanded) | terminated) & ~move_up
+        failed = terminated if self.falls_demote else np.zeros_like(terminated)
+        move_up = (walked > self.promotion_distance) & ~failed
+        move_down = ((walked < 0.5 * commanded) | failed) & ~move_up
         levels = self._levels[env_ids] + move_up.astype(int) - move_down.astype(int)
         solved = levels >= self._num_levels
         levels[solved] = self._rng.integers(0, self._num_levels, size=int(solved.sum()))

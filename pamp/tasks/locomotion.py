@@ -127,6 +127,9 @@ class LocomotionConfig:
     thigh_posture: tuple[float, float] = (0.5, 0.4)  # centre, half-width (paper's gait-shaping term)
     calf_posture: tuple[float, float] = (-1.86, 0.3)
     max_initial_terrain_level: int = 0
+    #: Whether a fall moves the env down the terrain curriculum whatever it walked (``TerrainCurriculum.falls_demote``;
+    #: False: legged_gym's rule, the distance alone).
+    curriculum_falls_demote: bool = True
     #: Clip the total reward at zero (legged_gym's ``only_positive_rewards``). Early in training the
     #: penalties of a jerky policy outweigh the tracking reward; with the paper's small termination
     #: weight (-1) a negative per-step reward would teach the policy to fall as early as possible.
@@ -159,8 +162,9 @@ class LocomotionConfig:
 
     def __post_init__(self) -> None:
         check_unit_share("arm_ik_share", self.arm_ik_share)
-        if not isinstance(self.arm_ik_observation, bool):
-            raise TypeError(f"arm_ik_observation={self.arm_ik_observation!r} must be a bool")
+        for name in ("arm_ik_observation", "curriculum_falls_demote"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}={getattr(self, name)!r} must be a bool")
         if self.episode_length <= 0:
             raise ValueError(f"episode_length={self.episode_length} must be positive")
         if not self.feet_air_time_target > 0:
@@ -220,7 +224,8 @@ class LocomotionTask(RobotTask):
         super().__init__(arena=arena, physics_config=physics_config, render_meshes=render_meshes)
         self._terrain = arena
         self._curriculum = TerrainCurriculum(
-            self._config.terrain, num_envs=num_envs, max_initial_level=self._config.max_initial_terrain_level, seed=terrain_seed
+            self._config.terrain, num_envs=num_envs, max_initial_level=self._config.max_initial_terrain_level,
+            seed=terrain_seed, falls_demote=self._config.curriculum_falls_demote,
         )
         self._randomizer = DomainRandomizer(self._robot, arena.ground_geoms, self._config.randomization)
         self._noise_scale = self.observation_layout.noise_vector()
@@ -282,11 +287,16 @@ class LocomotionTask(RobotTask):
         return self._terrain
 
     @property
+    def curriculum_tile(self) -> tuple[int, int]:
+        """(level, column) of this env's curriculum tile, where its episodes start."""
+        return self._curriculum.tile(self._env_index)
+
+    @property
     def terrain_type(self) -> str:
         """Tile type of this env's curriculum column (fixed per env), e.g. ``"grid_boxes"``; ``"flat"`` on flat ground."""
         if self._config.terrain.flat:
             return "flat"
-        return self._terrain.terrain_type(self._curriculum.tile(self._env_index)[1])
+        return self._terrain.terrain_type(self.curriculum_tile[1])
 
     @property
     def randomizer(self) -> DomainRandomizer:
