@@ -516,7 +516,7 @@ class _KeepsCurrentDistribution:
     """Mixin for ``ClipPPOLoss`` classes: keeps the current policy's distribution of the last forward pass.
 
     ``ppo_step`` reads the adaptive schedule's KL from it instead of running the actor once more per minibatch
-    (the same parameters and inputs, so the same values; ~10 % of an update).
+    (the same parameters and inputs, so the same values; ~20 % of an update, benchmarks/README.md session 17).
     """
 
     current_distribution: torch.distributions.Distribution | None = None
@@ -1176,8 +1176,8 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
                                       average_gae=False)
         advantage.set_keys(reward=OBJECTIVE_REWARD_KEY)
         loss_module = RecipeAdvantageMixingPPOLoss(actor, critic, action_groups=MIXING_ACTION_GROUPS,
-                                             beta=loss_cfg.advantage_mixing.beta_at(0),
-                                             standardize=loss_cfg.advantage_mixing.standardize, **settings)
+                                                   beta=loss_cfg.advantage_mixing.beta_at(0),
+                                                   standardize=loss_cfg.advantage_mixing.standardize, **settings)
     else:
         advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
         loss_module = RecipeClipPPOLoss(actor, critic, **settings)

@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.env_throughput import base_batched_env  # noqa: E402
 from pamp import physics as pamp_physics  # noqa: E402
+from pamp.arenas import TerrainArena  # noqa: E402
 from pamp.tasks import rewards  # noqa: E402
 from pamp.tasks.locomotion import pose_terminations  # noqa: E402
 from recipes import evaluate_reference  # noqa: E402
@@ -166,7 +167,7 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
     }
 
 
-def _fall_tile(terrain: Any, x: float, y: float) -> list[int] | str:
+def _fall_tile(terrain: TerrainArena, x: float, y: float) -> list[int] | str:
     """[level, column] of the tile under (x, y), ``"border"`` on the flat border around the grid, ``"beyond"`` past it
     (``"flat"`` in a flat arena)."""
     if terrain.config.flat:
