@@ -126,7 +126,7 @@ class Learner:
     optimizer: torch.optim.Optimizer
     minibatch_layout: str = "index"
     bfloat16: bool = False
-    #: The collectors run a ``torch.compile``d copy of the actor (the recipe's ``collector.compile_policy``).
+    #: The in-process collectors run a ``torch.compile``d actor (TorchRL's ``compile_policy``; the recipe does not).
     compile_policy: bool = False
 
     @classmethod
@@ -542,6 +542,9 @@ def run(
         raise ValueError("layout 'legacy' is not measured in the training loop")
     if {"async", "multisync"} & set(loops) and "processes" in layouts:
         raise ValueError("the async and multisync workers build in-process envs: use layouts 'serial' or 'threads'")
+    if True in compile_policies and {"async", "multisync"} & set(loops):
+        raise ValueError(f"a compiled policy is measured in the in-process loops only, not in "
+                         f"{sorted({'async', 'multisync'} & set(loops))}")
     if "multisync" in loops and num_envs % MULTISYNC_WORKERS:
         raise ValueError(f"num_envs={num_envs} must split evenly over the {MULTISYNC_WORKERS} multisync workers")
     configs = {m: recipe_config(num_envs=num_envs, steps_per_env=steps_per_env, minibatches=m, terrain=terrain,
@@ -570,8 +573,6 @@ def run(
                                                        update_dtypes, adams, compile_policies, switch_intervals):
                 if loop != "thread" and switch_interval != switch_intervals[0]:
                     continue  # only the thread loop depends on it
-                if compile_policy and loop in ("async", "multisync"):
-                    continue  # their worker processes get the eager policy
                 torch.set_num_threads(threads)
                 learner = Learner.build(configs[minibatches], env.action_spec_unbatched, minibatch_layout,
                                         update_dtype, adam, compile_policy)
@@ -631,8 +632,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "bfloat16")
     parser.add_argument("--adam", type=comma_list, default="default", help="comma-separated: default, fused")
     parser.add_argument("--compile-policy", type=functools.partial(comma_list, cast=on_off), default="off",
-                        help="comma-separated: off (eager policy, the recipe's default), on (torch.compile'd in the "
-                        "collector: collector.compile_policy)")
+                        help="comma-separated: off (the eager policy, the recipe's), on (torch.compile'd in "
+                        "the collector: TorchRL's compile_policy)")
     parser.add_argument("--switch-interval", type=functools.partial(comma_list, cast=float), default="0.005",
                         help="comma-separated GIL switch intervals (s) of the thread loop (Python's default: 0.005)")
     parser.add_argument("--num-envs", type=int, default=32)
