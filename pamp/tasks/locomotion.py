@@ -331,7 +331,7 @@ class LocomotionTask(RobotTask):
             walked = float(np.linalg.norm(self._last_base_xy - self._spawn_xy))
             self._curriculum.update([self._env_index], [walked], [self._commanded_distance], [self._terminated])
         draw = self._randomizer.apply(physics, random_state)
-        level, column = self._curriculum.tile(self._env_index)
+        level, column = self.curriculum_tile
         x, y, z = self._terrain.spawn_position(level, column)
         self._spawn_xy = np.array([x, y]) + draw.base_position_offset
         yaw = random_state.uniform(-np.pi, np.pi) + draw.base_yaw_offset
