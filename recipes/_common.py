@@ -44,7 +44,7 @@ from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.locomotion import GaitClockConfig
+from pamp.tasks.locomotion import HEIGHT_SCAN_SIZE, GaitClockConfig
 from pamp.tasks.observation_layout import (
     LOCOMOTION_OBSERVATION,
     LOCOMOTION_OBSERVATION_SIZES,
@@ -66,6 +66,7 @@ __all__ = [
     "NORMALIZED_OBSERVATION_KEY",
     "OBSERVATION_KEY",
     "PPOModels",
+    "HEIGHT_SCAN_INPUT",
     "PRIVILEGED_CRITIC_INPUTS",
     "PRIVILEGED_NORMALIZED_KEY",
     "PrivilegedInputNormalizer",
@@ -108,7 +109,8 @@ PRIVILEGED_NORMALIZED_KEY = "privileged_normalized"
 #: The env entries a critic may read beside the policy observation (``[model] critic_privileged_inputs``), with
 #: their sizes: noise-free simulator state that the paper's proprioceptive actor does not observe (an asymmetric
 #: actor-critic: the critic only exists during training, so it may see what deployment cannot). The stage-1 env
-#: reports all of them (its ``robot``, ``commands`` and ``terrain_level`` entries); a dot separates nesting.
+#: reports all of them (its ``robot``, ``commands``, ``terrain_level`` and, on request, ``height_scan`` entries); a dot
+#: separates nesting.
 PRIVILEGED_CRITIC_INPUTS: dict[str, int] = {
     "robot.base_lin_vel": 3,  # what lin-vel tracking pays for, and no proprioceptive entry measures
     "robot.base_ang_vel": 3,
@@ -124,7 +126,11 @@ PRIVILEGED_CRITIC_INPUTS: dict[str, int] = {
     "commands.ee_pos": 3,
     "commands.ee_quat": 4,
     "terrain_level": 1,
+    # the trunk's height above 17 x 11 ground points around it; the env reports it only when a critic reads it
+    "height_scan": HEIGHT_SCAN_SIZE,
 }
+#: The :data:`PRIVILEGED_CRITIC_INPUTS` entry that switches the env's ``LocomotionConfig.height_scan`` on.
+HEIGHT_SCAN_INPUT = "height_scan"
 
 
 def privileged_input_key(name: str) -> str | tuple[str, ...]:
@@ -666,22 +672,26 @@ def _with_input_columns(weight: torch.Tensor, extra: int, scale: float,
 
 def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Mapping[str, torch.Tensor],
                                  observation_size: int, *, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    """A critic's state dict without privileged inputs for the critic ``template`` (a state dict) that has them.
+    """A critic's state dict for the critic ``template`` (a state dict) that reads more privileged inputs than it.
 
-    The observation normalizer (the sequence's first module) is kept; the privileged normalizer starts as the
-    template's (no statistics yet: the first batch sets them); the value MLP (second module, third in the
-    template) keeps its weights, and its input layer gets columns for the privileged entries, drawn like PyTorch's
-    default ``nn.Linear`` initialization from ``generator``: the critic re-fits its values within a few updates,
-    and zero columns would grow only as fast as the learning rate allows (session 11). The other layers pass through
-    as they are (:func:`widen_value_head` then widens a one-value head for advantage mixing); entries that do not
-    match a critic without privileged inputs are a ValueError.
+    The source reads none, or a list that the template's extends at its end. The observation normalizer (the
+    sequence's first module) is kept; the privileged normalizer starts as the template's (no statistics yet: the
+    first batch sets them; its sample count is shared by all its columns, so appended columns could not start from
+    their own); the value MLP (the second module of a critic without privileged inputs, the third with them) keeps
+    its weights, and its input layer gets columns for the new entries, drawn like PyTorch's default ``nn.Linear``
+    initialization from ``generator``: the critic re-fits its values within a few updates, and zero columns would
+    grow only as fast as the learning rate allows (session 11). The other layers pass through as they are
+    (:func:`widen_value_head` then widens a one-value head for advantage mixing); entries that match neither kind
+    of source critic are a ValueError.
     """
-    source_value = [name for name in state if name.startswith("module.1.")]
+    source_reads_privileged = any(name.startswith("module.2.") for name in state)
+    source_prefix = "module.2." if source_reads_privileged else "module.1."
+    source_value = [name for name in state if name.startswith(source_prefix)]
     target_value = [name for name in template if name.startswith("module.2.")]
-    renamed = {"module.2." + name[len("module.1."):]: name for name in source_value}
-    if set(renamed) != set(target_value) or any(not name.startswith(("module.0.", "module.1."))
-                                                 for name in state):
-        raise ValueError(f"critic entries {sorted(state)} do not match a critic without privileged inputs for "
+    renamed = {"module.2." + name[len(source_prefix):]: name for name in source_value}
+    modules = ("module.0.", "module.1.", "module.2.") if source_reads_privileged else ("module.0.", "module.1.")
+    if set(renamed) != set(target_value) or any(not name.startswith(modules) for name in state):
+        raise ValueError(f"critic entries {sorted(state)} do not match a critic with fewer privileged inputs than "
                          f"{sorted(template)}")
     result = {}
     for name, target in template.items():
@@ -691,8 +701,8 @@ def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Ma
             value = target.clone()
         else:
             value = state[renamed[name]]
-            if value.ndim == 2 and value.shape[1] == observation_size and target.shape[1] > observation_size:
-                value = _with_input_columns(value, target.shape[1] - observation_size, 1.0, generator)
+            if value.ndim == 2 and value.shape[1] >= observation_size and target.shape[1] > value.shape[1]:
+                value = _with_input_columns(value, target.shape[1] - value.shape[1], 1.0, generator)
         if name.startswith(("module.0.", "module.1.")) and value.shape != target.shape:
             raise ValueError(f"critic entry {name!r}: shape {tuple(value.shape)} cannot become {tuple(target.shape)}")
         result[name] = value

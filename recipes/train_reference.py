@@ -86,6 +86,7 @@ from recipes._common import (
     GAIT_CLOCK_LEGACY_DEFAULTS,
     LOGGER_BACKENDS,
     GracefulShutdown,
+    HEIGHT_SCAN_INPUT,
     MODEL_LEGACY_DEFAULTS,
     ModelConfig,
     PPOModels,
@@ -724,7 +725,8 @@ def make_train_env(config: ReferenceTrainConfig) -> EnvBase:
         terrain=config.env.terrain,
         physics=config.env.physics,
         config=dataclasses.replace(config.task.locomotion_config(config.env.episode_length),
-                                   arm_ik_observation=config.loss.arm_imitation.enabled),
+                                   arm_ik_observation=config.loss.arm_imitation.enabled,
+                                   height_scan=HEIGHT_SCAN_INPUT in config.model.critic_privileged_inputs),
         seed=config.seed,
         render_meshes=False,  # never rendered; same dynamics (tests/test_robot.py), 16 instead of 85 MB per env
         acc_refresh=config.env.acc_refresh,
@@ -867,15 +869,15 @@ class InitialWeights:
     reset_action_std: bool  # the new run's config sets another initial std: start from it, not the learned one
     observation_layout: ObservationLayout  # the source's; the new run's may append components (the gait clock)
     appended_input_scale: float = 0.0  # the actor's initial weights on appended inputs (extend_observation_inputs)
-    adds_privileged_inputs: bool = False  # the source's critic reads no privileged inputs, the new run's does
+    adds_privileged_inputs: bool = False  # the new run's critic reads privileged inputs after the source's (if any)
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
 #: which the new run then starts from (session 6: a learned std barely moves in runs of a few M steps,
 #: so a walking policy's arm noise can only be lowered by resetting it).
 EXPLORATION_STD_SETTINGS: tuple[str, ...] = ("model.init_action_std", "model.arm_init_std_factor")
-#: The ``[model]`` setting a warm start may add (from none): the critic's privileged inputs
-#: (:func:`add_privileged_critic_inputs` widens the source's critic).
+#: The ``[model]`` setting a warm start may extend at its end (from none, or from the source's list): the critic's
+#: privileged inputs (:func:`add_privileged_critic_inputs` widens the source's critic).
 PRIVILEGED_INPUTS_SETTING = "model.critic_privileged_inputs"
 
 
@@ -904,13 +906,15 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
                          f"checkpoints would overwrite it; give the new run another --output-dir")
     saved_model, requested_model = saved_model_config(meta), config_to_dict(config.model)
     saved_privileged = list(saved_model["critic_privileged_inputs"])
-    adds_privileged = not saved_privileged and bool(config.model.critic_privileged_inputs)
+    requested_privileged = list(config.model.critic_privileged_inputs)
+    adds_privileged = (len(requested_privileged) > len(saved_privileged)
+                       and requested_privileged[:len(saved_privileged)] == saved_privileged)
     ignored = (*EXPLORATION_STD_SETTINGS, *((PRIVILEGED_INPUTS_SETTING,) if adds_privileged else ()))
     differences = config_differences(saved_model, requested_model, prefix="model.", ignore=ignored)
     if differences:
         raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences)
-                         + ("" if adds_privileged else f" (a warm start may add {PRIVILEGED_INPUTS_SETTING} to a critic "
-                            f"without them, not change them)"))
+                         + ("" if adds_privileged else f" (a warm start may append entries to "
+                            f"{PRIVILEGED_INPUTS_SETTING}, not change or remove them)"))
     std_changes = config_differences(saved_model, requested_model, prefix="model.",
                                      ignore=(PRIVILEGED_INPUTS_SETTING,))
     provenance = {"path": repo_relative(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
@@ -927,7 +931,7 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
         if appended:
             raise ValueError(f"init_from {path}: a warm start either appends observation inputs ({appended}) or adds "
                              f"privileged critic inputs, not both at once")
-        provenance["critic_privileged_inputs_added"] = list(config.model.critic_privileged_inputs)
+        provenance["critic_privileged_inputs_added"] = requested_privileged[len(saved_privileged):]
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
                           source_layout, float(appended_input_scale), adds_privileged)

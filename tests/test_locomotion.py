@@ -455,3 +455,40 @@ def test_resets_without_steps_leave_terrain_level_alone():
     env.step(layout.default_action())
     env.reset()
     assert env.task.curriculum.levels[0] == 0
+
+
+def test_height_scan_is_the_trunk_height_above_ray_cast_ground_in_the_heading_frame():
+    """``height_scan`` (a privileged-critic entry): the trunk's height above the ground at legged_gym's 17 x 11 grid,
+    the grid turned with the trunk's yaw; bit-identical between the batched and per-env hooks; off by default.
+
+    The ground comes from the arena's ``height_at`` (tests/test_terrain.py checks it against MuJoCo ray casts), since
+    a ray cast from above hits the robot at the points under it; the points off the robot are ray-cast here too."""
+    from pamp.tasks.geometry import yaw_from_rotation
+    from pamp.tasks.locomotion import HEIGHT_SCAN_OFFSETS, HEIGHT_SCAN_SIZE
+    from tests.test_gait_clock import _assert_batched_matches_serial
+    from tests.test_terrain import _ray_height
+
+    config = dataclasses.replace(LocomotionConfig(height_scan=True), max_initial_terrain_level=9)
+    env = _env(config, seed=3)
+    env.reset()
+    action = layout.default_action()
+    for _ in range(20):
+        timestep = env.step(action)
+    scan = timestep.observation["height_scan"]
+    assert scan.shape == (HEIGHT_SCAN_SIZE,) == (187,)
+    physics, robot = env.physics, env.task.robot
+    base = robot.base_position(physics)
+    yaw = float(yaw_from_rotation(robot.base_rotation(physics)))
+    rotation = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    points = base[:2] + HEIGHT_SCAN_OFFSETS @ rotation.T
+    expected = base[2] - env.task.terrain.height_at(points[:, 0], points[:, 1])
+    np.testing.assert_allclose(scan, expected, atol=1e-12)
+    corners = [0, 10, len(points) - 11, len(points) - 1]  # 0.5-0.9 m from the trunk's centre, clear of the robot
+    np.testing.assert_allclose(scan[corners], base[2] - np.array([_ray_height(physics, *points[k]) for k in corners]),
+                               atol=1e-5)
+    assert np.ptp(scan) > 0.02  # a hard tile: the ground under the grid is not flat
+    assert HEIGHT_SCAN_OFFSETS[-1].tolist() == pytest.approx([0.8, 0.5])  # x-major: the last point is ahead and left
+    assert "height_scan" not in _env(_config()).observation_spec()
+    with pytest.raises(TypeError, match="height_scan=1 must be a bool"):
+        LocomotionConfig(height_scan=1)
+    _assert_batched_matches_serial(LocomotionConfig(height_scan=True), steps=40)

@@ -1275,7 +1275,7 @@ def test_privileged_critic_reads_the_simulator_state_and_resumes_exactly(tmp_pat
     checkpoints = tmp_path / "run" / "checkpoints"
     final = load_checkpoint(checkpoints / "latest.pt")
     size = sum(_common.PRIVILEGED_CRITIC_INPUTS.values())
-    assert size == 72
+    assert size == 72 + 187  # the height scan: 17 x 11 points
     assert final["critic"]["module.1.module.mean"].shape == (size,)
     assert final["critic"]["module.2.module.0.weight"].shape == (512, 77 + size)
     # Four batches of 32 steps: the privileged normalizer has seen them as the observation normalizer has.
@@ -1329,6 +1329,18 @@ def test_init_from_adds_privileged_inputs_to_the_critic_only(smoke_run, tmp_path
     critic = load_checkpoint(train_reference.train(both, init_from=source_path).checkpoint)["critic"]
     assert critic["module.2.module.0.weight"].shape == (512, 84) and critic["module.2.module.6.weight"].shape == (2, 128)
     assert torch.equal(critic["module.2.module.6.weight"][:1], source["critic"]["module.1.module.6.weight"])
+    # A critic with privileged inputs may get more at the end of its list (the height scan, whose env entry the
+    # recipe then switches on): the old columns stay, the privileged normalizer starts again.
+    scan = smoke_config(tmp_path / "scan", **{"model.critic_privileged_inputs": [*names, "height_scan"],
+                                              "collector.total_frames": 32})
+    scanned = load_checkpoint(train_reference.train(scan, init_from=tmp_path / "warm" / "checkpoints" / "latest.pt")
+                              .checkpoint)
+    first_scan = scanned["critic"]["module.2.module.0.weight"]
+    assert first_scan.shape == (512, 84 + 187)
+    assert torch.equal(first_scan[:, :84], first) and first_scan[:, 84:].abs().max() <= 1 / math.sqrt(84 + 187)
+    assert scanned["critic"]["module.1.module.count"].item() == 32
+    assert scanned["critic"]["module.1.module.mean"].shape == (7 + 187,)
+    assert scanned["meta"]["init_from"]["critic_privileged_inputs_added"] == ["height_scan"]
 
     monkeypatch.undo()
     other = smoke_config(tmp_path / "other", **{"model.critic_privileged_inputs": ["robot.base_lin_vel"]})

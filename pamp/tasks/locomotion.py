@@ -159,10 +159,14 @@ class LocomotionConfig:
     #: of the recipe's arm imitation loss (``[loss.arm_imitation]``, :class:`losses.ActionImitationLoss`). Not part
     #: of the policy's observation, and it changes no dynamics. Not in the paper.
     arm_ik_observation: bool = False
+    #: Report ``"height_scan"``: the trunk's height above the ground at :data:`HEIGHT_SCAN_OFFSETS` around it (m, one
+    #: entry per point), for a privileged critic that sees the terrain ahead (the policy stays blind). Not part of the
+    #: policy's observation, and it changes no dynamics. Not in the paper.
+    height_scan: bool = False
 
     def __post_init__(self) -> None:
         check_unit_share("arm_ik_share", self.arm_ik_share)
-        for name in ("arm_ik_observation", "curriculum_falls_demote"):
+        for name in ("arm_ik_observation", "curriculum_falls_demote", "height_scan"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}={getattr(self, name)!r} must be a bool")
         if self.episode_length <= 0:
@@ -193,6 +197,15 @@ class LocomotionConfig:
     def observation_layout(self) -> ObservationLayout:
         """The policy observation this MDP produces (:func:`locomotion_observation`)."""
         return locomotion_observation(self.gait_clock is not None)
+
+
+#: Where ``"height_scan"`` samples the ground (m, (points, 2) in the trunk's heading frame: x forward, y left):
+#: legged_gym's rough-terrain grid, 17 x 11 points 0.1 m apart over 1.6 x 1.0 m centred on the trunk, x-major.
+HEIGHT_SCAN_OFFSETS: np.ndarray = np.stack(
+    np.meshgrid(np.linspace(-0.8, 0.8, 17), np.linspace(-0.5, 0.5, 11), indexing="ij"), axis=-1).reshape(-1, 2)
+HEIGHT_SCAN_OFFSETS.flags.writeable = False
+#: Entries of ``"height_scan"``.
+HEIGHT_SCAN_SIZE: int = len(HEIGHT_SCAN_OFFSETS)
 
 
 class LocomotionTask(RobotTask):
@@ -256,12 +269,15 @@ class LocomotionTask(RobotTask):
         }
         if self._config.arm_ik_observation:
             commands["arm_ik_action"] = self._arm_ik_action
+        extras = {"terrain_level": lambda physics: np.array([float(self._curriculum.levels[self._env_index])])}
+        if self._config.height_scan:
+            extras["height_scan"] = self._height_scan
         self._task_observables = self._build_task_observables(
             self._policy_observation,
             reward_terms=LOCOMOTION_REWARD_WEIGHTS,
             metrics=TRACKING_METRICS,
             commands=commands,
-            extras={"terrain_level": lambda physics: np.array([float(self._curriculum.levels[self._env_index])])},
+            extras=extras,
             robot_observables=("ee_pos", "ee_quat", "base_lin_vel", "base_height", "foot_contact_force"),
         )
 
@@ -709,6 +725,9 @@ class LocomotionTask(RobotTask):
         angle = 2.0 * np.pi * np.array([task._gait_phase for task in tasks])
         return {"gait_clock": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
 
+    def _height_scan(self, physics: mjcf.Physics) -> np.ndarray:
+        return height_scans([self], LeggedManipulator.read_batch([self._robot], [physics]))[0]
+
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
         robot = LeggedManipulator.read_batch([self._robot], [physics])
         return noisy_policy_observations([self], self._policy_observation_parts_batch([self], robot))[0]
@@ -761,6 +780,8 @@ class LocomotionTask(RobotTask):
             "commands/ee_quat": commands.ee_quat,
             "terrain_level": np.array([[float(task._curriculum.levels[task._env_index])] for task in tasks]),
         }
+        if first._config.height_scan:
+            observations["height_scan"] = height_scans(tasks, robot, yaw=state["yaw"])
         if first._config.arm_ik_observation:
             observations["commands/arm_ik_action"] = np.stack(
                 [task._arm_ik_action(env_physics) for task, env_physics in zip(tasks, physics)])
@@ -792,6 +813,18 @@ def pose_terminations(
     too_low = np.asarray(base_height) < termination.min_base_height
     tilted = np.arccos(np.clip(-np.asarray(projected_gravity)[:, 2], -1.0, 1.0)) > termination.max_tilt
     return too_low, tilted
+
+
+def height_scans(tasks: Sequence["LocomotionTask"], robot: RobotStateBatch, yaw: np.ndarray | None = None) -> np.ndarray:
+    """(N, :data:`HEIGHT_SCAN_SIZE`): each env's trunk height above the ground at :data:`HEIGHT_SCAN_OFFSETS`, the
+    offsets turned by the trunk's yaw (``yaw``: (N,), computed from ``robot`` when not given)."""
+    yaw = yaw_from_rotation(robot.rotation) if yaw is None else yaw
+    cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    forward, left = HEIGHT_SCAN_OFFSETS[:, 0], HEIGHT_SCAN_OFFSETS[:, 1]
+    base = robot.base_position
+    x = base[:, 0:1] + cos * forward - sin * left
+    y = base[:, 1:2] + sin * forward + cos * left
+    return base[:, 2:3] - _ground_heights(tasks, x, y)
 
 
 def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
