@@ -198,9 +198,11 @@ def test_task_reward_terms_on_constructed_state(env):
         # FL and RR land together after 0.3 s in the air; FR is down, RL up: one diagonal pair disagrees
         "feet_in_contact": np.array([True, True, False, True]), "feet_touchdown": np.array([True, False, False, True]),
         "feet_swing_time": np.array([0.3, 0.0, 0.0, 0.3]), "feet_swing_peak": np.array([0.06, 0.0, 0.0, 0.2]),
+        "trunk_ground_contact": False, "leg_ground_contact": True,
     }
     terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.full(19, 0.5), dt=1 / 60)
     assert set(terms) == set(LOCOMOTION_REWARD_WEIGHTS)
+    assert terms["leg_ground_contact"] == 1.0
     assert terms["track_lin_vel"] == pytest.approx(np.exp(-16 * 0.05))
     assert terms["track_yaw_rate"] == pytest.approx(np.exp(-4 * (0.1 - 0.05) ** 2))  # 0.5 * 0.2 heading error
     assert terms["track_heading"] == pytest.approx(np.exp(-16 * 0.04))
@@ -240,7 +242,7 @@ def test_tracking_sharpness_is_configurable():
         "actuated_qvel": np.zeros(19), "foot_forces": np.zeros(4),
         "ee_pos": np.array([0.4, 0.0, 0.2]), "ee_quat": quat_from_euler(np.pi / 2, 0.0, 0.0),
         "feet_in_contact": np.zeros(4, dtype=bool), "feet_touchdown": np.zeros(4, dtype=bool),
-        "feet_swing_time": np.zeros(4), "feet_swing_peak": np.zeros(4),
+        "feet_swing_time": np.zeros(4), "feet_swing_peak": np.zeros(4), "leg_ground_contact": False,
     }
     terms = task._reward_terms(state, action=np.zeros(19), previous_action=np.zeros(19), dt=1 / 60)
     assert terms["track_lin_vel"] == pytest.approx(np.exp(-4 * 0.25))  # not exp(-16 * 0.25)
@@ -421,11 +423,37 @@ def test_fall_terminates_and_timeout_truncates():
     out = env.step(td.set("action", torch.as_tensor(layout.default_action())))["next"]
     assert bool(out["terminated"]) and not bool(out["truncated"])
     assert out["reward_terms", "termination"].item() == 1.0
-    # Standing still for the whole (1 s) episode: truncated, not terminated.
+    # Standing still for the whole (1 s) episode: truncated, not terminated, the feet alone on the ground.
     env.reset()
     td = env.rollout(200, policy=hold_default_pose())
     assert td.shape[0] == 60
     assert bool(td["next", "truncated"][-1]) and not td["next", "terminated"].any()
+    assert not td["next", "reward_terms", "leg_ground_contact"].any()
+
+
+def test_a_leg_on_the_ground_is_the_leg_contact_term_and_does_not_terminate():
+    """``leg_ground_contact``: 1 while a hip, thigh or calf touches the ground (here: the trunk lowered to 0.17 m with
+    the legs folded under it, so the shins lie on the floor), without ending the episode; 0 on the feet alone."""
+    env = wrap_composer_task(LocomotionTask(_config(randomization=RandomizationConfig(enabled=False))), time_limit=5.0)
+    env.set_seed(0)
+    td = env.reset()
+    task: LocomotionTask = env.task
+    folded = layout.DEFAULT_JOINT_POS.copy()
+    folded[list(layout.THIGH_INDICES)] = 0.5
+    folded[list(layout.CALF_INDICES)] = -2.4
+    task.robot.set_joint_positions(env.physics, folded)
+    task.robot.set_pose(env.physics, position=[0.0, 0.0, 0.2], quaternion=[1.0, 0.0, 0.0, 0.0])
+    env.physics.forward()
+    leg_ids = set(env.physics.bind(list(task.robot.leg_geoms)).element_id.tolist())
+    ground_ids = set(env.physics.bind(list(task.terrain.ground_geoms)).element_id.tolist())
+    touching = [(g1, g2) for g1, g2 in env.physics.data.contact.geom.tolist()
+                if (g1 in leg_ids and g2 in ground_ids) or (g2 in leg_ids and g1 in ground_ids)]
+    assert touching  # the set-up does put a leg segment on the floor
+    action = torch.as_tensor(layout.joint_targets_to_action(folded[list(layout.ACTUATED_INDICES)]))
+    out = env.step(td.set("action", action))["next"]
+    assert out["reward_terms", "leg_ground_contact"].item() == 1.0
+    assert not bool(out["terminated"])
+    assert len(task.robot.leg_geoms) == 16  # per leg: hip cylinder, thigh box, two calf cylinders
 
 
 def test_standing_still_survives_full_episode_with_positive_reward():

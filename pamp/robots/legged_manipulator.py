@@ -108,6 +108,12 @@ class LeggedManipulator(composer.Entity):
             geom.condim = config.foot_condim
         trunk_geoms = [g for g in base.geom if g.dclass is not None and g.dclass.dclass == "collision"]
         self._trunk_geoms = tuple(trunk_geoms[:_TRUNK_GEOM_COUNT])
+        # Hip, thigh and calf collision geoms of each leg; the feet are in the calf bodies but have their own class.
+        self._leg_geoms = tuple(
+            geom for leg in layout.LEG_PREFIXES for part in ("hip", "thigh", "calf")
+            for geom in go2.find("body", f"{leg}_{part}").geom
+            if geom.dclass is not None and geom.dclass.dclass == "collision"
+        )
         self._imu_site = go2.find("site", "imu")
         self._ee_site = arm.find("site", layout.EE_SITE_NAME)
 
@@ -211,6 +217,11 @@ class LeggedManipulator(composer.Entity):
     def trunk_geoms(self) -> tuple[mjcf.Element, ...]:
         """Trunk and head collision geoms (ground contact with these terminates)."""
         return self._trunk_geoms
+
+    @property
+    def leg_geoms(self) -> tuple[mjcf.Element, ...]:
+        """Hip, thigh and calf collision geoms of the four legs, not the feet."""
+        return self._leg_geoms
 
     @property
     def foot_geoms(self) -> tuple[mjcf.Element, ...]:

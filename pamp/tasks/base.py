@@ -55,15 +55,23 @@ class ContactPairs:
                    ngeom)
 
     def active_in(self, data: mujoco.MjData) -> bool:
-        """Whether an active contact of ``data`` is one of these pairs (one set lookup per contact).
+        """Whether an active contact of ``data`` is one of these pairs."""
+        return self.any_of(self.active_codes(data, self.ngeom))
 
-        A Python loop over the few contacts of a step (4-12) is ~1.5x faster than numpy's gather, whose
+    def any_of(self, codes: Iterable[int]) -> bool:
+        """Whether one of ``codes`` (:meth:`active_codes` of a step) is one of these pairs."""
+        return not self.codes.isdisjoint(codes)
+
+    @staticmethod
+    def active_codes(data: mujoco.MjData, ngeom: int) -> list[int]:
+        """The pair codes of ``data``'s active contacts, to test against several :class:`ContactPairs` at once.
+
+        A Python list over the few contacts of a step (4-12) is ~1.5x faster than numpy's gather, whose
         per-call overhead dominates at that size.
         """
         if data.ncon == 0:
-            return False
-        codes, ngeom = self.codes, self.ngeom
-        return any(g1 * ngeom + g2 in codes for g1, g2 in data.contact.geom.tolist())
+            return []
+        return [g1 * ngeom + g2 for g1, g2 in data.contact.geom.tolist()]
 
 
 class BatchRow(abc.Mapping):

@@ -65,6 +65,9 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     "gait_schedule": 0.0,
     # Swing-foot clearance (not in the paper): off by default; config_reference_swing_height.toml weights it.
     "swing_height_shortfall": 0.0,
+    # A hip, thigh or calf on the ground (not in the paper): off by default; config_reference_leg_contact.toml
+    # weights it.
+    "leg_ground_contact": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -533,6 +536,8 @@ class LocomotionTask(RobotTask):
         ground = _ground_heights(tasks, robot.base_position[:, 0], robot.base_position[:, 1])
         feet = robot.foot_position
         feet_ground = _ground_heights(tasks, feet[:, :, 0], feet[:, :, 1])
+        contacts = np.array([task._ground_contacts(env_physics) for task, env_physics in zip(tasks, physics)],
+                            dtype=bool).reshape(len(tasks), 2)
         return {
             **robot_state_batch(tasks, robot),
             "yaw": yaw,
@@ -541,6 +546,8 @@ class LocomotionTask(RobotTask):
             "yaw_rate_cmd": np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, headings, yaw)),
             "base_height": robot.base_position[:, 2] - ground,
             "foot_heights": feet[:, :, 2] - feet_ground,
+            "trunk_ground_contact": contacts[:, 0],
+            "leg_ground_contact": contacts[:, 1],
             "robot": robot,
         }
 
@@ -583,6 +590,7 @@ class LocomotionTask(RobotTask):
             if cfg.gait_clock is not None else np.zeros(len(tasks)),
             "swing_height_shortfall": rewards.swing_height_shortfall(state["feet_swing_peak"], state["feet_touchdown"],
                                                                      commands.speed, cfg.feet_swing_height_target),
+            "leg_ground_contact": rewards.leg_ground_contact(state["leg_ground_contact"]),
         }
 
     @staticmethod
@@ -661,29 +669,27 @@ class LocomotionTask(RobotTask):
         return tracking_metrics(LocomotionTask._tracking_batch(state, commands or _CommandBatch.of(tasks)))
 
     def _check_termination(self, physics: mjcf.Physics, state: Mapping[str, np.ndarray]) -> bool:
-        batch = {name: np.asarray(state[name])[None] for name in ("base_height", "projected_gravity")}
-        return bool(self._termination_batch([self], [physics], batch)[0])
+        batch = {name: np.asarray(state[name])[None] for name in ("base_height", "projected_gravity", "trunk_ground_contact")}
+        return bool(self._termination_batch([self], batch)[0])
 
     @staticmethod
-    def _termination_batch(
-        tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], state: Mapping[str, np.ndarray]
-    ) -> np.ndarray:
+    def _termination_batch(tasks: Sequence["LocomotionTask"], state: Mapping[str, np.ndarray]) -> np.ndarray:
         """:meth:`_check_termination` of several envs sharing one config: (N,) bool."""
         too_low, tilted = pose_terminations(tasks[0]._config.termination, state["projected_gravity"], state["base_height"])
-        terminated = too_low | tilted
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            if not terminated[k]:
-                terminated[k] = task._trunk_touches_ground(env_physics)
-        return terminated
+        return too_low | tilted | np.asarray(state["trunk_ground_contact"], dtype=bool)
 
-    def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
+    def _ground_contacts(self, physics: mjcf.Physics) -> tuple[bool, bool]:
+        """(the trunk touches the ground, a leg's hip, thigh or calf does), from one pass over the active contacts."""
         model = physics.model.ptr
         if getattr(self, "_contact_lookup_model", None) is not model:
+            ground = physics.bind(self._terrain.ground_geoms).element_id
             self._trunk_ground_pairs = ContactPairs.between(
-                model.ngeom, physics.bind(self._robot.trunk_geoms).element_id,
-                physics.bind(self._terrain.ground_geoms).element_id)
+                model.ngeom, physics.bind(self._robot.trunk_geoms).element_id, ground)
+            self._leg_ground_pairs = ContactPairs.between(
+                model.ngeom, physics.bind(self._robot.leg_geoms).element_id, ground)
             self._contact_lookup_model = model
-        return self._trunk_ground_pairs.active_in(physics.data.ptr)
+        codes = ContactPairs.active_codes(physics.data.ptr, model.ngeom)
+        return self._trunk_ground_pairs.any_of(codes), self._leg_ground_pairs.any_of(codes)
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
@@ -756,7 +762,7 @@ class LocomotionTask(RobotTask):
         state = cls._state_batch(tasks, physics, commands)
         state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"],
                                               state["foot_heights"]))
-        terminated = cls._termination_batch(tasks, physics, state)
+        terminated = cls._termination_batch(tasks, state)
         action = np.stack([task._last_action for task in tasks])
         previous_action = np.stack([task._previous_action for task in tasks])
         terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
@@ -794,7 +800,7 @@ class LocomotionTask(RobotTask):
 
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
-               "base_height", "foot_heights", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos",
+               "base_height", "foot_heights", "trunk_ground_contact", "leg_ground_contact", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos",
                "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
 _GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "feet_swing_peak", "scheduled_contact")

@@ -155,6 +155,12 @@ def swing_height_shortfall(
     return np.sum(shortfall * touchdown, axis=-1) * _walking(command_speed, threshold)
 
 
+def leg_ground_contact(touching: np.ndarray) -> np.ndarray:
+    """1 where a leg's hip, thigh or calf touches the ground, else 0 (legged_gym's ``collision`` on the thighs and
+    calves, IsaacLab's ``undesired_contacts``): stepping onto a box with the shin instead of the foot."""
+    return np.asarray(touching, dtype=np.float64)
+
+
 def diagonal_contact_mismatch(
     in_contact: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED
 ) -> np.ndarray:
