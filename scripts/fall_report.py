@@ -8,6 +8,10 @@ first episode that ends early:
 * what touched the ground in the 0.5 s before it: the trunk, the arm, a leg's hip, thigh or calf (``leg``), a foot
   against a box side (a foot contact whose normal is within 60 deg of horizontal);
 
+* the commands in the second before it (forward speed, yaw rate, EE position in the trunk frame) and the speed walked,
+  beside the same means over every step of every episode (``commands_at_falls_vs_all_steps``): which commands the
+  falls come with;
+
 and for every swing while walking (command >= 0.3 m/s; a foot off the ground for 3 control steps or more) the peak
 height of the foot sphere's bottom above the ground under it::
 
@@ -48,6 +52,11 @@ from recipes._common import (  # noqa: E402
 
 #: Seconds of contacts kept before a fall.
 HISTORY_S = 0.5
+#: s of commands averaged before each fall.
+COMMAND_HISTORY_S = 1.0
+#: The command entries averaged before each fall and over all steps (name -> what to take from a step).
+COMMAND_COLUMNS = ("speed_command", "abs_yaw_rate_command", "ee_x_command", "abs_ee_y_command", "ee_z_command",
+                   "forward_speed")
 #: |normal z| below this: a foot pressed against a vertical face (cos 60 deg).
 SIDE_CONTACT_NORMAL_Z = 0.5
 #: Commands at least this fast count as walking for the swing heights (m/s).
@@ -103,6 +112,9 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
     swing_walking = np.ones((num_envs, 4), dtype=bool)
     peaks: list[float] = []
     falls: list[dict[str, Any]] = []
+    command_history = [collections.deque(maxlen=round(COMMAND_HISTORY_S / pamp_physics.CONTROL_TIMESTEP))
+                       for _ in range(num_envs)]
+    command_sums, command_steps = np.zeros(len(COMMAND_COLUMNS)), 0
     ended = np.zeros(num_envs, dtype=bool)
     td = env.reset()
     for step in range(round(seconds / pamp_physics.CONTROL_TIMESTEP) + 2):
@@ -112,7 +124,12 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
         gravity = nxt["robot", "projected_gravity"].numpy()
         in_air = nxt["robot", "foot_contact_force"].numpy() < rewards.FOOT_CONTACT_THRESHOLD
         walking = nxt["commands", "lin_vel"].numpy()[:, 0] >= WALKING_SPEED
-        for k in np.flatnonzero(~ended):
+        commands = _command_columns(nxt)
+        alive = np.flatnonzero(~ended)
+        command_sums += commands[alive].sum(axis=0)
+        command_steps += len(alive)
+        for k in alive:
+            command_history[k].append(commands[k])
             physics = composer_envs[k].physics
             history[k].append(classes[k].ground_contacts(physics.data))
             feet = physics.data.geom_xpos[classes[k].foot_ids]
@@ -139,7 +156,8 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
                               "start_tile": list(tasks[k].curriculum_tile),
                               "fall_tile": _fall_tile(tasks[k].terrain, base[0], base[1]),
                               "roll_rad": float(np.arctan2(g[1], -g[2])), "pitch_rad": float(np.arctan2(-g[0], -g[2])),
-                              "touched_in_last_0.5s": dict(touched)})
+                              "touched_in_last_0.5s": dict(touched),
+                              "commands_before": dict(zip(COMMAND_COLUMNS, np.mean(command_history[k], axis=0).tolist()))})
         ended |= nxt["done"].numpy()[:, 0]
         if ended.all():
             break
@@ -160,11 +178,22 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
                                      for fall in falls),
         "nose_down_falls": sum(fall["pitch_rad"] < -abs(fall["roll_rad"]) for fall in falls),
         "falls_touching_before": dict(touched),
+        "commands_at_falls_vs_all_steps": {
+            name: [float(np.mean([fall["commands_before"][name] for fall in falls])) if falls else float("nan"),
+                   float(command_sums[i] / max(command_steps, 1))]
+            for i, name in enumerate(COMMAND_COLUMNS)},
         "swings": len(peaks), "swing_clearance_m": {"median": float(np.median(peaks_array)),
                                                     "p10": float(np.percentile(peaks_array, 10)),
                                                     "p90": float(np.percentile(peaks_array, 90))},
         "fall_records": falls,
     }
+
+
+def _command_columns(step: Any) -> np.ndarray:
+    """(N, len(COMMAND_COLUMNS)) of one step's ``next`` tensordict: the commands and the forward speed walked."""
+    ee = step["commands", "ee_pos"].numpy()
+    return np.column_stack([step["commands", "lin_vel"].numpy()[:, 0], np.abs(step["commands", "yaw_rate"].numpy()[:, 0]),
+                            ee[:, 0], np.abs(ee[:, 1]), ee[:, 2], step["robot", "base_lin_vel"].numpy()[:, 0]])
 
 
 def _fall_tile(terrain: TerrainArena, x: float, y: float) -> list[int] | str:
@@ -200,6 +229,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
           f"in the last {HISTORY_S} s: {report['falls_touching_before']}")
     print(f"  where: off the tile grid {report['falls_off_the_grid']}, on another tile than the start "
           f"{report['falls_on_another_tile']}")
+    print("  commands in the second before a fall / over all steps: " + ", ".join(
+        f"{name} {at_falls:.2f} / {overall:.2f}" for name, (at_falls, overall) in report["commands_at_falls_vs_all_steps"].items()))
     print(f"  {report['swings']} walking swings: foot clearance median {100 * clearance['median']:.1f} cm, "
           f"10th percentile {100 * clearance['p10']:.1f}, 90th {100 * clearance['p90']:.1f}")
     if args.output:

@@ -1383,6 +1383,10 @@ def test_fall_report_classifies_ground_contacts_and_reports_each_fall(smoke_run,
                for record in report["fall_records"])
     assert json.loads((tmp_path / "falls.json").read_text())["falls"] == report["falls"]
     assert report["falls_on_another_tile"] + sum(report["falls_off_the_grid"].values()) <= report["falls"]
+    overall = {name: values[1] for name, values in report["commands_at_falls_vs_all_steps"].items()}
+    assert set(overall) == set(fall_report.COMMAND_COLUMNS)
+    assert 0 <= overall["speed_command"] <= 1.0 and 0.15 <= overall["ee_z_command"] <= 0.4  # the command ranges
+    assert all(set(record["commands_before"]) == set(overall) for record in report["fall_records"])
     # Where a fall happened: a tile of the grid, its flat border, or past the heightfield.
     terrain = LocomotionTask(LocomotionConfig(), render_meshes=False).terrain
     level, column = 3, 5
