@@ -253,6 +253,9 @@ class TaskSection:
     #: Whether a fall moves an env down the terrain curriculum whatever distance it walked (the rule of every run
     #: before session 17); false: legged_gym's rule, the distance alone (``LocomotionConfig.curriculum_falls_demote``).
     curriculum_falls_demote: bool
+    #: Factor on the lin-vel kernel's k on the hardest level of a non-flat tile, from 1 at level 0
+    #: (``LocomotionConfig.rough_lin_vel_sharpness_factor``; 1: one k everywhere, every run before session 18).
+    rough_lin_vel_sharpness_factor: float
     #: Column shares of the training terrain's types (a TOML table of ``pamp.arenas.TERRAIN_TYPES`` names summing to
     #: 1; empty: the paper's mix). Evaluation's rough mix stays the paper's whatever a run trained on.
     terrain_proportions: dict[str, float]
@@ -281,6 +284,7 @@ class TaskSection:
                 self.training_terrain()
             except (TypeError, ValueError) as err:
                 raise ValueError(f"task.terrain_proportions={self.terrain_proportions}: {err}") from None
+        _check_positive("task.rough_lin_vel_sharpness_factor", self.rough_lin_vel_sharpness_factor, "number")
         if not isinstance(self.curriculum_falls_demote, bool):
             raise TypeError(f"task.curriculum_falls_demote must be true or false, got {self.curriculum_falls_demote!r}")
         if not isinstance(self.reward_weight_overrides, dict):
@@ -324,7 +328,8 @@ class TaskSection:
                                 feet_air_time_target=float(self.feet_air_time_target),
                                 feet_swing_height_target=float(self.feet_swing_height_target),
                                 gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0),
-                                curriculum_falls_demote=self.curriculum_falls_demote)
+                                curriculum_falls_demote=self.curriculum_falls_demote,
+                                rough_lin_vel_sharpness_factor=float(self.rough_lin_vel_sharpness_factor))
 
     def training_terrain(self) -> TerrainConfig:
         """The terrain layout trained on: the paper's, with ``terrain_proportions`` if given."""
@@ -632,6 +637,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "task": {"lin_vel_tracking_sharpness": 16.0, "yaw_rate_tracking_sharpness": 4.0, "reward_weight_overrides": {},
              "terrain_proportions": {},  # before session 16: the paper's terrain mix
              "curriculum_falls_demote": True,  # before session 17: a fall always moved the env down
+             "rough_lin_vel_sharpness_factor": 1.0,  # before session 18: one lin-vel kernel on every tile
              "feet_air_time_target": 0.25,  # before session 10 not settable: LocomotionConfig's default then
              "feet_swing_height_target": 0.12,  # before session 16 no such term (its weight was 0)
              "arm_ik_share": 0.0, "arm_ik_share_iterations": [0, 0],  # before session 14: no arm scaffold

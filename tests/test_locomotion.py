@@ -520,3 +520,32 @@ def test_height_scan_is_the_trunk_height_above_ray_cast_ground_in_the_heading_fr
     with pytest.raises(TypeError, match="height_scan=1 must be a bool"):
         LocomotionConfig(height_scan=1)
     _assert_batched_matches_serial(LocomotionConfig(height_scan=True), steps=40)
+
+
+def test_rough_lin_vel_sharpness_factor_softens_the_kernel_by_terrain_level():
+    """``rough_lin_vel_sharpness_factor``: the lin-vel kernel's k runs from the config's at level 0 (and on flat ground)
+    to factor x k at the hardest level; the other kernels, and the default factor 1, leave every env alike."""
+    from tests.test_gait_clock import _assert_batched_matches_serial
+
+    config = LocomotionConfig(rough_lin_vel_sharpness_factor=0.25, tracking_sharpness={"track_lin_vel": 8.0},
+                              max_initial_terrain_level=9)
+    tasks = [LocomotionTask(config, env_index=i, num_envs=20) for i in (0, 9, 14, 17)]  # one column of each type
+    for task in tasks:
+        _env_of(task).reset()
+    flat = LocomotionTask(dataclasses.replace(config, terrain=dataclasses.replace(config.terrain, flat=True)))
+    levels = np.array([task.curriculum_tile[0] for task in tasks])
+    np.testing.assert_allclose(LocomotionTask._tracking_sharpness(tasks)["track_lin_vel"],
+                               8.0 * (1.0 - 0.75 * levels / 9))
+    assert levels.min() < levels.max()  # the envs start on different levels
+    assert set(LocomotionTask._tracking_sharpness(tasks)) == {"track_lin_vel"}  # the other kernels: the paper's
+    assert LocomotionTask._tracking_sharpness([flat])["track_lin_vel"].tolist() == [8.0]
+    default = [LocomotionTask(LocomotionConfig(tracking_sharpness={"track_lin_vel": 8.0}))]
+    assert LocomotionTask._tracking_sharpness(default)["track_lin_vel"] == 8.0
+    with pytest.raises(ValueError, match="rough_lin_vel_sharpness_factor=0.0 must be positive"):
+        LocomotionConfig(rough_lin_vel_sharpness_factor=0.0)
+    _assert_batched_matches_serial(config, steps=30)
+
+
+def _env_of(task: LocomotionTask) -> composer.Environment:
+    return composer.Environment(task, time_limit=1.0, strip_singleton_obs_buffer_dim=True,
+                                random_state=np.random.RandomState(0))

@@ -1411,6 +1411,19 @@ def test_curriculum_falls_demote_reaches_the_training_envs(tmp_path):
         smoke_config(tmp_path, **{"task.curriculum_falls_demote": "no"})
 
 
+def test_rough_lin_vel_sharpness_factor_reaches_the_training_envs_and_bad_values_are_named(tmp_path):
+    """``[task] rough_lin_vel_sharpness_factor`` sets every training env's ``LocomotionConfig``; 1 in the smoke config."""
+    config = smoke_config(tmp_path, **{"task.rough_lin_vel_sharpness_factor": 0.5})
+    env = train_reference.make_train_env(config)
+    try:
+        assert {task.config.rough_lin_vel_sharpness_factor for task in _common.get_tasks(env)} == {0.5}
+    finally:
+        env.close()
+    assert load_config(SMOKE_CONFIG, train_reference.ReferenceTrainConfig).task.rough_lin_vel_sharpness_factor == 1.0
+    with pytest.raises(ValueError, match=r"task\.rough_lin_vel_sharpness_factor=-1\.0 must be a positive number"):
+        smoke_config(tmp_path, **{"task.rough_lin_vel_sharpness_factor": -1.0})
+
+
 def test_terrain_proportions_reach_the_training_envs_and_bad_shares_are_named(tmp_path):
     """``[task.terrain_proportions]`` lays out the training terrain (flat columns included); evaluation keeps the paper's."""
     config = smoke_config(tmp_path, **{"env.terrain": "rough", "env.num_envs": 4,

@@ -16,7 +16,7 @@ import numpy as np
 from dm_control import composer, mjcf
 
 from pamp import physics as pamp_physics
-from pamp.arenas import TerrainArena, TerrainConfig, TerrainCurriculum
+from pamp.arenas import FLAT, TerrainArena, TerrainConfig, TerrainCurriculum
 from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
@@ -142,6 +142,11 @@ class LocomotionConfig:
     #: A softer lin-vel kernel (legged_gym's k = 4) still rewards a policy that is 0.5 m/s off,
     #: where the paper's k = 16 gives exp(-4) ~ 0.02 and almost no gradient towards walking.
     tracking_sharpness: Mapping[str, float] = field(default_factory=lambda: dict(rewards.PAPER_TRACKING_SHARPNESS))
+    #: Factor on the lin-vel kernel's k for an env whose curriculum tile is the hardest level of a non-flat type,
+    #: linearly from 1 at level 0 (flat tiles: 1). Below 1 a robot that walks slower than commanded over rough ground
+    #: loses less reward there, so a fall's price can outweigh the speed (the policies fall most at fast commands:
+    #: scripts/fall_report.py). Evaluation's metrics measure the error against the command as ever. Not in the paper.
+    rough_lin_vel_sharpness_factor: float = 1.0
     #: Swing time (s) above which a touchdown earns the feet-air-time term: legged_gym's 0.5 s is for
     #: ANYmal's ~0.5 m legs; the Go2's ~0.2 m thigh and calf swing in about half that at a trot.
     feet_air_time_target: float = 0.25
@@ -188,6 +193,8 @@ class LocomotionConfig:
         bad = {name: k for name, k in self.tracking_sharpness.items() if not k > 0}
         if bad:
             raise ValueError(f"tracking_sharpness must be positive, got {bad}")
+        if not 0 < self.rough_lin_vel_sharpness_factor < np.inf:
+            raise ValueError(f"rough_lin_vel_sharpness_factor={self.rough_lin_vel_sharpness_factor!r} must be positive")
         if not 0 < self.soft_joint_limit <= 1:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
         if self.gait_clock is not None and not isinstance(self.gait_clock, GaitClockConfig):
@@ -577,7 +584,7 @@ class LocomotionTask(RobotTask):
         limits = [task._soft_joint_limits() for task in tasks]
         lower, upper = np.stack([low for low, _ in limits]), np.stack([high for _, high in limits])
         return {
-            **tracking_terms(LocomotionTask._tracking_batch(state, commands), cfg.tracking_sharpness),
+            **tracking_terms(LocomotionTask._tracking_batch(state, commands), LocomotionTask._tracking_sharpness(tasks)),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
             "thigh_posture": rewards.posture_deadband(qpos[:, _THIGH], *cfg.thigh_posture),
@@ -592,6 +599,18 @@ class LocomotionTask(RobotTask):
                                                                      commands.speed, cfg.feet_swing_height_target),
             "leg_ground_contact": rewards.leg_ground_contact(state["leg_ground_contact"]),
         }
+
+    @staticmethod
+    def _tracking_sharpness(tasks: Sequence["LocomotionTask"]) -> Mapping[str, float | np.ndarray]:
+        """The config's tracking kernels, the lin-vel one (N,) per env under ``rough_lin_vel_sharpness_factor``."""
+        cfg = tasks[0]._config
+        factor = cfg.rough_lin_vel_sharpness_factor
+        if factor == 1.0:
+            return cfg.tracking_sharpness
+        hardest = max(cfg.terrain.num_levels - 1, 1)
+        difficulty = np.array([0.0 if task.terrain_type == FLAT else task.curriculum_tile[0] / hardest for task in tasks])
+        k = cfg.tracking_sharpness.get("track_lin_vel", rewards.PAPER_TRACKING_SHARPNESS["track_lin_vel"])
+        return {**cfg.tracking_sharpness, "track_lin_vel": k * (1.0 + (factor - 1.0) * difficulty)}
 
     @staticmethod
     def _advance_gait_clocks(
@@ -917,11 +936,12 @@ class TrackingBatch:
 
 
 def tracking_terms(
-    tracking: TrackingBatch, sharpness: Mapping[str, float] = rewards.PAPER_TRACKING_SHARPNESS
+    tracking: TrackingBatch, sharpness: Mapping[str, float | np.ndarray] = rewards.PAPER_TRACKING_SHARPNESS
 ) -> dict[str, np.ndarray]:
-    """The five tracking reward terms, (N,) each; kernels missing from ``sharpness`` keep the paper's k."""
+    """The five tracking reward terms, (N,) each; kernels missing from ``sharpness`` keep the paper's k (a kernel's k
+    may be (N,), one per env)."""
 
-    def sharp(term: str) -> float:
+    def sharp(term: str) -> float | np.ndarray:
         return sharpness.get(term, rewards.PAPER_TRACKING_SHARPNESS[term])
 
     return {
