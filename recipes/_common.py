@@ -111,6 +111,8 @@ PRIVILEGED_NORMALIZED_KEY = "privileged_normalized"
 #: actor-critic: the critic only exists during training, so it may see what deployment cannot). The stage-1 env
 #: reports all of them (its ``robot``, ``commands``, ``terrain_level`` and, on request, ``height_scan`` entries); a dot
 #: separates nesting.
+#: The :data:`PRIVILEGED_CRITIC_INPUTS` entry that switches the env's ``LocomotionConfig.height_scan`` on.
+HEIGHT_SCAN_INPUT = "height_scan"
 PRIVILEGED_CRITIC_INPUTS: dict[str, int] = {
     "robot.base_lin_vel": 3,  # what lin-vel tracking pays for, and no proprioceptive entry measures
     "robot.base_ang_vel": 3,
@@ -127,10 +129,8 @@ PRIVILEGED_CRITIC_INPUTS: dict[str, int] = {
     "commands.ee_quat": 4,
     "terrain_level": 1,
     # the trunk's height above 17 x 11 ground points around it; the env reports it only when a critic reads it
-    "height_scan": HEIGHT_SCAN_SIZE,
+    HEIGHT_SCAN_INPUT: HEIGHT_SCAN_SIZE,
 }
-#: The :data:`PRIVILEGED_CRITIC_INPUTS` entry that switches the env's ``LocomotionConfig.height_scan`` on.
-HEIGHT_SCAN_INPUT = "height_scan"
 
 
 def privileged_input_key(name: str) -> str | tuple[str, ...]:

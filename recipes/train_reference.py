@@ -893,8 +893,9 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     The checkpoint must come from this recipe, with the same ``[model]`` settings, and lie outside
     the new run's ``output_dir`` (whose checkpoints would overwrite it); else ValueError naming the
     file and the mismatch. The env's action box is compared once the env exists. Only the
-    :data:`EXPLORATION_STD_SETTINGS` may differ: then the actor's std starts at the new config's
-    initial value (every joint) instead of the source's learned one.
+    :data:`EXPLORATION_STD_SETTINGS` may differ (then the actor's std starts at the new config's
+    initial value, every joint, instead of the source's learned one) and :data:`PRIVILEGED_INPUTS_SETTING`
+    may grow at its end (then the critic's input layer widens).
     """
     path = Path(path)
     checkpoint = load_checkpoint(path)  # checks the format and the observation and action sizes

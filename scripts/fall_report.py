@@ -54,7 +54,7 @@ from recipes._common import (  # noqa: E402
 HISTORY_S = 0.5
 #: s of commands averaged before each fall.
 COMMAND_HISTORY_S = 1.0
-#: The command entries averaged before each fall and over all steps (name -> what to take from a step).
+#: The columns averaged before each fall and over all steps (:func:`_command_columns` reads them from a step).
 COMMAND_COLUMNS = ("speed_command", "abs_yaw_rate_command", "ee_x_command", "abs_ee_y_command", "ee_z_command",
                    "forward_speed")
 #: |normal z| below this: a foot pressed against a vertical face (cos 60 deg).
@@ -66,7 +66,7 @@ MIN_SWING_STEPS = 3
 
 
 class _GeomClasses:
-    """Which geoms of one env are ground, trunk, arm, feet or other robot parts."""
+    """Which geoms of one env are ground, trunk, arm, legs (hip, thigh, calf), feet or other robot parts."""
 
     def __init__(self, task: Any, physics: Any) -> None:
         robot = task.robot
@@ -76,6 +76,7 @@ class _GeomClasses:
         self.foot_radius = np.asarray(feet.size)[:, 0]  # spheres: size[0] is the radius
         self.ground, self.trunk, self.feet = ids(task.terrain.ground_geoms), ids(robot.trunk_geoms), set(self.foot_ids.tolist())
         self.arm = ids(geom for body in robot.arm_bodies for geom in body.find_all("geom"))
+        self.legs = ids(robot.leg_geoms)  # the geoms of the task's leg_ground_contact term
 
     def ground_contacts(self, data: Any) -> list[str]:
         """The kinds of robot-ground contacts active in ``data``."""
@@ -92,8 +93,10 @@ class _GeomClasses:
                 kinds.append("trunk")
             elif other in self.arm:
                 kinds.append("arm")
-            else:
+            elif other in self.legs:
                 kinds.append("leg")
+            else:
+                kinds.append("other")
         return kinds
 
 

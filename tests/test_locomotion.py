@@ -432,8 +432,8 @@ def test_fall_terminates_and_timeout_truncates():
 
 
 def test_a_leg_on_the_ground_is_the_leg_contact_term_and_does_not_terminate():
-    """``leg_ground_contact``: 1 while a hip, thigh or calf touches the ground (here: the trunk lowered to 0.17 m with
-    the legs folded under it, so the shins lie on the floor), without ending the episode; 0 on the feet alone."""
+    """``leg_ground_contact``: 1 while a hip, thigh or calf touches the ground (here: the trunk 0.2 m up with the legs
+    folded under it, kneeling on the shins), without ending the episode; 0 on the feet alone."""
     env = wrap_composer_task(LocomotionTask(_config(randomization=RandomizationConfig(enabled=False))), time_limit=5.0)
     env.set_seed(0)
     td = env.reset()
@@ -511,7 +511,7 @@ def test_height_scan_is_the_trunk_height_above_ray_cast_ground_in_the_heading_fr
     points = base[:2] + HEIGHT_SCAN_OFFSETS @ rotation.T
     expected = base[2] - env.task.terrain.height_at(points[:, 0], points[:, 1])
     np.testing.assert_allclose(scan, expected, atol=1e-12)
-    corners = [0, 10, len(points) - 11, len(points) - 1]  # 0.5-0.9 m from the trunk's centre, clear of the robot
+    corners = [0, 10, len(points) - 11, len(points) - 1]  # ~0.94 m from the trunk's centre, clear of the robot
     np.testing.assert_allclose(scan[corners], base[2] - np.array([_ray_height(physics, *points[k]) for k in corners]),
                                atol=1e-5)
     assert np.ptp(scan) > 0.02  # a hard tile: the ground under the grid is not flat

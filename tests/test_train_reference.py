@@ -1337,7 +1337,10 @@ def test_init_from_adds_privileged_inputs_to_the_critic_only(smoke_run, tmp_path
                               .checkpoint)
     first_scan = scanned["critic"]["module.2.module.0.weight"]
     assert first_scan.shape == (512, 84 + 187)
-    assert torch.equal(first_scan[:, :84], first) and first_scan[:, 84:].abs().max() <= 1 / math.sqrt(84 + 187)
+    assert torch.equal(first_scan[:, :84], first)
+    assert 0 < first_scan[:, 84:].abs().max() <= 1 / math.sqrt(84 + 187)
+    for layer in ("2", "4", "6"):
+        assert torch.equal(scanned["critic"][f"module.2.module.{layer}.weight"], warm["critic"][f"module.2.module.{layer}.weight"])
     assert scanned["critic"]["module.1.module.count"].item() == 32
     assert scanned["critic"]["module.1.module.mean"].shape == (7 + 187,)
     assert scanned["meta"]["init_from"]["critic_privileged_inputs_added"] == ["height_scan"]
@@ -1387,6 +1390,13 @@ def test_fall_report_classifies_ground_contacts_and_reports_each_fall(smoke_run,
     assert set(overall) == set(fall_report.COMMAND_COLUMNS)
     assert 0 <= overall["speed_command"] <= 1.0 and 0.15 <= overall["ee_z_command"] <= 0.4  # the command ranges
     assert all(set(record["commands_before"]) == set(overall) for record in report["fall_records"])
+    for name, (at_falls, _) in report["commands_at_falls_vs_all_steps"].items():
+        values = [record["commands_before"][name] for record in report["fall_records"]]
+        assert (np.isnan(at_falls) and not values) or at_falls == pytest.approx(np.mean(values))
+    step = TensorDict({("commands", "lin_vel"): torch.tensor([[0.5, 0.0]]), ("commands", "yaw_rate"): torch.tensor([[-0.3]]),
+                       ("commands", "ee_pos"): torch.tensor([[0.4, -0.2, 0.25]]),
+                       ("robot", "base_lin_vel"): torch.tensor([[0.45, 0.0, 0.0]])}, batch_size=[1])
+    np.testing.assert_allclose(fall_report._command_columns(step), [[0.5, 0.3, 0.4, 0.2, 0.25, 0.45]], rtol=1e-6)
     # Where a fall happened: a tile of the grid, its flat border, or past the heightfield.
     terrain = LocomotionTask(LocomotionConfig(), render_meshes=False).terrain
     level, column = 3, 5

@@ -110,7 +110,7 @@ class LeggedManipulator(composer.Entity):
         self._trunk_geoms = tuple(trunk_geoms[:_TRUNK_GEOM_COUNT])
         # Hip, thigh and calf collision geoms of each leg; the feet are in the calf bodies but have their own class.
         self._leg_geoms = tuple(
-            geom for leg in layout.LEG_PREFIXES for part in ("hip", "thigh", "calf")
+            geom for leg in layout.LEG_PREFIXES for part in layout.LEG_JOINT_KINDS
             for geom in go2.find("body", f"{leg}_{part}").geom
             if geom.dclass is not None and geom.dclass.dclass == "collision"
         )

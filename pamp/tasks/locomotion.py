@@ -193,7 +193,8 @@ class LocomotionConfig:
         bad = {name: k for name, k in self.tracking_sharpness.items() if not k > 0}
         if bad:
             raise ValueError(f"tracking_sharpness must be positive, got {bad}")
-        if not 0 < self.rough_lin_vel_sharpness_factor < np.inf:
+        factor = self.rough_lin_vel_sharpness_factor
+        if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not 0 < factor < np.inf:
             raise ValueError(f"rough_lin_vel_sharpness_factor={self.rough_lin_vel_sharpness_factor!r} must be positive")
         if not 0 < self.soft_joint_limit <= 1:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
@@ -819,7 +820,8 @@ class LocomotionTask(RobotTask):
 
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
-               "base_height", "foot_heights", "trunk_ground_contact", "leg_ground_contact", "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos",
+               "base_height", "foot_heights", "trunk_ground_contact", "leg_ground_contact",
+               "qpos", "qvel", "qacc", "torque", "actuated_qvel", "foot_forces", "ee_pos",
                "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
 _GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "feet_swing_peak", "scheduled_contact")
@@ -834,7 +836,8 @@ def pose_terminations(
     termination: TerminationConfig, projected_gravity: np.ndarray, base_height: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(too low, tilted): the termination tests on the trunk's pose, (N,) bool each, from (N, 3) projected gravity and
-    (N,) base heights above the ground under the trunk (the third test, a trunk contact, needs the physics)."""
+    (N,) base heights above the ground under the trunk (the third test, a trunk contact, is ``_state_batch``'s
+    ``trunk_ground_contact``)."""
     too_low = np.asarray(base_height) < termination.min_base_height
     tilted = np.arccos(np.clip(-np.asarray(projected_gravity)[:, 2], -1.0, 1.0)) > termination.max_tilt
     return too_low, tilted
