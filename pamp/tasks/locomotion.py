@@ -610,7 +610,7 @@ class LocomotionTask(RobotTask):
             return cfg.tracking_sharpness
         hardest = max(cfg.terrain.num_levels - 1, 1)
         difficulty = np.array([0.0 if task.terrain_type == FLAT else task.curriculum_tile[0] / hardest for task in tasks])
-        k = cfg.tracking_sharpness.get("track_lin_vel", rewards.PAPER_TRACKING_SHARPNESS["track_lin_vel"])
+        k = kernel_sharpness(cfg.tracking_sharpness, "track_lin_vel")
         return {**cfg.tracking_sharpness, "track_lin_vel": k * (1.0 + (factor - 1.0) * difficulty)}
 
     @staticmethod
@@ -938,6 +938,11 @@ class TrackingBatch:
     ee_quat: np.ndarray  # (N, 4)
 
 
+def kernel_sharpness(sharpness: Mapping[str, float | np.ndarray], term: str) -> float | np.ndarray:
+    """The k of tracking term ``term``: ``sharpness``'s entry, else the paper's."""
+    return sharpness.get(term, rewards.PAPER_TRACKING_SHARPNESS[term])
+
+
 def tracking_terms(
     tracking: TrackingBatch, sharpness: Mapping[str, float | np.ndarray] = rewards.PAPER_TRACKING_SHARPNESS
 ) -> dict[str, np.ndarray]:
@@ -945,7 +950,7 @@ def tracking_terms(
     may be (N,), one per env)."""
 
     def sharp(term: str) -> float | np.ndarray:
-        return sharpness.get(term, rewards.PAPER_TRACKING_SHARPNESS[term])
+        return kernel_sharpness(sharpness, term)
 
     return {
         "track_lin_vel": rewards.track_lin_vel(tracking.lin_vel_cmd, tracking.lin_vel, k=sharp("track_lin_vel")),
