@@ -148,10 +148,7 @@ class Learner:
         torch.manual_seed(config.seed)
         observation_size = config.task.locomotion_config(config.env.episode_length).observation_layout.size
         actor, critic, normalizer = make_ppo_models(config.model, observation_size, action_spec)
-        advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
-        if adam == "fused":
-            optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps,
-                                         fused=True)
+        advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic, fused_adam=adam == "fused")
         return cls(config, actor, critic, normalizer, advantage, loss_module, optimizer, minibatch_layout,
                    update_dtype == "bfloat16", compile_policy)
 

@@ -1175,9 +1175,13 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
     )
 
 
-def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
-                  critic: torch.nn.Module) -> tuple[GAE, ClipPPOLoss, torch.optim.Optimizer]:
-    """GAE, ``ClipPPOLoss`` and Adam over ``actor`` and ``critic``, as ``config`` sets them."""
+def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
+                  fused_adam: bool = False) -> tuple[GAE, ClipPPOLoss, torch.optim.Optimizer]:
+    """GAE, ``ClipPPOLoss`` and Adam over ``actor`` and ``critic``, as ``config`` sets them.
+
+    ``fused_adam``: torch's fused CPU Adam kernel (the same update in one kernel; benchmarks only, the recipe's
+    checkpoints hold the default Adam's state).
+    """
     loss_cfg = config.loss
     settings = dict(clip_epsilon=loss_cfg.clip_epsilon, entropy_coeff=loss_cfg.entropy_coeff,
                     critic_coeff=loss_cfg.critic_coeff, loss_critic_type=loss_cfg.loss_critic_type,
@@ -1192,7 +1196,8 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module,
     else:
         advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
         loss_module = RecipeClipPPOLoss(actor, critic, **settings)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps,
+                                 fused=fused_adam)
     return advantage, loss_module, optimizer
 
 

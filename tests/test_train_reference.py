@@ -1141,6 +1141,25 @@ def test_update_logs_the_learning_rates_it_ran_with(tmp_path):
     assert stats["optim/kl_update"] > stats["optim/kl_gaussian"] > 0
 
 
+def test_fused_adam_takes_the_same_update_step(tmp_path):
+    """``make_ppo_loss(fused_adam=True)`` (the benchmark's lever) moves the parameters as the default Adam does."""
+    config = smoke_config(tmp_path)
+    models, data = fresh_models_and_batch(config)
+    stepped = []
+    for fused in (False, True):
+        copies = copy.deepcopy(models)
+        advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, copies.actor, copies.critic,
+                                                                          fused_adam=fused)
+        assert optimizer.defaults["fused"] is fused
+        torch.manual_seed(0)  # the minibatch permutations
+        train_reference.ppo_update(data.clone(), advantage, loss_module, optimizer,
+                                   train_reference.optimized_parameters(optimizer), config)
+        stepped.append(torch.cat([p.detach().flatten() for p in copies.actor.parameters()]))
+    before = torch.cat([p.detach().flatten() for p in models.actor.parameters()])
+    assert not torch.equal(stepped[0], before)
+    torch.testing.assert_close(stepped[1], stepped[0], rtol=1e-4, atol=1e-6)
+
+
 def test_ppo_step_reads_the_kl_from_the_losss_own_forward_pass(tmp_path):
     """The adaptive lr's KL comes from the distribution the loss computed, equal to a separate actor pass's."""
     config = smoke_config(tmp_path, **{"optim.lr_schedule": "adaptive"})
