@@ -15,7 +15,8 @@ The package depends on torch/tensordict/torchrl only (no MuJoCo, dm_control or `
 
 Training-loop pattern (PPO + style reward; see ``docs/partial_amp.md``)::
 
-    env = TransformedEnv(base_env, StateProjection.partial(layout))      # writes amp_state
+    projection = StateProjection.partial(layout)                          # phi(s): 27 entries
+    env = TransformedEnv(base_env, projection)                            # writes amp_state
     reference = ReferenceTransitions.load(path, expected_spec=projection.spec)
     discriminator = AMPDiscriminator(projection.out_size, projection_spec=projection.spec)
     discriminator.fit_normalizer(reference)                               # raw reference data, once

@@ -344,6 +344,16 @@ class PartialAMPLoss(LossModule):
         """The projection spec the discriminator was built for."""
         return self.discriminator.projection_spec
 
+    # The discriminator module sits outside the loss's module tree (convert_to_functional keeps it in __dict__), so its
+    # projection spec would not travel with ``loss.state_dict()``: the loss carries it itself.
+    def get_extra_state(self) -> dict[str, Any]:
+        """Saves the discriminator's projection spec with the loss's parameters."""
+        return self.discriminator.get_extra_state()
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Checks that a loaded loss checkpoint was trained on this discriminator's projection."""
+        self.discriminator.set_extra_state(state)
+
     def fit_normalizer(self, reference: ReferenceTransitions | torch.Tensor, *, refit: bool = False) -> None:
         """:meth:`AMPDiscriminator.fit_normalizer` on this loss's copy of the buffers (valid after ``.to()``)."""
         # After loss.to(device) the loss holds its own buffers; writing through to_module updates those.
@@ -393,16 +403,19 @@ class PartialAMPLoss(LossModule):
 
     # ------------------------------------------------------------------ loss
 
-    @dispatch
+    # No automatic batch size: the four state entries share their shape, so it would take the feature dimension for a
+    # batch dimension; the batch shape is read from the states themselves.
+    @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Discriminator loss terms and diagnostics on a policy batch with a reference minibatch."""
         keys = self.tensor_keys
-        batch_shape = tensordict.batch_size
-        policy_state = self._get_states(tensordict, keys.amp_state)
-        policy_next = self._get_states(tensordict, keys.next_amp_state)
-        reference_state = self._get_states(tensordict, keys.reference_amp_state)
-        reference_next = self._get_states(tensordict, keys.reference_next_amp_state)
+        policy_state, batch_shape = self._get_states(tensordict, keys.amp_state, with_batch_shape=True)
+        policy_next = self._get_states(tensordict, keys.next_amp_state, batch_shape)
+        reference_state = self._get_states(tensordict, keys.reference_amp_state, batch_shape)
+        reference_next = self._get_states(tensordict, keys.reference_next_amp_state, batch_shape)
         num = policy_state.shape[0]
+        if num == 0:
+            raise ValueError(f"PartialAMPLoss: the batch is empty (batch shape {tuple(batch_shape)})")
 
         discriminator = self.discriminator
         with self.discriminator_network_params.to_module(self.discriminator_network, preserve_module_state=False):
@@ -458,7 +471,13 @@ class PartialAMPLoss(LossModule):
             return per_sample.reshape(batch_shape)
         return self._reduce_loss(per_sample)
 
-    def _get_states(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
+    def _get_states(self, tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Size | None = None,
+                    with_batch_shape: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Size]:
+        """The entry at ``key`` flattened to ``(N, state_dim)``, checked against the discriminator and ``batch_shape``.
+
+        Without ``batch_shape`` the tensordict's batch size is the batch shape, or, when it has none (keyword
+        arguments through ``dispatch``), the entry's leading dimensions. ``with_batch_shape`` also returns it.
+        """
         value = tensordict.get(key, None)
         if value is None:
             raise KeyError(
@@ -466,12 +485,24 @@ class PartialAMPLoss(LossModule):
                 f"(keys: {sorted(tensordict.keys(True, True), key=str)}); see set_keys"
             )
         state_dim = self.discriminator.state_dim
-        if value.shape[:-1] != tensordict.batch_size or value.shape[-1] != state_dim:
+        if batch_shape is not None:
+            expected = batch_shape
+        else:
+            expected = tensordict.batch_size if tensordict.batch_dims else value.shape[:-1]
+        if value.ndim == 0 or value.shape[:-1] != expected or value.shape[-1] != state_dim:
             raise ValueError(
                 f"PartialAMPLoss: {unravel_key(key)!r} has shape {tuple(value.shape)}, expected "
-                f"(*{tuple(tensordict.batch_size)}, {state_dim}) for a discriminator with state_dim={state_dim}"
+                f"(*{tuple(expected)}, {state_dim}) for a discriminator with state_dim={state_dim}"
             )
-        return value.reshape(-1, state_dim)
+        dtype = self.discriminator_network_params.get(("module", "normalizer_mean")).dtype  # .to() moves these
+        if value.dtype != dtype:
+            # Composer and other float64 envs: cast once in the env (DoubleToFloat before the projection).
+            raise ValueError(
+                f"PartialAMPLoss: {unravel_key(key)!r} is {value.dtype}, the discriminator {dtype}; cast the "
+                "observations before the projection (e.g. torchrl's DoubleToFloat) or move the loss with .to(dtype)"
+            )
+        flat = value.reshape(-1, state_dim)
+        return (flat, value.shape[:-1]) if with_batch_shape else flat
 
     # ------------------------------------------------------------------ rewards
 
@@ -479,11 +510,11 @@ class PartialAMPLoss(LossModule):
     def style_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``max(0, 1 - 0.25 (D - 1)^2)`` for the policy transitions of ``tensordict``, shape ``(*batch, 1)``."""
         keys = self.tensor_keys
-        state = self._get_states(tensordict, keys.amp_state)
-        next_state = self._get_states(tensordict, keys.next_amp_state)
+        state, batch_shape = self._get_states(tensordict, keys.amp_state, with_batch_shape=True)
+        next_state = self._get_states(tensordict, keys.next_amp_state, batch_shape)
         with self.discriminator_network_params.to_module(self.discriminator_network, preserve_module_state=False):
             d_values = self.discriminator(state, next_state)
-        return least_squares_style_reward(d_values).reshape(*tensordict.batch_size, 1)
+        return least_squares_style_reward(d_values).reshape(*batch_shape, 1)
 
     @torch.no_grad()
     def combine_rewards(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -9,6 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torchrl.data import Composite
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.utils import check_env_specs
 from torchrl.objectives import ClipPPOLoss
@@ -201,6 +202,22 @@ def test_reward_split_on_the_stage1_env_adds_up_to_its_reward():
 def test_reward_split_refuses_bad_objectives(objectives, match):
     with pytest.raises(ValueError, match=match):
         RewardSplit(objectives)
+
+
+def test_reward_split_names_bad_shapes_missing_terms_and_a_missing_env():
+    split = RewardSplit({"rest": None, "arm": {("reward_terms", "ee"): 2.0}})
+    data = TensorDict({"reward": torch.ones(4, 1), "reward_terms": {"ee": torch.full((4, 1), 0.25)}}, [4])
+    torch.testing.assert_close(split.split(data), torch.tensor([[0.5, 0.5]] * 4))
+    flat_term = data.clone()
+    flat_term.set(("reward_terms", "ee"), torch.zeros(4))
+    with pytest.raises(ValueError, match=r"term \('reward_terms', 'ee'\) has shape \(4,\), the reward \(4, 1\)"):
+        split.split(flat_term)
+    with pytest.raises(ValueError, match=r"'reward' has shape \(4,\)"):
+        split.split(TensorDict({"reward": torch.ones(4), "reward_terms": {"ee": torch.ones(4)}}, [4]))
+    with pytest.raises(KeyError, match=r"no entry \('reward_terms', 'ee'\)"):
+        split.split(data.exclude(("reward_terms", "ee")))
+    with pytest.raises(RuntimeError, match="append the transform to a TransformedEnv"):
+        split.transform_observation_spec(Composite())
 
 
 def test_advantage_mixing_refuses_bad_input():

@@ -402,6 +402,52 @@ def test_mismatched_shapes_and_missing_reference_keys_are_named(tiny):
         loss.combine_rewards(no_reward)
 
 
+def test_float64_states_and_an_empty_batch_are_refused_by_name(tiny):
+    normalizer_data, batch = tiny
+    loss = PartialAMPLoss(tanh_discriminator(normalizer_data))
+    double = batch.clone()
+    double.set("amp_state", batch["amp_state"].double())
+    with pytest.raises(ValueError, match=r"'amp_state' is torch.float64, the discriminator torch.float32.*DoubleToFloat"):
+        loss(double)
+    double.set(("next", "reward"), torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="'amp_state' is torch.float64"):
+        loss.combine_rewards(double)
+    with pytest.raises(ValueError, match=r"the batch is empty \(batch shape \(0,\)\)"):
+        loss(batch[:0])
+    # A loss moved to float64 takes float64 states (the dtype is its parameters', not the module's).
+    loss64 = PartialAMPLoss(tanh_discriminator(normalizer_data)).to(torch.float64)
+    out = loss64(batch.apply(lambda x: x.double()))
+    assert out["loss_discriminator"].dtype == torch.float64
+
+
+def test_keyword_call_gives_the_tensordict_calls_losses(tiny):
+    """``dispatch``: the four states as keyword arguments, the loss entries back in ``out_keys`` order."""
+    normalizer_data, batch = tiny
+    loss = PartialAMPLoss(tanh_discriminator(normalizer_data), reduction="none")
+    from_tensordict = loss(batch)
+    from_keywords = loss(amp_state=batch["amp_state"], next_amp_state=batch["next", "amp_state"],
+                         reference_amp_state=batch["reference", "amp_state"],
+                         reference_next_amp_state=batch["reference", "next", "amp_state"])
+    assert len(from_keywords) == len(loss.out_keys)
+    for key, value in zip(loss.out_keys, from_keywords):
+        torch.testing.assert_close(value, from_tensordict[key], rtol=0, atol=0)
+    assert from_keywords[0].shape == (3,)
+
+
+def test_the_losss_state_dict_keeps_the_projection_spec(tiny):
+    """The discriminator lives outside the loss's module tree; ``loss.state_dict()`` still carries its spec."""
+    normalizer_data, _ = tiny
+    spec = {"keys": [["obs"]], "indices": [[0, 2]], "entry_names": None, "out_size": 2}
+    trained = PartialAMPLoss(fitted_discriminator(normalizer_data, hidden_sizes=(4,), projection_spec=spec))
+    restored = PartialAMPLoss(AMPDiscriminator(2, hidden_sizes=(4,)))
+    restored.load_state_dict(trained.state_dict())
+    assert restored.projection_spec == spec
+    assert bool(restored.discriminator_network_params["module", "normalizer_fitted"])
+    other = PartialAMPLoss(AMPDiscriminator(2, hidden_sizes=(4,), projection_spec={**spec, "indices": [[0, 1]]}))
+    with pytest.raises(ValueError, match="projection spec mismatch"):
+        other.load_state_dict(trained.state_dict())
+
+
 # ---------------------------------------------------------------------- learning
 
 

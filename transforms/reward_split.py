@@ -86,14 +86,40 @@ class RewardSplit(Transform):
 
     def split(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The columns ``[..., num_objectives]`` of ``tensordict``'s reward (which holds the terms beside it)."""
-        reward = tensordict.get(self.reward_key)
-        columns = {
-            name: sum(coefficient * tensordict.get(key) for key, coefficient in terms.items())
-            for name, terms in self._objectives.items() if terms is not None
-        }
+        reward = self._entry(tensordict, self.reward_key)
+        if reward.ndim == 0 or reward.shape[-1] != 1:
+            raise ValueError(f"RewardSplit: the reward {self.reward_key!r} has shape {tuple(reward.shape)}, expected "
+                             "a trailing dimension of 1")
+        columns = {}
+        for name, terms in self._objectives.items():
+            if terms is None:
+                continue
+            column = torch.zeros_like(reward)
+            for key, coefficient in terms.items():
+                term = self._entry(tensordict, key)
+                if term.shape != reward.shape:  # (B,) against (B, 1) would broadcast to (B, B)
+                    raise ValueError(f"RewardSplit: objective {name!r}, term {key!r} has shape {tuple(term.shape)}, "
+                                     f"the reward {tuple(reward.shape)}")
+                column = column + coefficient * term
+            columns[name] = column
         for name in (name for name, terms in self._objectives.items() if terms is None):
             columns[name] = reward - sum(columns.values())
         return torch.cat([columns[name].to(reward.dtype) for name in self._objectives], dim=-1)
+
+    @staticmethod
+    def _entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"RewardSplit: the tensordict has no entry {key!r} "
+                           f"(keys: {sorted(tensordict.keys(True, True), key=str)})")
+        return value
+
+    def _reward_spec(self):
+        """The parent env's spec of the reward (the split's shape, dtype and device follow it)."""
+        if self.parent is None:
+            raise RuntimeError(f"RewardSplit: {self.out_key!r}'s spec comes from the env's reward spec; append the "
+                               "transform to a TransformedEnv first (on collected data call it directly)")
+        return self.parent.full_reward_spec[self.reward_key]
 
     def _call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict.set(self.out_key, self.split(tensordict))
@@ -106,14 +132,14 @@ class RewardSplit(Transform):
         return self._call(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        reward_spec = self.parent.full_reward_spec[self.reward_key]
+        reward_spec = self._reward_spec()
         zeros = torch.zeros((*tensordict_reset.batch_size, len(self._objectives)), dtype=reward_spec.dtype,
                             device=tensordict_reset.device)
         return tensordict_reset.set(self.out_key, zeros)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         """Adds the ``[*batch, num_objectives]`` split, with the reward's dtype and device."""
-        reward_spec = self.parent.full_reward_spec[self.reward_key]
+        reward_spec = self._reward_spec()
         observation_spec[self.out_key] = Unbounded(
             shape=(*reward_spec.shape[:-1], len(self._objectives)), dtype=reward_spec.dtype, device=reward_spec.device
         )
