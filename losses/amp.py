@@ -107,7 +107,11 @@ class AMPDiscriminator(nn.Module):
 
     @torch.no_grad()
     def fit_normalizer(self, reference: ReferenceTransitions | torch.Tensor, *, refit: bool = False) -> None:
-        """Sets the normaliser mean/std from *raw* reference states (a ReferenceTransitions or ``(N, state_dim)``)."""
+        """Sets the normaliser mean/std from *raw* reference states (a ReferenceTransitions or ``(N, state_dim)``).
+
+        A :class:`ReferenceTransitions` is read whole (:meth:`ReferenceTransitions.all_states`), memory-mapped data
+        included: for a data set larger than memory pass a random subset as a tensor instead.
+        """
         if bool(self.normalizer_fitted) and not refit:
             raise RuntimeError(
                 "the normaliser is already fitted; it is fitted once on raw reference data "
