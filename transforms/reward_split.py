@@ -90,18 +90,10 @@ class RewardSplit(Transform):
         if reward.ndim == 0 or reward.shape[-1] != 1:
             raise ValueError(f"RewardSplit: the reward {self.reward_key!r} has shape {tuple(reward.shape)}, expected "
                              "a trailing dimension of 1")
-        columns = {}
-        for name, terms in self._objectives.items():
-            if terms is None:
-                continue
-            column = torch.zeros_like(reward)
-            for key, coefficient in terms.items():
-                term = self._entry(tensordict, key)
-                if term.shape != reward.shape:  # (B,) against (B, 1) would broadcast to (B, B)
-                    raise ValueError(f"RewardSplit: objective {name!r}, term {key!r} has shape {tuple(term.shape)}, "
-                                     f"the reward {tuple(reward.shape)}")
-                column = column + coefficient * term
-            columns[name] = column
+        columns = {
+            name: sum(coefficient * self._term(tensordict, key, name, reward.shape) for key, coefficient in terms.items())
+            for name, terms in self._objectives.items() if terms is not None
+        }
         for name in (name for name, terms in self._objectives.items() if terms is None):
             columns[name] = reward - sum(columns.values())
         return torch.cat([columns[name].to(reward.dtype) for name in self._objectives], dim=-1)
@@ -113,6 +105,14 @@ class RewardSplit(Transform):
             raise KeyError(f"RewardSplit: the tensordict has no entry {key!r} "
                            f"(keys: {sorted(tensordict.keys(True, True), key=str)})")
         return value
+
+    @classmethod
+    def _term(cls, tensordict: TensorDictBase, key: NestedKey, objective: str, reward_shape: torch.Size) -> torch.Tensor:
+        term = cls._entry(tensordict, key)
+        if term.shape != reward_shape:  # (B,) against (B, 1) would broadcast to (B, B)
+            raise ValueError(f"RewardSplit: objective {objective!r}, term {key!r} has shape {tuple(term.shape)}, "
+                             f"the reward {tuple(reward_shape)}")
+        return term
 
     def _reward_spec(self):
         """The parent env's spec of the reward (the split's shape, dtype and device follow it)."""
