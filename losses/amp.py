@@ -413,7 +413,8 @@ class PartialAMPLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Discriminator loss terms and diagnostics on a policy batch with a reference minibatch."""
         keys = self.tensor_keys
-        policy_state, batch_shape = self._get_states(tensordict, keys.amp_state, with_batch_shape=True)
+        batch_shape = self._batch_shape(tensordict)
+        policy_state = self._get_states(tensordict, keys.amp_state, batch_shape)
         policy_next = self._get_states(tensordict, keys.next_amp_state, batch_shape)
         reference_state = self._get_states(tensordict, keys.reference_amp_state, batch_shape)
         reference_next = self._get_states(tensordict, keys.reference_next_amp_state, batch_shape)
@@ -475,28 +476,31 @@ class PartialAMPLoss(LossModule):
             return per_sample.reshape(batch_shape)
         return self._reduce_loss(per_sample)
 
-    def _get_states(self, tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Size | None = None,
-                    with_batch_shape: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Size]:
-        """The entry at ``key`` flattened to ``(N, state_dim)``, checked against the discriminator and ``batch_shape``.
+    def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
+        """The tensordict's batch size, or, when it has none (keyword arguments through ``dispatch``), the leading
+        dimensions of its policy state."""
+        if tensordict.batch_dims:
+            return tensordict.batch_size
+        return self._entry(tensordict, self.tensor_keys.amp_state).shape[:-1]
 
-        Without ``batch_shape`` the tensordict's batch size is the batch shape, or, when it has none (keyword
-        arguments through ``dispatch``), the entry's leading dimensions. ``with_batch_shape`` also returns it.
-        """
+    @staticmethod
+    def _entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None:
             raise KeyError(
                 f"PartialAMPLoss: the input tensordict has no entry {unravel_key(key)!r} "
                 f"(keys: {sorted(tensordict.keys(True, True), key=str)}); see set_keys"
             )
+        return value
+
+    def _get_states(self, tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Size) -> torch.Tensor:
+        """The entry at ``key`` flattened to ``(N, state_dim)``, checked against the discriminator and ``batch_shape``."""
+        value = self._entry(tensordict, key)
         state_dim = self.discriminator.state_dim
-        if batch_shape is not None:
-            expected = batch_shape
-        else:
-            expected = tensordict.batch_size if tensordict.batch_dims else value.shape[:-1]
-        if value.ndim == 0 or value.shape[:-1] != expected or value.shape[-1] != state_dim:
+        if value.ndim == 0 or value.shape[:-1] != batch_shape or value.shape[-1] != state_dim:
             raise ValueError(
                 f"PartialAMPLoss: {unravel_key(key)!r} has shape {tuple(value.shape)}, expected "
-                f"(*{tuple(expected)}, {state_dim}) for a discriminator with state_dim={state_dim}"
+                f"(*{tuple(batch_shape)}, {state_dim}) for a discriminator with state_dim={state_dim}"
             )
         dtype = self.discriminator_network_params.get(("module", "normalizer_mean")).dtype  # .to() moves these
         if value.dtype != dtype:
@@ -505,8 +509,7 @@ class PartialAMPLoss(LossModule):
                 f"PartialAMPLoss: {unravel_key(key)!r} is {value.dtype}, the discriminator {dtype}; cast the "
                 "observations before the projection (e.g. torchrl's DoubleToFloat) or move the loss with .to(dtype)"
             )
-        flat = value.reshape(-1, state_dim)
-        return (flat, value.shape[:-1]) if with_batch_shape else flat
+        return value.reshape(-1, state_dim)
 
     # ------------------------------------------------------------------ rewards
 
@@ -514,7 +517,8 @@ class PartialAMPLoss(LossModule):
     def style_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``max(0, 1 - 0.25 (D - 1)^2)`` for the policy transitions of ``tensordict``, shape ``(*batch, 1)``."""
         keys = self.tensor_keys
-        state, batch_shape = self._get_states(tensordict, keys.amp_state, with_batch_shape=True)
+        batch_shape = self._batch_shape(tensordict)
+        state = self._get_states(tensordict, keys.amp_state, batch_shape)
         next_state = self._get_states(tensordict, keys.next_amp_state, batch_shape)
         with self.discriminator_network_params.to_module(self.discriminator_network, preserve_module_state=False):
             d_values = self.discriminator(state, next_state)
