@@ -1006,14 +1006,19 @@ def proportion_ci95(outcomes: Sequence[bool] | np.ndarray) -> dict[str, Any]:
     return summary
 
 
-def mean_ci95(values: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:
+def mean_ci95(values: Sequence[float] | np.ndarray, *, allow_undefined: bool = False) -> dict[str, float | int | None]:
     """Mean, 95 % confidence half-width (normal approximation: 1.96 standard errors) and count.
 
-    Non-finite values (e.g. an undefined correlation) are left out and not counted; ``mean`` is
-    None without values and ``ci95`` None with fewer than two.
+    With ``allow_undefined`` non-finite values (e.g. an undefined correlation) are left out and not
+    counted; without it they raise ValueError. ``mean`` is None without values and ``ci95`` None with
+    fewer than two.
     """
     array = np.asarray(values, dtype=np.float64)
-    array = array[np.isfinite(array)]
+    undefined = ~np.isfinite(array)
+    if undefined.any() and not allow_undefined:
+        raise ValueError(f"{int(undefined.sum())} of {array.size} values are not finite (at {np.flatnonzero(undefined)[:10].tolist()}"
+                         f"{' ...' if undefined.sum() > 10 else ''}); pass allow_undefined=True where that is expected")
+    array = array[~undefined]
     if array.size == 0:
         return {"mean": None, "ci95": None, "n": 0}
     half_width = 1.96 * float(array.std(ddof=1)) / math.sqrt(array.size) if array.size > 1 else None

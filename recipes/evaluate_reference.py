@@ -25,18 +25,29 @@ mean / 95 % confidence half-width / count over episodes:
 * ``ee_error_by_reach``: the EE position error (pooled over the settled steps, as above, after EE command
   changes) in bins of the commanded forward reach (split at ``EE_REACH_BIN_EDGES``): whether the arm misses the
   near commands, which need a folded arm, or all of them;
+* ``settled``: the linear-velocity and EE position errors over the settled steps only (``SPEED_SETTLE_STEPS``
+  past the episode start and every command resampling), per-episode means as above: the tracking once the
+  robot has answered a new command, without the spawn drop and the accelerations after each change;
 * gait (needs ``("robot", "foot_contact_force")`` in the env output): per-foot duty factor (share
-  of steps with a net foot contact force above ``--contact-threshold``) and the diagonal-pair phase relation:
-  Pearson correlation of the FL and RR contact signals, of FR and RL, and of the two diagonal
-  pairs' contact counts (a trot gives +1, +1 and -1); and the lateral pairs' correlations, FL with RL
-  and FR with RR (a pace, which moves the legs of one side together, gives +1 and +1).
+  of steps with a net foot contact force above ``--contact-threshold``); Pearson correlations of the contact
+  signals of the diagonal pairs (FL with RR, FR with RL), of the lateral pairs (FL with RL, FR with RR) and of
+  the two diagonal pairs' contact counts; and each pair's relative phase (``phase/...``, :func:`relative_phases`):
+  where in the stride of one foot the other touches down, 0 for feet that move together and 0.5 for feet in
+  antiphase, with its regularity (``phase_regularity/...``, 1 for a constant phase). A trot has diagonal phases
+  0 and lateral and front phases 0.5; a pace lateral phases 0; a bound a front phase 0. ``gait_walking`` holds
+  the same over the settled steps of commands >= ``WALKING_GAIT_SPEED`` (the whole-episode figures mix in the
+  standing, when all feet are down).
 
-On the rough mix each env starts on a curriculum level drawn uniformly from all of them, and every
-round of episodes starts from the same levels (the envs are reset before the draw is restored, so the
-curriculum update that a reset makes for an unfinished episode cannot move them). The JSON lists how
-many episodes ran on each level, with the survival rate per level (``survival_by_level``) and per
-terrain type (``survival_by_terrain_type``: ``LocomotionTask.terrain_type``, the tile type of each env's
-curriculum column), so that a low rough-mix survival shows where the robot falls.
+On the rough mix every round of ``--num-envs`` episodes places the envs on new tiles (curriculum level and
+column) of a stratified schedule (:func:`tile_schedule`, seeded by ``--seed``): the episodes cycle through
+every tile of the grid in shuffled orders, so each tile is visited ``episodes / tiles`` times give or take one,
+the terrain types in their column proportions and the levels uniformly. (Until session 20 every round replayed
+the first round's tiles, so 512 episodes of 64 envs were 8 visits to 64 tiles, and the Wilson interval treated
+them as independent; figures before then are not comparable.) The JSON lists how many episodes ran on each
+level, the number of distinct tiles, the survival rate per level (``survival_by_level``) and per terrain type
+(``survival_by_terrain_type``: ``LocomotionTask.terrain_type``, the tile type of the env's column), so that a
+low rough-mix survival shows where the robot falls. ``--episodes`` must be a multiple of ``--num-envs``: a
+partial last round would drop the envs of the last columns.
 """
 
 from __future__ import annotations
@@ -93,6 +104,16 @@ DIAGONAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.
 #: Lateral leg pairs (one side each), which a pace moves together.
 LATERAL_PAIRS = ((robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("RL")),
                  (robot_layout.FOOT_NAMES.index("FR"), robot_layout.FOOT_NAMES.index("RR")))
+#: The front pair, which a bound moves together.
+FRONT_PAIR = (robot_layout.FOOT_NAMES.index("FL"), robot_layout.FOOT_NAMES.index("FR"))
+#: Pairs whose relative phase the gait report gives (:func:`relative_phases`).
+PHASE_PAIRS = (*DIAGONAL_PAIRS, *LATERAL_PAIRS, FRONT_PAIR)
+#: Name prefixes of the per-episode gait statistics (:func:`gait_statistics`).
+GAIT_PREFIXES = ("duty_factor/", "correlation/", "phase/", "phase_regularity/")
+#: Tracking metrics also reported over the settled steps (``settled``).
+SETTLED_METRICS = ("lin_vel_error", "ee_pos_error")
+#: Command entries whose changes mark a resampling (they are drawn together; ``settled`` starts after each).
+RESAMPLED_COMMAND_KEYS = (SPEED_COMMAND_KEY, EE_COMMAND_KEY)
 
 
 def _correlation(a: np.ndarray, b: np.ndarray) -> float:
@@ -103,19 +124,67 @@ def _correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
-def gait_statistics(contact: np.ndarray) -> dict[str, float]:
-    """Duty factor of each foot and diagonal-pair correlations of one episode's ``(T, 4)`` boolean contacts."""
+def _checked_contact(contact: np.ndarray, steps: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``contact`` as a ``(T, 4)`` bool array and ``steps`` as a ``(T,)`` bool mask (all steps when None)."""
     contact = np.asarray(contact)
     if contact.ndim != 2 or contact.shape[1] != len(robot_layout.FOOT_NAMES) or contact.dtype != np.bool_:
         raise ValueError(f"contact must be a (T, {len(robot_layout.FOOT_NAMES)}) bool array, got "
                          f"{contact.dtype} {contact.shape}")
-    signal = contact.astype(np.float64)
-    stats = {f"duty_factor/{foot}": float(signal[:, i].mean()) for i, foot in enumerate(robot_layout.FOOT_NAMES)}
+    steps = np.ones(contact.shape[0], dtype=bool) if steps is None else np.asarray(steps)
+    if steps.shape != contact.shape[:1] or steps.dtype != np.bool_:
+        raise ValueError(f"steps must be a ({contact.shape[0]},) bool mask, got {steps.dtype} {steps.shape}")
+    return contact, steps
+
+
+def gait_statistics(contact: np.ndarray, steps: np.ndarray | None = None) -> dict[str, float]:
+    """Duty factors, contact correlations and relative phases of one episode's ``(T, 4)`` boolean contacts, over the
+    ``steps`` (a ``(T,)`` bool mask; all steps when None)."""
+    contact, steps = _checked_contact(contact, steps)
+    signal = contact[steps].astype(np.float64)
+    stats = {f"duty_factor/{foot}": float(signal[:, i].mean()) if len(signal) else float("nan")
+             for i, foot in enumerate(robot_layout.FOOT_NAMES)}
     names = robot_layout.FOOT_NAMES
     for i, j in (*DIAGONAL_PAIRS, *LATERAL_PAIRS):
         stats[f"correlation/{names[i]}_{names[j]}"] = _correlation(signal[:, i], signal[:, j])
     (a, b), (c, d) = DIAGONAL_PAIRS
     stats["correlation/diagonal_pairs"] = _correlation(signal[:, a] + signal[:, b], signal[:, c] + signal[:, d])
+    stats.update(relative_phases(contact, steps))
+    return stats
+
+
+def relative_phases(contact: np.ndarray, steps: np.ndarray | None = None) -> dict[str, float]:
+    """Relative phase of each :data:`PHASE_PAIRS` pair (A, B) in one episode's ``(T, 4)`` boolean contacts.
+
+    Every touchdown of A inside a stride of B (from one touchdown of B to the next, all its steps within ``steps``)
+    gives the share of that stride elapsed, an angle on the circle. ``phase/A_B`` is the distance of their circular
+    mean from 0, in [0, 0.5]: 0 for feet that touch down together, 0.5 for feet in antiphase. ``phase_regularity/A_B``
+    is the mean's resultant length: 1 when every touchdown keeps the same phase, near 0 when the phase wanders. Both
+    are NaN without a qualifying touchdown (e.g. standing). Unlike the contact correlations, neither depends on the
+    duty factor, and a small lag lowers the regularity only a little.
+    """
+    contact, steps = _checked_contact(contact, steps)
+    # A stretch of consecutive valid steps keeps one id: a stride counts only when it lies inside one stretch.
+    stretch = np.cumsum(~steps)
+    touchdowns = [np.flatnonzero(contact[1:, foot] & ~contact[:-1, foot]) + 1 for foot in range(contact.shape[1])]
+    names = robot_layout.FOOT_NAMES
+    stats = {}
+    for i, j in PHASE_PAIRS:
+        first, second = touchdowns[i], touchdowns[j]
+        phase = np.empty(0)
+        if first.size and second.size >= 2:
+            stride = np.searchsorted(second, first, side="right") - 1  # B's stride that each A touchdown lies in
+            inside = (stride >= 0) & (stride < second.size - 1)
+            start, end, touchdown = second[stride[inside]], second[stride[inside] + 1], first[inside]
+            valid = steps[start] & steps[end] & (stretch[start] == stretch[end])
+            phase = (touchdown - start)[valid] / (end - start)[valid]
+        key = f"{names[i]}_{names[j]}"
+        if phase.size == 0:
+            stats[f"phase/{key}"] = stats[f"phase_regularity/{key}"] = float("nan")
+            continue
+        resultant = np.exp(2j * np.pi * phase).mean()
+        mean_phase = (np.angle(resultant) / (2 * np.pi)) % 1.0
+        stats[f"phase/{key}"] = float(min(mean_phase, 1.0 - mean_phase))
+        stats[f"phase_regularity/{key}"] = float(abs(resultant))
     return stats
 
 
@@ -135,6 +204,7 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
     levels = rollout["terrain_level"].squeeze(-1).cpu().numpy()
     speed_command, speed = (nxt[key][..., 0].cpu().numpy() for key in (SPEED_COMMAND_KEY, SPEED_KEY))
     forces = nxt[FOOT_CONTACT_KEY].cpu().numpy() if contact_threshold is not None else None
+    resampled = np.concatenate([nxt[key].cpu().numpy() for key in RESAMPLED_COMMAND_KEYS], axis=-1)
     records = []
     for env_index in range(done.shape[0]):
         finished = np.flatnonzero(done[env_index])
@@ -148,6 +218,9 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
         if terrain_types is not None:
             record["terrain_type"] = terrain_types[env_index]
         record.update({name: float(values[env_index, :length].mean()) for name, values in metrics.items()})
+        settled = settled_steps(resampled[env_index, :length])
+        record.update({f"settled/{name}": float(metrics[name][env_index, :length][settled].mean()) if settled.any()
+                       else float("nan") for name in SETTLED_METRICS})
         record.update({f"ee_command_correlation/{axis}": _correlation(ee_command[env_index, :length, i],
                                                                       ee_reached[env_index, :length, i])
                        for i, axis in enumerate("xyz")})
@@ -156,7 +229,7 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
             episode_gait = gait_statistics(contact)
             record.update(episode_gait)
             walking = walking_steps(speed_command[env_index, :length])
-            walking_gait = gait_statistics(contact[walking]) if walking.sum() >= WALKING_GAIT_MIN_STEPS else {
+            walking_gait = gait_statistics(contact, walking) if walking.sum() >= WALKING_GAIT_MIN_STEPS else {
                 key: float("nan") for key in episode_gait}
             record.update({f"walking/{key}": value for key, value in walking_gait.items()})
         record["speed_bins"] = speed_bin_sums(speed_command[env_index, :length], speed[env_index, :length])
@@ -271,13 +344,17 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
     }
     for name in TRACKING_METRICS:
         summary[name] = mean_ci95([r[name] for r in records])
-    summary["ee_command_correlation"] = {axis: mean_ci95([r[f"ee_command_correlation/{axis}"] for r in records])
-                                         for axis in "xyz"}
+    # n counts the episodes with a settled step (a fall within a second of the start has none).
+    summary["settled"] = {name: mean_ci95([r[f"settled/{name}"] for r in records], allow_undefined=True)
+                          for name in SETTLED_METRICS}
+    summary["ee_command_correlation"] = {
+        axis: mean_ci95([r[f"ee_command_correlation/{axis}"] for r in records], allow_undefined=True) for axis in "xyz"}
     if gait_available:
-        gait_keys = sorted(k for k in records[0] if k.startswith(("duty_factor/", "correlation/")))
-        summary["gait"] = {key: mean_ci95([r[key] for r in records]) for key in gait_keys}
+        gait_keys = sorted(k for k in records[0] if k.startswith(GAIT_PREFIXES))
+        summary["gait"] = {key: mean_ci95([r[key] for r in records], allow_undefined=True) for key in gait_keys}
         # The same over the walking steps only (commands >= WALKING_GAIT_SPEED); n counts the episodes with 1 s of them.
-        summary["gait_walking"] = {key: mean_ci95([r[f"walking/{key}"] for r in records]) for key in gait_keys}
+        summary["gait_walking"] = {key: mean_ci95([r[f"walking/{key}"] for r in records], allow_undefined=True)
+                                   for key in gait_keys}
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
     summary["speed_by_command"] = _speed_by_command(records)
@@ -299,6 +376,26 @@ def _survival_by(records: Sequence[dict[str, Any]], key: str) -> dict[str, dict[
     for record in records:
         groups.setdefault(record[key], []).append(record["survived"])
     return {str(value): proportion_ci95(groups[value]) for value in sorted(groups)}
+
+
+def tile_schedule(num_levels: int, num_columns: int, rounds: int, num_envs: int, seed: int) -> np.ndarray:
+    """``(rounds, num_envs, 2)`` (level, column) of every evaluation episode on the rough mix: shuffled passes over all
+    ``num_levels x num_columns`` tiles, one after the other, so that every tile is visited as often as any other
+    give or take one (terrain types in their column proportions, levels uniformly)."""
+    for name, value in (("num_levels", num_levels), ("num_columns", num_columns), ("rounds", rounds),
+                        ("num_envs", num_envs)):
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    tiles, episodes = num_levels * num_columns, rounds * num_envs
+    rng = np.random.default_rng(seed)
+    order = np.concatenate([rng.permutation(tiles) for _ in range(-(-episodes // tiles))])[:episodes]
+    return np.stack([order // num_columns, order % num_columns], axis=-1).reshape(rounds, num_envs, 2)
+
+
+def _with_tiles(states: Sequence[dict[str, Any]], tiles: np.ndarray) -> list[dict[str, Any]]:
+    """Curriculum states (:func:`curriculum_states`) that put env k on ``tiles[k]`` (level, column)."""
+    levels, columns = tiles[:, 0].tolist(), tiles[:, 1].tolist()
+    return [dict(state, levels=levels, columns=columns) for state in states]
 
 
 def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int,
@@ -331,19 +428,34 @@ def evaluate_terrain(
     # Two control steps of slack: the composer time limit may land one step after the nominal count.
     steps = math.ceil(episode_length / pamp_physics.CONTROL_TIMESTEP) + 2
     initial_curriculum = curriculum_states(env)
-    types = terrain_types(env) if terrain == "rough" else None
+    rounds = num_episodes // num_envs  # evaluate() checked that it divides
+    schedule = None
+    if terrain == "rough":
+        grid = initial_curriculum[0]
+        schedule = tile_schedule(grid["num_levels"], grid["num_columns"], rounds, num_envs, seed)
     records: list[dict[str, Any]] = []
-    while len(records) < num_episodes:
+    for round_index in range(rounds):
         # The reset ends the running episodes (and moves their envs between levels); the restore undoes
         # that, and the rollout's own reset follows a zero-step episode, which leaves the levels alone.
         env.reset()
-        load_curriculum_states(env, initial_curriculum, source=f"{terrain} evaluation start")
+        states = initial_curriculum if schedule is None else _with_tiles(initial_curriculum, schedule[round_index])
+        load_curriculum_states(env, states, source=f"{terrain} evaluation round {round_index}")
+        types = terrain_types(env) if terrain == "rough" else None
         rollout = env.rollout(steps, policy, break_when_any_done=False)
-        records.extend(episode_records(rollout, contact_threshold if gait_available else None, types))
+        if not env.batch_size:  # a single env has no env dimension: give it one
+            rollout = rollout.unsqueeze(0)
+        round_records = episode_records(rollout, contact_threshold if gait_available else None, types)
+        if schedule is not None:
+            started = [r["terrain_level"] for r in round_records]
+            if started != schedule[round_index, :, 0].tolist():
+                raise RuntimeError(f"round {round_index}: the envs started on levels {started}, "
+                                   f"the schedule put them on {schedule[round_index, :, 0].tolist()}")
+        records.extend(round_records)
     env.close()
-    records = records[:num_episodes]
     unfinished = sum(not r["finished"] for r in records)
     summary = summarize(records, gait_available)
+    if schedule is not None:
+        summary["distinct_tiles"] = int(len(np.unique(schedule.reshape(-1, 2), axis=0)))
     summary["seconds"] = time.perf_counter() - start
     if unfinished:
         summary["unfinished_episodes"] = unfinished
@@ -358,12 +470,12 @@ def evaluate(
     checkpoint: str | Path,
     *,
     terrains: Sequence[str] = TERRAINS,
-    num_episodes: int = 100,
-    num_envs: int = 8,
+    num_episodes: int = 512,
+    num_envs: int = 64,
     episode_length: float = 20.0,
     physics: str = "evaluation",
     seed: int = 0,
-    contact_threshold: float = 1.0,
+    contact_threshold: float = FOOT_CONTACT_THRESHOLD,
 ) -> dict[str, Any]:
     """Evaluates a checkpoint on each terrain; returns the JSON-ready report."""
     unknown = [t for t in terrains if t not in TERRAINS]
@@ -372,6 +484,13 @@ def evaluate(
     if num_episodes < 1 or num_envs < 1 or not episode_length > 0:
         raise ValueError(f"num_episodes={num_episodes}, num_envs={num_envs} and episode_length={episode_length} "
                          "must be positive")
+    if num_episodes % num_envs:
+        rounded = -(-num_episodes // num_envs) * num_envs
+        raise ValueError(f"num_episodes={num_episodes} is not a multiple of num_envs={num_envs}: every round runs one "
+                         f"episode per env, and a partial last round would drop the last envs' columns "
+                         f"(use {rounded} episodes, or another env count)")
+    if not (math.isfinite(contact_threshold) and contact_threshold > 0):
+        raise ValueError(f"contact_threshold={contact_threshold!r} N must be finite and > 0")
     loaded = load_checkpoint(checkpoint)
     meta = loaded["meta"]
     gait_clock = checkpoint_gait_clock(meta)
@@ -381,7 +500,8 @@ def evaluate(
         "checkpoint_meta": {key: meta.get(key) for key in ("iterations", "env_steps", "git_commit", "reason", "init_from")},
         "settings": {"num_episodes": num_episodes, "num_envs": num_envs, "episode_length_s": episode_length,
                      "physics": physics, "seed": seed, "contact_threshold_n": contact_threshold,
-                     "domain_randomization": True, "action": "deterministic (mean)",
+                     "domain_randomization": LocomotionConfig().randomization.enabled,
+                     "action": "deterministic (mean)", "tiles": "stratified schedule per round (session 20)",
                      "gait_clock": None if gait_clock is None else dataclasses.asdict(gait_clock)},
         "results": {},
     }
@@ -404,14 +524,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Entry point: evaluates, writes the JSON, prints a table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("checkpoint", type=Path, help="a train_reference.py checkpoint (e.g. checkpoints/reference/policy.pt)")
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per terrain (issue #6's protocol: >= 500)")
-    parser.add_argument("--num-envs", type=int, default=8, help="envs stepped side by side")
+    parser.add_argument("--episodes", type=int, default=512,
+                        help="episodes per terrain, a multiple of --num-envs (issue #6's protocol: >= 500)")
+    parser.add_argument("--num-envs", type=int, default=64, help="envs stepped side by side (one episode each per round)")
     parser.add_argument("--episode-length", type=float, default=20.0, help="s (the paper: 20)")
     parser.add_argument("--terrains", nargs="+", default=list(TERRAINS), choices=TERRAINS,
                         help="flat ground and/or the rough mix (envs spread over all curriculum levels)")
     parser.add_argument("--physics", default="evaluation", choices=sorted(pamp_physics.PHYSICS_CONFIGS),
-                        help="physics settings (the shipped figures use 'training', the ones the policy trained in)")
-    parser.add_argument("--seed", type=int, default=0, help="seeds commands, domain randomization and terrain")
+                        help="physics settings (default 'evaluation'; the shipped cards use --physics training, the "
+                             "settings the policy trained in)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seeds commands, domain randomization and the rough mix's tile schedule")
     parser.add_argument("--contact-threshold", type=float, default=FOOT_CONTACT_THRESHOLD,
                         help="N of net foot contact force that counts as contact")
     parser.add_argument("--output", type=Path, default=None, help="JSON file (default: beside the checkpoint)")
@@ -425,16 +548,26 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     output.write_text(json.dumps(report, indent=2))
     for terrain, result in report["results"].items():
         errors = ", ".join(f"{name} {_format(result[name])}" for name in TRACKING_METRICS)
-        print(f"{terrain}: {result['episodes']} episodes, survival {_format(result['survival_rate'], 100)} %, {errors}")
+        survival = result["survival_rate"]
+        low, high = (100 * bound for bound in survival["wilson95"])
+        tiles = f" on {result['distinct_tiles']} tiles" if "distinct_tiles" in result else ""
+        print(f"{terrain}: {result['episodes']} episodes{tiles}, survival {100 * survival['mean']:.1f} % "
+              f"[Wilson 95 % {low:.1f}, {high:.1f}], {errors}")
+        settled = ", ".join(f"{name} {_format(stat)}" for name, stat in result["settled"].items())
+        print(f"  settled steps (1 s after each command change): {settled}")
         correlations = ", ".join(f"{axis} {_format(stat)}" for axis, stat in result["ee_command_correlation"].items())
         print(f"  EE command correlation: {correlations}")
         if result["gait"] is None:
             print(f"  gait: unavailable ({result['gait_unavailable']})")
         else:
             for key, label in (("gait", "whole episodes"), ("gait_walking", f"commands >= {WALKING_GAIT_SPEED} m/s")):
-                stats = ", ".join(f"{name.split('/')[-1]} {_format(stat)}" for name, stat in result[key].items()
-                                  if stat["mean"] is not None and name.startswith(("duty_factor/", "correlation/")))
-                print(f"  gait ({label}; duty factors, contact correlations): {stats or 'no episode qualifies'}")
+                groups = []
+                for prefix in GAIT_PREFIXES:
+                    stats = ", ".join(f"{name[len(prefix):]} {_format(stat)}" for name, stat in result[key].items()
+                                      if name.startswith(prefix) and stat["mean"] is not None)
+                    if stats:
+                        groups.append(f"{prefix.rstrip('/').replace('_', ' ')}: {stats}")
+                print(f"  gait ({label}): {'; '.join(groups) or 'no episode qualifies'}")
         rows = ", ".join(f"{command_bin} {stat['speed_mean']:.2f} +- {stat['speed_std']:.2f}"
                          for command_bin, stat in result["speed_by_command"].items() if stat["steps"])
         if rows:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import copy
 import csv
 import dataclasses
@@ -420,8 +421,45 @@ def test_gait_statistics_of_a_trot_a_pace_and_of_standing():
     assert pace["correlation/FL_RR"] == pytest.approx(-1.0) and math.isnan(pace["correlation/diagonal_pairs"])
     standing = evaluate_reference.gait_statistics(np.ones((50, 4), dtype=bool))
     assert standing["duty_factor/FL"] == 1.0 and math.isnan(standing["correlation/FL_RR"])
+    assert math.isnan(standing["phase/FL_RR"]) and math.isnan(standing["phase_regularity/FL_RR"])  # no touchdown
     with pytest.raises(ValueError, match="bool array"):
         evaluate_reference.gait_statistics(np.ones((50, 3), dtype=bool))
+    with pytest.raises(ValueError, match=r"steps must be a \(200,\) bool mask"):
+        evaluate_reference.gait_statistics(trot, np.ones(199, dtype=bool))
+
+
+def test_relative_phases_tell_a_trot_a_pace_and_a_bound_apart_whatever_the_duty_factor():
+    """Diagonal / lateral / front phases: trot 0 / 0.5 / 0.5, pace 0.5 / 0 / 0.5, bound 0.5 / 0.5 / 0; a lag shows."""
+    for duty in (10, 14):  # of a 20-step stride: duty factors 0.5 and 0.7
+        stance = np.arange(400) % 20 < duty
+        late = np.roll(stance, 10)  # half a stride later
+        gaits = {"trot": (stance, late, late, stance), "pace": (stance, late, stance, late),
+                 "bound": (stance, stance, late, late)}
+        expected = {"trot": (0.0, 0.5, 0.5), "pace": (0.5, 0.0, 0.5), "bound": (0.5, 0.5, 0.0)}
+        for gait, feet in gaits.items():
+            phases = evaluate_reference.relative_phases(np.stack(feet, axis=1))
+            diagonal, lateral, front = expected[gait]
+            assert phases["phase/FL_RR"] == pytest.approx(diagonal) and phases["phase/FR_RL"] == pytest.approx(diagonal)
+            assert phases["phase/FL_RL"] == pytest.approx(lateral) and phases["phase/FR_RR"] == pytest.approx(lateral)
+            assert phases["phase/FL_FR"] == pytest.approx(front)
+            assert all(phases[f"phase_regularity/{pair}"] == pytest.approx(1.0)
+                       for pair in ("FL_RR", "FR_RL", "FL_RL", "FR_RR", "FL_FR"))
+        # RR two steps behind FL: a tenth of a stride, however long the stance.
+        lagged = evaluate_reference.relative_phases(np.stack([stance, late, late, np.roll(stance, 2)], axis=1))
+        assert lagged["phase/FL_RR"] == pytest.approx(0.1)
+    # A phase that wanders has a low regularity; strides that leave the mask do not count.
+    rng = np.random.default_rng(0)
+    stance = np.arange(400) % 20 < 10
+    wandering = np.stack([stance, stance, stance, np.roll(stance, 0)], axis=1)
+    for start in range(0, 400, 20):
+        wandering[start:start + 20, 3] = np.roll(stance[:20], int(rng.integers(0, 20)))
+    assert evaluate_reference.relative_phases(wandering)["phase_regularity/FL_RR"] < 0.6
+    trot = np.stack([stance, ~stance, ~stance, stance], axis=1)
+    mask = np.zeros(400, dtype=bool)
+    mask[100:115] = True  # shorter than a 20-step stride: no stride lies inside it
+    assert math.isnan(evaluate_reference.relative_phases(trot, mask)["phase/FL_RR"])
+    mask[100:141] = True  # two strides of RR, each with a touchdown of FL
+    assert evaluate_reference.relative_phases(trot, mask)["phase/FL_RR"] == pytest.approx(0.0)
 
 
 def test_walking_gait_leaves_out_standing_slow_and_settling_steps():
@@ -451,6 +489,8 @@ def test_walking_gait_leaves_out_standing_slow_and_settling_steps():
     (record,) = evaluate_reference.episode_records(rollout, contact_threshold=1.0)
     assert record["walking/correlation/FL_RR"] == pytest.approx(1.0)  # the trot
     assert record["walking/correlation/FL_RL"] == pytest.approx(-1.0)
+    assert record["walking/phase/FL_RR"] == pytest.approx(0.0) and record["walking/phase/FL_RL"] == pytest.approx(0.5)
+    assert record["phase/FL_RL"] < 0.25  # the whole episode is mostly the pace
     assert record["correlation/FL_RL"] > 0.3  # the whole episode is mostly the pace
     summary = evaluate_reference.summarize([record], gait_available=True)
     assert summary["gait_walking"]["correlation/FR_RL"]["mean"] == pytest.approx(1.0)
@@ -509,6 +549,10 @@ def test_episode_records_take_each_envs_first_episode(monkeypatch):
     assert first["duty_factor/FL"] == 1.0 and first["duty_factor/FR"] == 0.0
     assert (first["terrain_level"], second["terrain_level"]) == (3, 5)
     assert first["ee_command_correlation/x"] == pytest.approx(1.0)
+    # Settled steps (SPEED_SETTLE_STEPS = 1 here): env 0's EE command changes at step 2, so of its 3 steps only
+    # step 1 is settled (metric 1.0); env 1 holds one command, so every step but its first is.
+    assert first["settled/lin_vel_error"] == pytest.approx(1.0)
+    assert second["settled/lin_vel_error"] == pytest.approx(np.mean([7, 8, 9, 10, 11]))  # all but the first step
     assert first["ee_command_correlation/y"] == pytest.approx(-1.0)
     assert math.isnan(first["ee_command_correlation/z"])  # a still arm: undefined
     assert math.isnan(second["ee_command_correlation/x"])  # a constant command: undefined
@@ -611,16 +655,18 @@ def _evaluate_smoke_run(smoke_run, tmp_path: Path, terrain: str, *, episodes: in
 
 
 def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
-    flat = _evaluate_smoke_run(smoke_run, tmp_path, "flat", episodes=3, num_envs=2)
+    flat = _evaluate_smoke_run(smoke_run, tmp_path, "flat", episodes=4, num_envs=2)
     # 0.25 s episodes end within the settling second: every speed bin is empty.
     assert [stat["steps"] for stat in flat["speed_by_command"].values()] == [0] * 6
     assert [stat["steps"] for stat in flat["ee_error_by_reach"].values()] == [0] * 3
     assert not {"survival_by_level", "survival_by_terrain_type", "survival_by_terrain_type_and_level"} & set(flat)  # one level
-    assert flat["episodes"] == 3
+    assert flat["episodes"] == 4 and "distinct_tiles" not in flat
     assert 0.0 <= flat["survival_rate"]["mean"] <= 1.0
     assert 1 <= flat["episode_length_steps"]["mean"] <= 15  # 0.25 s at 60 Hz
     for name in TRACKING_METRICS:
-        assert flat[name]["n"] == 3 and flat[name]["mean"] >= 0 and flat[name]["ci95"] >= 0
+        assert flat[name]["n"] == 4 and flat[name]["mean"] >= 0 and flat[name]["ci95"] >= 0
+    # Within the settling second throughout: no settled step, so the settled errors are undefined (n = 0).
+    assert all(stat["n"] == 0 for stat in flat["settled"].values())
     # 0.25 s episodes hold one command each: its correlation with the reached position is undefined.
     assert flat["ee_command_correlation"] == {axis: {"mean": None, "ci95": None, "n": 0} for axis in "xyz"}
     if flat["gait"] is None:  # pamp's env does not output the foot contact forces (yet)
@@ -630,34 +676,71 @@ def test_evaluate_writes_a_report_on_flat_ground(smoke_run, tmp_path):
 
 
 def test_evaluate_reports_survival_by_level_and_terrain_type_on_the_rough_mix(smoke_run, tmp_path):
-    rough = _evaluate_smoke_run(smoke_run, tmp_path, "rough", episodes=4, num_envs=4)
+    rough = _evaluate_smoke_run(smoke_run, tmp_path, "rough", episodes=8, num_envs=4)
     by_type, by_level = rough["survival_by_terrain_type"], rough["survival_by_level"]
-    # Env i runs the column floor(i * num_columns / num_envs) of the curriculum: 4 envs spread over the mix.
-    columns = LocomotionConfig().terrain.column_types
-    expected_types = {columns[(i * len(columns)) // 4] for i in range(4)}
-    assert set(by_type) == expected_types and len(expected_types) == 3
-    assert sum(stat["n"] for stat in by_type.values()) == 4 == sum(stat["n"] for stat in by_level.values())
-    assert {level: stat["n"] for level, stat in by_level.items()} == rough["terrain_levels"]
+    # Two rounds of 4 envs on the schedule's first 8 tiles (seed 0): their types and levels.
+    config = LocomotionConfig().terrain
+    tiles = evaluate_reference.tile_schedule(config.num_levels, config.num_columns, 2, 4, 0).reshape(-1, 2)
+    expected_types = collections.Counter(config.column_types[column] for _, column in tiles)
+    assert {t: stat["n"] for t, stat in by_type.items()} == expected_types
+    assert rough["terrain_levels"] == {str(level): count for level, count in
+                                       sorted(collections.Counter(tiles[:, 0].tolist()).items())}
+    assert rough["distinct_tiles"] == 8
+    assert sum(stat["n"] for stat in by_level.values()) == 8
     cells = rough["survival_by_terrain_type_and_level"]
-    assert set(cells) == expected_types
     assert {t: sum(stat["n"] for stat in levels.values()) for t, levels in cells.items()} == {
         t: stat["n"] for t, stat in by_type.items()}
     assert all(0.0 <= stat["mean"] <= 1.0 for stat in (*by_type.values(), *by_level.values()))
 
 
-def test_every_rough_round_starts_from_the_same_levels(smoke_run, monkeypatch):
-    """Each round restores the initial draw; a reset mid-episode would otherwise move the envs between levels."""
+def test_tile_schedule_visits_every_tile_alike():
+    schedule = evaluate_reference.tile_schedule(10, 20, 8, 64, seed=1)
+    assert schedule.shape == (8, 64, 2)
+    tiles, visits = np.unique(schedule.reshape(-1, 2), axis=0, return_counts=True)
+    assert len(tiles) == 200 and visits.min() == 2 and visits.max() == 3  # 512 episodes over 200 tiles
+    assert (schedule[..., 0] < 10).all() and (schedule[..., 1] < 20).all()
+    np.testing.assert_array_equal(schedule, evaluate_reference.tile_schedule(10, 20, 8, 64, seed=1))
+    assert not np.array_equal(schedule, evaluate_reference.tile_schedule(10, 20, 8, 64, seed=2))
+    with pytest.raises(ValueError, match="rounds must be an int >= 1, got 0"):
+        evaluate_reference.tile_schedule(10, 20, 0, 64, seed=1)
+
+
+def test_every_rough_round_runs_on_its_scheduled_tiles(smoke_run, monkeypatch):
+    """Each round puts the envs on the next tiles of the schedule (levels and terrain types), not the last round's."""
     run_dir, _ = smoke_run
     captured = []
     original = evaluate_reference.episode_records
     monkeypatch.setattr(evaluate_reference, "episode_records",
-                        lambda rollout, *args: captured.append(rollout["terrain_level"][:, 0, 0].tolist())
-                        or original(rollout, *args))
+                        lambda rollout, threshold, types: captured.append(
+                            (rollout["terrain_level"][:, 0, 0].int().tolist(), list(types)))
+                        or original(rollout, threshold, types))
     policy = load_policy(run_dir / "checkpoints" / "latest.pt")
     evaluate_reference.evaluate_terrain(policy, "rough", num_episodes=24, num_envs=8, episode_length=0.25,
                                         physics="training", seed=3, contact_threshold=1.0)
-    assert len(captured) == 3 and len(set(captured[0])) > 1  # the draw spreads over levels
-    assert captured[1] == captured[0] and captured[2] == captured[0]
+    config = LocomotionConfig().terrain
+    schedule = evaluate_reference.tile_schedule(config.num_levels, config.num_columns, 3, 8, 3)
+    assert len(captured) == 3 and captured[0] != captured[1]
+    for (levels, types), tiles in zip(captured, schedule):
+        assert levels == tiles[:, 0].tolist()
+        assert types == [config.column_types[column] for column in tiles[:, 1]]
+
+
+def test_evaluate_refuses_a_partial_last_round_and_a_bad_contact_threshold(smoke_run):
+    run_dir, _ = smoke_run
+    checkpoint = run_dir / "checkpoints" / "latest.pt"
+    with pytest.raises(ValueError, match=r"num_episodes=500 is not a multiple of num_envs=64.*use 512 episodes"):
+        evaluate_reference.evaluate(checkpoint, terrains=["flat"], num_episodes=500, num_envs=64)
+    for threshold in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="contact_threshold=.* N must be finite and > 0"):
+            evaluate_reference.evaluate(checkpoint, terrains=["flat"], num_episodes=2, num_envs=2,
+                                        contact_threshold=threshold)
+
+
+def test_mean_ci95_leaves_out_undefined_values_only_when_told():
+    assert _common.mean_ci95([1.0, float("nan"), 3.0], allow_undefined=True) == {
+        "mean": 2.0, "ci95": pytest.approx(1.96 * math.sqrt(2) / math.sqrt(2)), "n": 2}
+    with pytest.raises(ValueError, match=r"1 of 3 values are not finite \(at \[1\]\)"):
+        _common.mean_ci95([1.0, float("nan"), 3.0])
 
 
 def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run, tmp_path):
