@@ -400,7 +400,8 @@ def _with_tiles(states: Sequence[dict[str, Any]], tiles: np.ndarray) -> list[dic
 
 def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int,
                   gait_clock: GaitClockConfig | None = None) -> EnvBase:
-    """The stage-1 env for evaluation (with the policy's ``gait_clock``); on the rough mix the envs start spread over every level."""
+    """The stage-1 env for evaluation (with the policy's ``gait_clock``); on the rough mix its curriculum spans every level,
+    and :func:`evaluate_terrain` moves the envs to the tiles of :func:`tile_schedule` each round."""
     config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length, gait_clock=gait_clock)
     if terrain == "rough":
         config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
@@ -501,7 +502,7 @@ def evaluate(
         "settings": {"num_episodes": num_episodes, "num_envs": num_envs, "episode_length_s": episode_length,
                      "physics": physics, "seed": seed, "contact_threshold_n": contact_threshold,
                      "domain_randomization": LocomotionConfig().randomization.enabled,
-                     "action": "deterministic (mean)", "tiles": "stratified schedule per round (session 20)",
+                     "action": "deterministic (mean)", "rough_tiles": "tile_schedule: every tile alike (since session 20)",
                      "gait_clock": None if gait_clock is None else dataclasses.asdict(gait_clock)},
         "results": {},
     }
