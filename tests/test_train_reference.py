@@ -450,7 +450,7 @@ def test_relative_phases_tell_a_trot_a_pace_and_a_bound_apart_whatever_the_duty_
     # A phase that wanders has a low regularity; strides that leave the mask do not count.
     rng = np.random.default_rng(0)
     stance = np.arange(400) % 20 < 10
-    wandering = np.stack([stance, stance, stance, np.roll(stance, 0)], axis=1)
+    wandering = np.stack([stance] * 4, axis=1)  # RR's stance is redrawn per stride below
     for start in range(0, 400, 20):
         wandering[start:start + 20, 3] = np.roll(stance[:20], int(rng.integers(0, 20)))
     assert evaluate_reference.relative_phases(wandering)["phase_regularity/FL_RR"] < 0.6
