@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
+import matplotlib.image
 import numpy as np
 import pytest
 import torch
@@ -39,6 +40,7 @@ from recipes._common import GracefulShutdown, RunningMeanStd, load_checkpoint, l
 RECIPES = Path(train_reference.__file__).parent
 sys.path.insert(0, str(RECIPES.parent / "scripts"))
 import package_reference  # noqa: E402  (scripts/ is not a package)
+import plot_checkpoint_evaluations  # noqa: E402
 SMOKE_CONFIG = RECIPES / "config_reference_smoke.toml"
 WEIGHT_PARTS = ("actor", "critic", "normalizer")
 
@@ -741,6 +743,33 @@ def test_mean_ci95_leaves_out_undefined_values_only_when_told():
         "mean": 2.0, "ci95": pytest.approx(1.96 * math.sqrt(2) / math.sqrt(2)), "n": 2}
     with pytest.raises(ValueError, match=r"1 of 3 values are not finite \(at \[1\]\)"):
         _common.mean_ci95([1.0, float("nan"), 3.0])
+
+
+def test_checkpoint_evaluations_plot_against_iteration(smoke_run, tmp_path, capsys):
+    run_dir, _ = smoke_run
+    reports = []
+    for name in ("iteration_000002.pt", "latest.pt"):  # iterations 2 and 3
+        reports.append(tmp_path / f"{name}.json")
+        evaluate_reference.main([str(run_dir / "checkpoints" / name), "--episodes", "2", "--num-envs", "2",
+                                 "--episode-length", "0.25", "--terrains", "flat", "--output", str(reports[-1])])
+    out = tmp_path / "survival.png"
+    capsys.readouterr()  # the evaluations' printout
+    plot_checkpoint_evaluations.main([str(reports[1]), str(reports[0]), "--terrain", "flat", "--out", str(out)])
+    table = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in table[1:3]] == ["2", "3"]  # sorted by iteration
+    survival = json.loads(reports[0].read_text())["results"]["flat"]["survival_rate"]["mean"]
+    assert f"{100 * survival:5.1f}" in table[1]
+    height, width, _ = matplotlib.image.imread(out).shape
+    assert width > 2 * height  # three panels side by side
+    other_seed = json.loads(reports[1].read_text())
+    other_seed["settings"]["seed"] = 7
+    (tmp_path / "seed7.json").write_text(json.dumps(other_seed))
+    with pytest.raises(ValueError, match=r"seed = 7 in .*seed7.json but 0 in"):
+        plot_checkpoint_evaluations.load_evaluations([reports[0], tmp_path / "seed7.json"], "flat")
+    with pytest.raises(ValueError, match=r"iterations \[2\] appear in more than one file"):
+        plot_checkpoint_evaluations.load_evaluations([reports[0], reports[0]], "flat")
+    with pytest.raises(ValueError, match="has no 'rough' results; it has \\['flat'\\]"):
+        plot_checkpoint_evaluations.load_evaluations(reports, "rough")
 
 
 def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run, tmp_path):

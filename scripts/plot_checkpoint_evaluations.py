@@ -1,0 +1,120 @@
+"""Plots ``evaluate_reference.py`` figures of several checkpoints against their iteration, as one PNG.
+
+Neighbouring checkpoints of one run can differ by more than a 512-episode evaluation's interval, so a policy is
+picked among several by evaluation; this shows the candidates side by side: survival with its Wilson 95 %
+interval (overall and per terrain type on the rough mix) and the lin-vel and EE errors with their 95 % CIs.
+
+Run: ``python scripts/plot_checkpoint_evaluations.py outputs/v57s_*_rough.json --terrain rough --out survival.png``
+(one JSON per checkpoint, all evaluated on the same terrain and seed; the script refuses mixed settings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+from collections.abc import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: Settings that must agree between the evaluations of one plot (``settings`` of the evaluation JSON).
+COMPARABLE_SETTINGS = ("num_episodes", "physics", "seed", "episode_length_s", "rough_tiles")
+#: Error panels: result key -> axis label.
+ERROR_PANELS = {"lin_vel_error": "lin-vel error (m/s)", "ee_pos_error": "EE position error (m)"}
+
+
+def load_evaluations(paths: Sequence[pathlib.Path], terrain: str) -> list[dict]:
+    """The evaluations of ``terrain`` in ``paths``, sorted by checkpoint iteration, with comparable settings."""
+    rows = []
+    for path in paths:
+        data = json.loads(pathlib.Path(path).read_text())
+        for key in ("checkpoint_meta", "settings", "results"):
+            if key not in data:
+                raise ValueError(f"{path} is not an evaluate_reference.py output: it has no {key!r}")
+        if terrain not in data["results"]:
+            raise ValueError(f"{path} has no {terrain!r} results; it has {sorted(data['results'])}")
+        rows.append({"path": str(path), "iteration": int(data["checkpoint_meta"]["iterations"]),
+                     "settings": data["settings"], "result": data["results"][terrain]})
+    if not rows:
+        raise ValueError("no evaluation files given")
+    reference = rows[0]
+    for row in rows[1:]:
+        for key in COMPARABLE_SETTINGS:
+            if row["settings"].get(key) != reference["settings"].get(key):
+                raise ValueError(
+                    f"settings differ: {key} = {row['settings'].get(key)!r} in {row['path']} but "
+                    f"{reference['settings'].get(key)!r} in {reference['path']}; compare like with like"
+                )
+    iterations = [row["iteration"] for row in rows]
+    repeated = sorted({i for i in iterations if iterations.count(i) > 1})
+    if repeated:
+        raise ValueError(f"iterations {repeated} appear in more than one file; give one evaluation per checkpoint")
+    return sorted(rows, key=lambda row: row["iteration"])
+
+
+def _wilson_bars(entries: Sequence[dict]) -> tuple[np.ndarray, np.ndarray]:
+    means = np.array([e["mean"] for e in entries]) * 100
+    bounds = np.array([e["wilson95"] for e in entries]) * 100
+    return means, np.stack([means - bounds[:, 0], bounds[:, 1] - means])
+
+
+def plot_evaluations(rows: Sequence[dict], terrain: str, out: pathlib.Path) -> None:
+    """Survival (and survival by terrain type, if present) and tracking errors against iteration."""
+    iterations = np.array([row["iteration"] for row in rows])
+    fig, axes = plt.subplots(1, 1 + len(ERROR_PANELS), figsize=(5.5 * (1 + len(ERROR_PANELS)), 4.2))
+    survival_axis = axes[0]
+    means, bars = _wilson_bars([row["result"]["survival_rate"] for row in rows])
+    survival_axis.errorbar(iterations, means, yerr=bars, fmt="o-", color="k", capsize=3, label="all (Wilson 95 %)")
+    types = sorted(set().union(*(row["result"].get("survival_by_terrain_type", {}) for row in rows)))
+    for name in types:
+        present = [row for row in rows if name in row["result"].get("survival_by_terrain_type", {})]
+        x = [row["iteration"] for row in present]
+        survival_axis.plot(x, [row["result"]["survival_by_terrain_type"][name]["mean"] * 100 for row in present],
+                           ".--", alpha=0.7, label=name)
+    survival_axis.set(xlabel="iteration", ylabel="survival (%)", title=f"{terrain}: survival")
+    survival_axis.legend(fontsize=8)
+    for axis, (key, label) in zip(axes[1:], ERROR_PANELS.items()):
+        for source, style, name in ((lambda r: r[key], "o-", "whole episodes"),
+                                    (lambda r: r.get("settled", {}).get(key), "s--", "settled steps")):
+            entries = [(row["iteration"], source(row["result"])) for row in rows]
+            # Undefined figures (no settled step in a short episode) have mean None; a lone value has no CI.
+            entries = [(i, e) for i, e in entries if e is not None and e.get("mean") is not None]
+            if entries:
+                x, values = zip(*entries)
+                spread = [np.nan if e.get("ci95") is None else e["ci95"] for e in values]
+                axis.errorbar(x, [e["mean"] for e in values], yerr=spread, fmt=style, capsize=3, label=name)
+        axis.set(xlabel="iteration", ylabel=label, title=f"{terrain}: {label.split(' (')[0]}")
+        axis.legend(fontsize=8)
+    seed = rows[0]["settings"].get("seed")
+    episodes = rows[0]["settings"].get("num_episodes")
+    fig.suptitle(f"{len(rows)} checkpoints, {episodes} episodes each, seed {seed}")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line: evaluation JSONs, the terrain to plot, the output PNG; prints a table too."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("evaluations", nargs="+", type=pathlib.Path, help="evaluate_reference.py JSON outputs")
+    parser.add_argument("--terrain", default="rough", help="which terrain's results to plot (default: rough)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="PNG to write")
+    args = parser.parse_args(argv)
+    rows = load_evaluations(args.evaluations, args.terrain)
+    print(f"{'iteration':>9}  survival % (Wilson 95 %)   lin-vel   EE")
+    for row in rows:
+        result = row["result"]
+        low, high = (100 * b for b in result["survival_rate"]["wilson95"])
+        print(f"{row['iteration']:>9}  {100 * result['survival_rate']['mean']:5.1f} ({low:.1f}-{high:.1f})"
+              f"         {result['lin_vel_error']['mean']:.3f}     {result['ee_pos_error']['mean']:.3f}")
+    plot_evaluations(rows, args.terrain, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
