@@ -757,16 +757,18 @@ def test_checkpoint_evaluations_plot_against_iteration(smoke_run, tmp_path, caps
     plot_checkpoint_evaluations.main([str(reports[1]), str(reports[0]), "--terrain", "flat", "--out", str(out)])
     table = capsys.readouterr().out.splitlines()
     assert [line.split()[0] for line in table[1:3]] == ["2", "3"]  # sorted by iteration
-    survival = json.loads(reports[0].read_text())["results"]["flat"]["survival_rate"]["mean"]
-    assert f"{100 * survival:5.1f}" in table[1]
+    for line, report in zip(table[1:3], reports):
+        flat = json.loads(report.read_text())["results"]["flat"]
+        assert line.split()[1:2] == [f"{100 * flat['survival_rate']['mean']:.1f}"]
+        assert line.split()[-2:] == [f"{flat['lin_vel_error']['mean']:.3f}", f"{flat['ee_pos_error']['mean']:.3f}"]
     height, width, _ = matplotlib.image.imread(out).shape
-    assert width > 2 * height  # three panels side by side
+    assert width > 3 * height  # three panels side by side
     other_seed = json.loads(reports[1].read_text())
     other_seed["settings"]["seed"] = 7
     (tmp_path / "seed7.json").write_text(json.dumps(other_seed))
     with pytest.raises(ValueError, match=r"seed = 7 in .*seed7.json but 0 in"):
         plot_checkpoint_evaluations.load_evaluations([reports[0], tmp_path / "seed7.json"], "flat")
-    with pytest.raises(ValueError, match=r"iterations \[2\] appear in more than one file"):
+    with pytest.raises(ValueError, match=r"more than one evaluation of one iteration: \{2: \[.*iteration_000002"):
         plot_checkpoint_evaluations.load_evaluations([reports[0], reports[0]], "flat")
     with pytest.raises(ValueError, match="has no 'rough' results; it has \\['flat'\\]"):
         plot_checkpoint_evaluations.load_evaluations(reports, "rough")
