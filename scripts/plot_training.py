@@ -71,7 +71,10 @@ def _style_panel(ax: plt.Axes, title: str, fontsize: float | None = None) -> Non
     ax.set_title(title, fontsize=fontsize)
     ax.set_xlabel("env steps (M)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if ax.get_lines():
+        ax.legend(fontsize=7)
+    else:  # none of the panel's scalars is in this run's logs: say so rather than draw an empty frame
+        ax.text(0.5, 0.5, "not logged", transform=ax.transAxes, ha="center", va="center", color="0.5")
 
 
 def _save_figure(fig: plt.Figure, out: pathlib.Path) -> pathlib.Path:
