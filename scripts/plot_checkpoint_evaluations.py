@@ -22,6 +22,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from plot_training import save_figure  # noqa: E402  (scripts/ is on sys.path when run)
 
 #: Settings that must agree between the evaluations of one plot (``settings`` of the evaluation JSON).
 #: (The rough tile schedule depends on ``num_envs`` too, so the same seed with other envs means other episodes.)
@@ -88,7 +89,7 @@ def _wilson_bars(entries: Sequence[dict]) -> tuple[np.ndarray, np.ndarray]:
     return means, np.stack([means - bounds[:, 0], bounds[:, 1] - means])
 
 
-def plot_evaluations(rows: Sequence[dict], terrain: str, out: pathlib.Path) -> None:
+def plot_evaluations(rows: Sequence[dict], terrain: str, out: pathlib.Path) -> pathlib.Path:
     """Survival (and survival by terrain type, if present) and tracking errors against iteration."""
     iterations = np.array([row["iteration"] for row in rows])
     fig, axes = plt.subplots(1, 1 + len(ERROR_PANELS), figsize=(6.5 + 5.5 * len(ERROR_PANELS), 4.2),
@@ -102,8 +103,7 @@ def plot_evaluations(rows: Sequence[dict], terrain: str, out: pathlib.Path) -> N
     for name in sorted(set().union(*(by_type(row) for row in rows))):
         present = [row for row in rows if name in by_type(row)]
         x = [row["iteration"] for row in present]
-        survival_axis.plot(x, [row["result"]["survival_by_terrain_type"][name]["mean"] * 100 for row in present],
-                           ".--", alpha=0.7, label=name)
+        survival_axis.plot(x, [by_type(row)[name]["mean"] * 100 for row in present], ".--", alpha=0.7, label=name)
     survival_axis.set(xlabel="iteration", ylabel="survival (%)", title=f"{terrain}: survival")
     survival_axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # outside: never on the points
     for axis, (key, label) in zip(axes[1:], ERROR_PANELS.items()):
@@ -121,10 +121,7 @@ def plot_evaluations(rows: Sequence[dict], terrain: str, out: pathlib.Path) -> N
     seed = rows[0]["settings"].get("seed")
     episodes = rows[0]["settings"].get("num_episodes")
     fig.suptitle(f"{len(rows)} checkpoints, {episodes} episodes each, seed {seed}")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    return save_figure(fig, out)
 
 
 def _figure(result: dict, key: str) -> str:

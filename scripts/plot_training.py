@@ -64,7 +64,7 @@ def plot_training_curves(log_dir: pathlib.Path, out: pathlib.Path, smooth_window
             steps, values = series
             ax.plot(steps / 1e6, smooth(values, smooth_window), label=name.split("/")[-1])
         _style_panel(ax, title)
-    return _save_figure(fig, out)
+    return save_figure(fig, out)
 
 
 def _style_panel(ax: plt.Axes, title: str, fontsize: float | None = None) -> None:
@@ -77,7 +77,8 @@ def _style_panel(ax: plt.Axes, title: str, fontsize: float | None = None) -> Non
         ax.text(0.5, 0.5, "not logged", transform=ax.transAxes, ha="center", va="center", color="0.5")
 
 
-def _save_figure(fig: plt.Figure, out: pathlib.Path) -> pathlib.Path:
+def save_figure(fig: plt.Figure, out: pathlib.Path) -> pathlib.Path:
+    """Lays ``fig`` out, writes it to ``out`` (creating its folder) at the scripts' common dpi, closes it."""
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
@@ -114,7 +115,7 @@ def plot_run_comparison(log_dirs: dict[str, pathlib.Path], scalars: list[str], o
         _style_panel(ax, name, fontsize=9)
     for ax in axes.ravel()[len(scalars):]:
         ax.set_visible(False)
-    return _save_figure(fig, out)
+    return save_figure(fig, out)
 
 
 def _labelled_dir(text: str) -> tuple[str, pathlib.Path]:
