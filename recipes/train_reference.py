@@ -710,6 +710,13 @@ class Counters:
     env_steps: int = 0
     network_updates: int = 0
     wall_time: float = 0.0  # s spent training, summed over resumed runs
+    # Where the iteration-indexed schedules stand at this run's iteration 0: the warm-start source's schedule
+    # iteration under ``continue_schedules``, else 0 (they start with the run).
+    schedule_offset: int = 0
+
+    def schedule_iteration(self, iteration: int | None = None) -> int:
+        """The schedules' iteration at this run's PPO iteration ``iteration`` (default: the current one)."""
+        return self.schedule_offset + (self.iterations if iteration is None else iteration)
 
 
 @dataclass
@@ -831,18 +838,25 @@ def batch_statistics(data: TensorDictBase) -> dict[str, float]:
 
 
 def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, config_source: str = "config",
-          init_from: str | Path | None = None, appended_input_scale: float = 0.0) -> TrainSummary:
+          init_from: str | Path | None = None, appended_input_scale: float = 0.0,
+          continue_schedules: bool = False) -> TrainSummary:
     """Runs (or resumes) PPO training; see the module docstring.
 
     ``init_from`` starts a new run from another run's actor, critic and normalizer (see
     :func:`load_initial_weights`); its optimizer, counters, curriculum and RNG start afresh. When this
     config's observation appends inputs to the source's (the gait clock), the actor's weights on them start
     at ``appended_input_scale`` times PyTorch's default initialization (0: the source's actions exactly;
-    the critic's start at 0 either way; see :func:`extend_observation_inputs`).
+    the critic's start at 0 either way; see :func:`extend_observation_inputs`). With ``continue_schedules``
+    the config's iteration-indexed schedules (command curriculum, gait swing lift, arm IK share, advantage
+    mixing's beta, the arm imitation weight) go on from the source's last iteration instead of from 0; the
+    run's own iteration and step counters, its terrain curriculum and its segment seeds still start at 0.
     """
     if init_from is not None and resume is not None:
         raise ValueError(f"init_from={str(init_from)!r} and resume={str(resume)!r}: a resumed run already "
                          f"has its weights; give one of them")
+    if continue_schedules and init_from is None:
+        raise ValueError("continue_schedules=True applies to a warm start only (give init_from; a resumed run "
+                         "continues its schedules anyway)")
     if not (isinstance(appended_input_scale, (int, float)) and 0 <= appended_input_scale < math.inf):
         raise ValueError(f"appended_input_scale={appended_input_scale!r} must be a finite number >= 0")
     if appended_input_scale and init_from is None:
@@ -855,6 +869,10 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
         check_resume_config(saved_config, config_to_dict(config), checkpoint=resume, source=config_source)
     # Checked before any env exists: a bad file fails fast and leaves no worker processes behind.
     initial = load_initial_weights(init_from, config, appended_input_scale) if init_from is not None else None
+    if initial is not None and continue_schedules:
+        initial = dataclasses.replace(initial, continue_schedules=True,
+                                      provenance={**initial.provenance,
+                                                  "schedules_continued_from": initial.source_schedule_iteration})
     previous_threads = torch.get_num_threads()
     if config.torch_num_threads:
         torch.set_num_threads(config.torch_num_threads)
@@ -876,6 +894,8 @@ class InitialWeights:
     observation_layout: ObservationLayout  # the source's; the new run's may append components (the gait clock)
     appended_input_scale: float = 0.0  # the actor's initial weights on appended inputs (extend_observation_inputs)
     adds_privileged_inputs: bool = False  # the new run's critic reads privileged inputs after the source's (if any)
+    source_schedule_iteration: int = 0  # where the source's schedules stood when it was saved
+    continue_schedules: bool = False  # the new run's schedules start there (train's continue_schedules)
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
@@ -939,9 +959,11 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
             raise ValueError(f"init_from {path}: a warm start either appends observation inputs ({appended}) or adds "
                              f"privileged critic inputs, not both at once")
         provenance["critic_privileged_inputs_added"] = requested_privileged[len(saved_privileged):]
+    source_counters = Counters(**checkpoint["counters"])
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
-                          source_layout, float(appended_input_scale), adds_privileged)
+                          source_layout, float(appended_input_scale), adds_privileged,
+                          source_schedule_iteration=source_counters.schedule_iteration())
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -1001,6 +1023,8 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             normalizer.load_state_dict(state["normalizer"])
             collector.update_policy_weights_()
             initialized_from = initial.provenance
+            if initial.continue_schedules:
+                counters.schedule_offset = initial.source_schedule_iteration
         if checkpoint is not None:
             actor.load_state_dict(checkpoint["actor"])
             critic.load_state_dict(checkpoint["critic"])
@@ -1017,11 +1041,12 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
         applied_swing_lift = config.task.swing_lift_at(0)  # what the envs were built with
         applied_arm_ik_share = config.task.arm_ik_share_at(0)
 
-        def apply_curricula(iteration: int) -> None:
-            # The command ranges and the gait clock's swing lift of ``iteration``. Before every collection
-            # and segment reset, so that a resumed run samples what the uninterrupted one did; only
+        def apply_curricula(run_iteration: int) -> None:
+            # The command ranges and the gait clock's swing lift of the run's ``run_iteration``. Before every
+            # collection and segment reset, so that a resumed run samples what the uninterrupted one did; only
             # changes reach the (worker processes') tasks.
             nonlocal applied_commands, applied_swing_lift, applied_arm_ik_share
+            iteration = counters.schedule_iteration(run_iteration)
             commands = config.task.commands_at(iteration)
             if commands != applied_commands:
                 call_with_tasks(env, set_command_config, commands)
@@ -1115,7 +1140,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                 batch_collection_time = collected_in  # this batch's, wherever it was collected
                 update_start = time.perf_counter()
                 log = batch_statistics(data)
-                learner.submit(data, counters.iterations)
+                learner.submit(data, counters.schedule_iteration())
                 following = counters.iterations + 1
                 overlap_start = time.perf_counter()
                 if (learner.overlaps and following % interval and following < total_iterations
@@ -1134,6 +1159,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                 collection_time = (update_start - collection_start) + (overlap_end - overlap_start)
                 update_time = (end - collection_start) - collection_time
                 timings.append((collection_time, update_time))
+                batch_schedule_iteration = counters.schedule_iteration()
                 counters.iterations += 1
                 counters.env_steps += data.numel()
                 counters.wall_time += end - collection_start
@@ -1144,9 +1170,10 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                     "throughput/env_steps_per_s": data.numel() / (end - collection_start),
                     "throughput/collection_steps_per_s": data.numel() / batch_collection_time,
                     "progress/iterations": counters.iterations,
-                    "progress/command_curriculum": config.task.command_curriculum.progress(counters.iterations - 1),
-                    "progress/gait_swing_lift": config.task.swing_lift_at(counters.iterations - 1),
-                    "progress/arm_ik_share": config.task.arm_ik_share_at(counters.iterations - 1),
+                    "progress/schedule_iteration": batch_schedule_iteration,
+                    "progress/command_curriculum": config.task.command_curriculum.progress(batch_schedule_iteration),
+                    "progress/gait_swing_lift": config.task.swing_lift_at(batch_schedule_iteration),
+                    "progress/arm_ik_share": config.task.arm_ik_share_at(batch_schedule_iteration),
                 })
                 for name, value in log.items():
                     logger.log_scalar(name, value, step=counters.env_steps)
@@ -1644,6 +1671,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="with --init-from onto a layout with more inputs (the gait clock): the actor's initial "
                              "weights on them, as a multiple of PyTorch's default init (default 0: the source's "
                              "actions exactly)")
+    parser.add_argument("--continue-schedules", action="store_true",
+                        help="with --init-from: the config's iteration-indexed schedules (command curriculum, swing "
+                             "lift, arm IK share, advantage-mixing beta, arm imitation weight) go on from the source "
+                             "checkpoint's iteration instead of restarting at 0")
     parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
     parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
     parser.add_argument("--num-workers", type=int, default=None,
@@ -1672,7 +1703,7 @@ def main(argv: Sequence[str] | None = None) -> TrainSummary:
     args = parse_args(argv)
     config, source = config_from_args(args)
     summary = train(config, resume=args.resume, config_source=source, init_from=args.init_from,
-                    appended_input_scale=args.appended_input_scale)
+                    appended_input_scale=args.appended_input_scale, continue_schedules=args.continue_schedules)
     status = "interrupted" if summary.interrupted else "done"
     print(f"{status}: {summary.counters.iterations} iterations, {summary.counters.env_steps} env steps, "
           f"{summary.seconds_per_iteration:.2f} s/iteration, {summary.env_steps_per_second:.0f} env steps/s "

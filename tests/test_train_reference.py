@@ -1011,6 +1011,57 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(smoke_run, tmp_pat
     assert load_checkpoint(resumed.checkpoint)["meta"]["init_from"] == record
 
 
+SCHEDULES = {"loss.advantage_mixing.arm_terms": ["track_ee_pos"], "loss.advantage_mixing.beta": [0.0, 1.0],
+             "loss.advantage_mixing.iterations": [0, 6], "loss.arm_imitation.coeff": 1.0,
+             "loss.arm_imitation.iterations": [0, 6], "task.arm_ik_share": 1.0, "task.arm_ik_share_iterations": [0, 6],
+             "task.command_curriculum.iterations": [0, 6]}
+
+
+def test_continue_schedules_starts_a_warm_run_where_the_sources_schedules_stood(tmp_path):
+    """``--init-from --continue-schedules``: every iteration-indexed schedule goes on from the source's iteration
+    (here 3 of 6: beta, the imitation weight, the IK share and the command curriculum at one half), through a
+    resume and a second warm start; without the flag they start again at 0."""
+    source = train_reference.train(smoke_config(tmp_path / "source", **SCHEDULES)).checkpoint
+    assert load_checkpoint(source)["counters"]["iterations"] == 3
+    warm_dir = tmp_path / "warm"
+    config_file = tmp_path / "schedules.toml"  # the smoke config with SCHEDULES, for the command line
+    config_file.write_text(f"base = {json.dumps(str(SMOKE_CONFIG))}\n"
+                           + "".join(f"{name} = {json.dumps(value)}\n" for name, value in SCHEDULES.items()))
+    warm = train_reference.main(["--config", str(config_file), "--init-from", str(source), "--continue-schedules",
+                                 "--total-frames", "64", "--output-dir", str(warm_dir)])
+    config = smoke_config(warm_dir, **SCHEDULES, **{"collector.total_frames": 64})
+    checkpoint = load_checkpoint(warm.checkpoint)
+    assert checkpoint["counters"]["iterations"] == 2 and checkpoint["counters"]["schedule_offset"] == 3
+    assert checkpoint["meta"]["init_from"]["schedules_continued_from"] == 3
+    expected = {"progress/schedule_iteration": [3, 4], "loss/advantage_mixing_beta": [3 / 6, 4 / 6],
+                "loss/arm_imitation_coeff": [3 / 6, 2 / 6], "progress/arm_ik_share": [3 / 6, 2 / 6],
+                "progress/command_curriculum": [3 / 6, 4 / 6]}
+    for name, values in expected.items():
+        assert [value for _, value in read_scalar(warm_dir, name)] == pytest.approx(values), name
+    # The run's own counters start at 0: its segment seeds and checkpoint names are those of a fresh run.
+    assert (warm_dir / "checkpoints" / "iteration_000002.pt").exists()
+    # A resume keeps the offset.
+    resumed_dir = tmp_path / "resumed"
+    resumed = train_reference.train(train_reference.with_overrides(config, output_dir=str(resumed_dir),
+                                                                   **{"collector.total_frames": 96}),
+                                    resume=warm_dir / "checkpoints" / "iteration_000002.pt")
+    assert load_checkpoint(resumed.checkpoint)["counters"]["schedule_offset"] == 3
+    assert [value for _, value in read_scalar(resumed_dir, "progress/schedule_iteration")] == [5]
+    # A warm start from the warm run goes on from its schedules' iteration (3 + 2), not from its own count.
+    again = train_reference.train(smoke_config(tmp_path / "again", **SCHEDULES, **{"collector.total_frames": 32}),
+                                  init_from=warm.checkpoint, continue_schedules=True)
+    assert load_checkpoint(again.checkpoint)["meta"]["init_from"]["schedules_continued_from"] == 5
+    assert [value for _, value in read_scalar(tmp_path / "again", "loss/advantage_mixing_beta")] == \
+        pytest.approx([5 / 6])
+    # Without the flag the schedules start again.
+    restarted = tmp_path / "restarted"
+    train_reference.train(smoke_config(restarted, **SCHEDULES, **{"collector.total_frames": 32}), init_from=source)
+    assert [value for _, value in read_scalar(restarted, "progress/schedule_iteration")] == [0]
+    assert [value for _, value in read_scalar(restarted, "loss/advantage_mixing_beta")] == [0.0]
+    with pytest.raises(ValueError, match=r"continue_schedules=True applies to a warm start only"):
+        train_reference.train(config, continue_schedules=True)
+
+
 def test_init_from_with_another_initial_std_resets_the_actors_std(smoke_run, tmp_path, monkeypatch):
     """A warm start whose config sets another arm std keeps the source's networks but starts from the new std."""
     run_dir, _ = smoke_run
