@@ -46,9 +46,13 @@ from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import HEIGHT_SCAN_SIZE, GaitClockConfig
 from pamp.tasks.observation_layout import (
+    HISTORY_COMPONENT_NAME,
+    HISTORY_STEP_SIZE,
     LOCOMOTION_OBSERVATION,
-    LOCOMOTION_OBSERVATION_SIZES,
+    ObservationComponent,
     ObservationLayout,
+    history_source_indices,
+    is_locomotion_observation_size,
     locomotion_observation,
 )
 from transforms import AMPStateLayout
@@ -59,6 +63,7 @@ __all__ = [
     "DIST_PARAM_KEYS",
     "DeterministicPolicy",
     "GAIT_CLOCK_LEGACY_DEFAULTS",
+    "OBSERVATION_HISTORY_LEGACY_DEFAULTS",
     "LOGGER_BACKENDS",
     "GracefulShutdown",
     "MODEL_LEGACY_DEFAULTS",
@@ -77,6 +82,7 @@ __all__ = [
     "amp_state_layout",
     "bounded_action_spec",
     "checkpoint_gait_clock",
+    "checkpoint_observation_history",
     "checkpoint_observation_layout",
     "config_from_dict",
     "config_to_dict",
@@ -527,10 +533,11 @@ def saved_model_config(meta: Mapping[str, Any]) -> dict[str, Any]:
 def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu") -> DeterministicPolicy:
     """The checkpoint's actor with its frozen observation normalizer, acting deterministically.
 
-    Its observation layout (77-d, or 79 with the gait clock :func:`checkpoint_gait_clock` names) is
-    checked against the checkpoint's config.
+    Its observation layout (77-d, or 79 with the gait clock :func:`checkpoint_gait_clock` names, plus 30 per step
+    of :func:`checkpoint_observation_history`) is checked against the checkpoint's config.
 
-    Reads ``"observation"`` (the 77-d policy input, 79 with a gait clock) and writes ``"action"`` (19, in [-1, 1]).
+    Reads ``"observation"`` (the 77-d policy input, 79 with a gait clock, more with a history) and writes
+    ``"action"`` (19, in [-1, 1]).
     """
     return policy_from_checkpoint(load_checkpoint(checkpoint_path), source=str(checkpoint_path), device=device)
 
@@ -574,7 +581,7 @@ def load_checkpoint(
 ) -> dict[str, Any]:
     """Loads a :func:`save_checkpoint` file (``weights_only``) and checks its format and sizes against the env's.
 
-    ``observation_size`` None accepts either stage-1 layout (:data:`LOCOMOTION_OBSERVATION_SIZES`); the
+    ``observation_size`` None accepts any stage-1 layout's size (:func:`is_locomotion_observation_size`); the
     size that goes with the checkpoint's config is checked by :func:`checkpoint_observation_layout`.
     """
     path = Path(path)
@@ -589,9 +596,9 @@ def load_checkpoint(
     meta = checkpoint["meta"]
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path}: format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
-    if observation_size is None and meta.get("observation_size") not in LOCOMOTION_OBSERVATION_SIZES:
-        raise ValueError(f"checkpoint {path}: meta.observation_size={meta.get('observation_size')!r}, not one of the "
-                         f"stage-1 layouts' sizes {list(LOCOMOTION_OBSERVATION_SIZES)}")
+    if observation_size is None and not is_locomotion_observation_size(meta.get("observation_size")):
+        raise ValueError(f"checkpoint {path}: meta.observation_size={meta.get('observation_size')!r} is no stage-1 "
+                         f"layout's size (77, or 79 with a gait clock, plus 30 per step of history)")
     for key, expected in (("observation_size", observation_size), ("action_size", action_size)):
         if expected is not None and meta.get(key) != expected:
             raise ValueError(f"checkpoint {path}: meta.{key}={meta.get(key)!r}, but the env has {expected}")
@@ -626,9 +633,19 @@ def checkpoint_gait_clock(meta: Mapping[str, Any]) -> GaitClockConfig | None:
     return gait_clock_config(task["gait_clock_frequency"], task["gait_duty_factor"])
 
 
+#: A ``[task]`` without ``observation_history`` (every checkpoint before session 22) observed the present step only.
+OBSERVATION_HISTORY_LEGACY_DEFAULTS: dict[str, Any] = {"observation_history": 0}
+
+
+def checkpoint_observation_history(meta: Mapping[str, Any]) -> int:
+    """The steps of proprioceptive history a train_reference checkpoint's policy observes (0: the paper's present)."""
+    task = {**OBSERVATION_HISTORY_LEGACY_DEFAULTS, **meta.get("config", {}).get("task", {})}
+    return task["observation_history"]
+
+
 def checkpoint_observation_layout(meta: Mapping[str, Any], *, source: str) -> ObservationLayout:
     """The observation layout of a checkpoint's policy, checked against its recorded ``observation_size``."""
-    layout = locomotion_observation(checkpoint_gait_clock(meta) is not None)
+    layout = locomotion_observation(checkpoint_gait_clock(meta) is not None, checkpoint_observation_history(meta))
     if meta.get("observation_size") != layout.size:
         raise ValueError(f"checkpoint {source}: meta.observation_size={meta.get('observation_size')!r}, but its "
                          f"config's layout {list(layout.names)} has {layout.size} entries")
@@ -662,12 +679,14 @@ def widen_value_head(state: Mapping[str, torch.Tensor], template: Mapping[str, t
 
 
 def _with_input_columns(weight: torch.Tensor, extra: int, scale: float,
-                        generator: torch.Generator | None) -> torch.Tensor:
-    """An input layer's ``weight`` (out, in) with ``extra`` new input columns: ``scale`` times PyTorch's default
-    ``nn.Linear`` initialization for the widened layer (uniform in +-1/sqrt(inputs)), drawn from ``generator``."""
+                        generator: torch.Generator | None, at: int | None = None) -> torch.Tensor:
+    """An input layer's ``weight`` (out, in) with ``extra`` new input columns before column ``at`` (None: at the end):
+    ``scale`` times PyTorch's default ``nn.Linear`` initialization for the widened layer (uniform in
+    +-1/sqrt(inputs)), drawn from ``generator``."""
+    at = weight.shape[1] if at is None else at
     bound = scale / math.sqrt(weight.shape[1] + extra)
     columns = torch.rand(weight.shape[0], extra, generator=generator, dtype=weight.dtype) * 2 - 1
-    return torch.cat([weight, bound * columns], dim=1)
+    return torch.cat([weight[:, :at], bound * columns, weight[:, at:]], dim=1)
 
 
 def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Mapping[str, torch.Tensor],
@@ -711,17 +730,19 @@ def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Ma
 
 def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: ObservationLayout,
                               target: ObservationLayout, *, init_scale: float = 0.0,
-                              generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                              generator: torch.Generator | None = None,
+                              trailing_inputs: int = 0) -> dict[str, torch.Tensor]:
     """A PPO module's state dict (actor, critic or normalizer) for ``target``, a layout that appends inputs to ``source``.
 
-    The first layer's weights get new columns for the new inputs: ``init_scale`` times PyTorch's default
+    The first layer's weights (``trailing_inputs``: how many inputs it reads after the observation, a critic's
+    privileged entries) get new columns for the new inputs, after the observation's: ``init_scale`` times PyTorch's default
     ``nn.Linear`` initialization (uniform in +-1/sqrt(inputs), drawn from ``generator``). At 0 (the default)
     the networks compute what they did (up to float rounding: the sums run over more terms) until
     training moves them; but a column grows only as fast
     as the learning rate lets it (session 11: ~5 % of a trained column's norm in 0.6 M steps), so a policy
     that should act on the new inputs starts from a random dependence on them instead. The normalizer's
-    statistics get :data:`APPENDED_INPUT_MEAN` and :data:`APPENDED_INPUT_VAR` (its sample count is
-    shared, so the new entries adapt slowly).
+    statistics for the new entries come from :func:`_appended_statistic` (its sample count is shared, so the
+    new entries adapt slowly).
     """
     if not (init_scale >= 0 and math.isfinite(init_scale)):
         raise ValueError(f"init_scale={init_scale!r} must be a finite number >= 0")
@@ -732,16 +753,33 @@ def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: Observa
         return dict(state)
     extended, first_layers = {}, 0
     for name, value in state.items():
-        if value.ndim == 2 and value.shape[1] == old:  # an MLP's input layer (out, in)
-            value = _with_input_columns(value, extra, init_scale, generator)
+        if value.ndim == 2 and value.shape[1] == old + trailing_inputs:  # an MLP's input layer (out, in)
+            value = _with_input_columns(value, extra, init_scale, generator, at=old)
             first_layers += 1
         elif value.ndim == 1 and value.shape[0] == old and name.rsplit(".", 1)[-1] in ("mean", "var"):
-            fill = APPENDED_INPUT_MEAN if name.endswith("mean") else APPENDED_INPUT_VAR
-            value = torch.cat([value, value.new_full((extra,), fill)])
+            value = torch.cat([value, _appended_statistic(value, target.components[len(source.components):],
+                                                          target, name.endswith("mean"))])
         extended[name] = value
     if first_layers > 1:
-        raise ValueError(f"{first_layers} weight matrices take {old} inputs; expected at most one (the input layer)")
+        raise ValueError(f"{first_layers} weight matrices take {old + trailing_inputs} inputs; expected at most one "
+                         f"(the input layer)")
     return extended
+
+
+def _appended_statistic(statistic: torch.Tensor, appended: Sequence[ObservationComponent], layout: ObservationLayout,
+                        is_mean: bool) -> torch.Tensor:
+    """A normalizer's initial mean or variance for the ``appended`` components of ``layout``, given the source's
+    ``statistic`` over the entries before them: a history step repeats its source entries' statistics, which it
+    shares (the normalizer's count is shared, so a poor start would adapt slowly); the gait clock gets
+    :data:`APPENDED_INPUT_MEAN` and :data:`APPENDED_INPUT_VAR`."""
+    parts = []
+    for component in appended:
+        if component.name == HISTORY_COMPONENT_NAME:
+            parts.append(statistic[torch.as_tensor(history_source_indices(layout))].repeat(
+                component.size // HISTORY_STEP_SIZE))
+        else:
+            parts.append(statistic.new_full((component.size,), APPENDED_INPUT_MEAN if is_mean else APPENDED_INPUT_VAR))
+    return torch.cat(parts)
 
 
 def rng_states() -> dict[str, Any]:

@@ -34,7 +34,8 @@ from losses import ReferenceProvenance, ReferenceTransitions, check_projection_s
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.tasks.locomotion import LocomotionConfig
-from recipes._common import amp_state_layout, checkpoint_gait_clock, load_checkpoint, policy_from_checkpoint
+from recipes._common import (amp_state_layout, checkpoint_gait_clock, checkpoint_observation_history, load_checkpoint,
+                             policy_from_checkpoint)
 from transforms import StateProjection
 
 PROJECTIONS = ("partial", "full")
@@ -92,7 +93,8 @@ def collect(
     policy = policy_from_checkpoint(loaded, source=str(checkpoint))  # checks the layout against the checkpoint's config
 
     start = time.perf_counter()
-    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=LocomotionConfig(gait_clock=gait_clock), seed=seed,
+    config = LocomotionConfig(gait_clock=gait_clock, observation_history=checkpoint_observation_history(meta))
+    env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=config, seed=seed,
                               render_meshes=False)  # never rendered; same dynamics bit for bit
     env.append_transform(StepCounter())
     steps_per_batch = min(steps_per_batch, steps_per_env)

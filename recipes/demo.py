@@ -35,7 +35,8 @@ from pamp.tasks.geometry import quat_from_euler, wrap_angle, yaw_from_rotation  
 from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask  # noqa: E402
 from pamp.tasks.randomization import RandomizationConfig  # noqa: E402
 from pamp.viz import render_frame, write_video  # noqa: E402
-from recipes._common import checkpoint_gait_clock, load_checkpoint, policy_from_checkpoint  # noqa: E402
+from recipes._common import (checkpoint_gait_clock, checkpoint_observation_history, load_checkpoint,  # noqa: E402
+                             policy_from_checkpoint)
 
 DEFAULT_CHECKPOINT = REPO_ROOT / "checkpoints" / "reference" / "policy.pt"
 
@@ -78,7 +79,8 @@ def main() -> None:
     meta = checkpoint["meta"]
     policy = policy_from_checkpoint(checkpoint, source=str(args.checkpoint))  # checks the layout against the config
 
-    base = LocomotionConfig(gait_clock=checkpoint_gait_clock(meta))  # the policy's observation layout
+    base = LocomotionConfig(gait_clock=checkpoint_gait_clock(meta),  # the policy's observation layout
+                            observation_history=checkpoint_observation_history(meta))
     config = dataclasses.replace(
         base,
         terrain=dataclasses.replace(base.terrain, flat=True),

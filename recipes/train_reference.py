@@ -85,6 +85,7 @@ from recipes._common import (
     DIST_PARAM_KEYS,
     GAIT_CLOCK_LEGACY_DEFAULTS,
     LOGGER_BACKENDS,
+    OBSERVATION_HISTORY_LEGACY_DEFAULTS,
     GracefulShutdown,
     HEIGHT_SCAN_INPUT,
     MODEL_LEGACY_DEFAULTS,
@@ -244,6 +245,8 @@ class TaskSection:
     #: targets, in full until the first of ``gait_swing_lift_iterations``, then linearly down to 0 at the last.
     gait_swing_lift: float
     gait_swing_lift_iterations: tuple[int, int]
+    #: Control steps of proprioceptive history appended to the policy observation (LocomotionConfig.observation_history).
+    observation_history: int
     #: The arm's training scaffold (LocomotionConfig.arm_ik_share): the share of the arm's targets taken from the IK
     #: solution of the EE command, in full until the first of ``arm_ik_share_iterations``, then linearly down to 0.
     arm_ik_share: float
@@ -268,6 +271,10 @@ class TaskSection:
         _check_positive("task.feet_air_time_target", self.feet_air_time_target, "number of seconds")
         _check_positive("task.feet_swing_height_target", self.feet_swing_height_target, "height in m")
         clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
+        if isinstance(self.observation_history, bool) or not isinstance(self.observation_history, int) \
+                or self.observation_history < 0:
+            raise ValueError(f"task.observation_history={self.observation_history!r} must be an integer >= 0 "
+                             f"(control steps)")
         check_unit_share("task.gait_swing_lift", self.gait_swing_lift, "rad")
         if self.gait_swing_lift and clock is None:
             raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} needs a gait clock "
@@ -328,6 +335,7 @@ class TaskSection:
                                 feet_air_time_target=float(self.feet_air_time_target),
                                 feet_swing_height_target=float(self.feet_swing_height_target),
                                 gait_clock=self.gait_clock_at(0), arm_ik_share=self.arm_ik_share_at(0),
+                                observation_history=self.observation_history,
                                 curriculum_falls_demote=self.curriculum_falls_demote,
                                 rough_lin_vel_sharpness_factor=float(self.rough_lin_vel_sharpness_factor))
 
@@ -642,6 +650,7 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
              "feet_swing_height_target": 0.12,  # before session 16 no such term (its weight was 0)
              "arm_ik_share": 0.0, "arm_ik_share_iterations": [0, 0],  # before session 14: no arm scaffold
              **GAIT_CLOCK_LEGACY_DEFAULTS,  # before session 11: no gait clock
+             **OBSERVATION_HISTORY_LEGACY_DEFAULTS,  # before session 22: no history
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
@@ -1004,9 +1013,13 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                                  f"{initial.action_high}; the env's: low {box[0]}, high {box[1]}")
             # The actor's new input weights from their own seeded generator: the global RNG stays as it was.
             generator = torch.Generator().manual_seed(config.seed)
+            # A critic with privileged inputs reads them after the observation: the new columns go between.
+            # (A warm start that appends observation inputs adds no privileged ones: load_initial_weights.)
             state = {name: extend_observation_inputs(initial.state[name], initial.observation_layout, layout,
                                                      init_scale=initial.appended_input_scale if name == "actor" else 0.0,
-                                                     generator=generator)
+                                                     generator=generator,
+                                                     trailing_inputs=config.model.privileged_input_size
+                                                     if name == "critic" else 0)
                      for name in ("actor", "critic", "normalizer")}
             if initial.adds_privileged_inputs:
                 state["critic"] = add_privileged_critic_inputs(state["critic"], critic.state_dict(), observation_size,

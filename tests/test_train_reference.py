@@ -31,7 +31,7 @@ from losses import ReferenceProvenance, ReferenceTransitions
 from pamp.arenas import TerrainConfig, TerrainCurriculum
 from pamp.robots import layout
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.observation_layout import LOCOMOTION_CLOCK_OBSERVATION, LOCOMOTION_OBSERVATION
+from pamp.tasks.observation_layout import LOCOMOTION_CLOCK_OBSERVATION, LOCOMOTION_OBSERVATION, locomotion_observation
 from pamp.tasks.locomotion import (LOCOMOTION_REWARD_WEIGHTS, TRACKING_METRICS, GaitClockConfig, LocomotionConfig,
                                    LocomotionTask)
 from recipes import _common, collect_reference, evaluate_reference, train_reference
@@ -1062,18 +1062,25 @@ def test_continue_schedules_starts_a_warm_run_where_the_sources_schedules_stood(
         train_reference.train(config, continue_schedules=True)
 
 
-def test_init_from_with_another_initial_std_resets_the_actors_std(smoke_run, tmp_path, monkeypatch):
-    """A warm start whose config sets another arm std keeps the source's networks but starts from the new std."""
+def warm_start_without_updates(smoke_run, monkeypatch, output_dir: Path, **overrides) -> tuple[dict, dict]:
+    """(the smoke run's latest checkpoint, one iteration of a run warm-started from it under ``overrides``), with the
+    PPO update switched off so that the weights after the iteration are the loaded ones."""
     run_dir, _ = smoke_run
     source_path = run_dir / "checkpoints" / "latest.pt"
-    source = load_checkpoint(source_path)
     monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
-    config = smoke_config(tmp_path / "warm", **{"model.arm_init_std_factor": 0.4, "collector.total_frames": 32})
+    config = smoke_config(output_dir, **overrides, **{"collector.total_frames": 32})
     warm = load_checkpoint(train_reference.train(config, init_from=source_path).checkpoint)
+    return load_checkpoint(source_path), warm
+
+
+def test_init_from_with_another_initial_std_resets_the_actors_std(smoke_run, tmp_path, monkeypatch):
+    """A warm start whose config sets another arm std keeps the source's networks but starts from the new std."""
+    source, warm = warm_start_without_updates(smoke_run, monkeypatch, tmp_path / "warm",
+                                              **{"model.arm_init_std_factor": 0.4})
     (std_name,) = [name for name in source["actor"] if name.endswith(_common.ACTION_STD_PARAMETER)]
     std = warm["actor"][std_name].exp()
     legs = layout.NUM_LEG_JOINTS
-    init_std = config.model.init_action_std
+    init_std = smoke_config(tmp_path).model.init_action_std
     torch.testing.assert_close(std[:legs], torch.full((legs,), init_std))
     torch.testing.assert_close(std[legs:], torch.full((std.numel() - legs,), 0.4 * init_std))
     assert not torch.allclose(source["actor"][std_name].exp(), std)  # the smoke run's PPO steps moved it
@@ -1157,6 +1164,51 @@ def test_init_from_appends_the_gait_clock_inputs_and_evaluates_with_the_clock(sm
     torch.save(edited, tmp_path / "edited.pt")
     with pytest.raises(ValueError, match=r"edited\.pt: meta\.observation_size=77, but its config's layout"):
         evaluate_reference.evaluate(tmp_path / "edited.pt", terrains=["flat"], num_episodes=1, num_envs=1)
+
+
+def test_init_from_appends_a_proprio_history_whose_normalizer_starts_from_its_sources(smoke_run, tmp_path, monkeypatch):
+    """A 77-d policy warm-starts a run with two steps of history (137 inputs, their weights 0, their normalizer
+    statistics those of the entries they repeat); evaluation and the policy loader build the history too."""
+    source, warm = warm_start_without_updates(smoke_run, monkeypatch, tmp_path / "history",
+                                              **{"task.observation_history": 2})
+    layout_ = locomotion_observation(False, 2)
+    assert warm["meta"]["observation_size"] == 137 and _common.checkpoint_observation_history(warm["meta"]) == 2
+    assert warm["meta"]["init_from"]["observation_appended"] == ["proprio_history"]
+    (inputs,) = [name for name, value in source["actor"].items() if value.ndim == 2 and value.shape[1] == 77]
+    assert torch.equal(warm["actor"][inputs][:, :77], source["actor"][inputs])
+    assert torch.equal(warm["actor"][inputs][:, 77:], torch.zeros(512, 60))
+    # The normalizer then absorbed one batch; before it, the history's statistics repeated their sources'.
+    extended = _common.extend_observation_inputs(source["normalizer"], LOCOMOTION_OBSERVATION, layout_)
+    sources = [*range(12), *range(20, 32), *range(40, 46)]
+    for statistic in ("mean", "var"):
+        assert torch.equal(extended[statistic][77:], source["normalizer"][statistic][sources].repeat(2))
+    assert 0 < warm["normalizer"]["var"][77:].min()
+    monkeypatch.undo()
+    output = tmp_path / "eval.json"
+    evaluate_reference.main([str(tmp_path / "history" / "checkpoints" / "latest.pt"), "--episodes", "2", "--num-envs",
+                             "2", "--episode-length", "0.25", "--terrains", "flat", "--output", str(output)])
+    report = json.loads(output.read_text())
+    assert report["settings"]["observation_history"] == 2 and report["results"]["flat"]["episodes"] == 2
+    policy = load_policy(tmp_path / "history" / "checkpoints" / "latest.pt")
+    assert policy(TensorDict({"observation": torch.zeros(137)}, []))["action"].shape == (19,)
+    with pytest.raises(ValueError, match=r"task\.observation_history=-1 must be an integer >= 0"):
+        smoke_config(tmp_path / "bad", **{"task.observation_history": -1})
+    # A critic with privileged inputs (the shipped policy's) reads them after the observation: the history's
+    # columns go between, at 0, and the privileged ones keep their weights.
+    privileged = {"model.critic_privileged_inputs": ["robot.base_lin_vel"], "collector.total_frames": 32}
+    monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
+    source_critic = load_checkpoint(train_reference.train(smoke_config(tmp_path / "privileged", **privileged))
+                                    .checkpoint)["critic"]
+    warm_critic = load_checkpoint(train_reference.train(
+        smoke_config(tmp_path / "privileged_history", **privileged, **{"task.observation_history": 2}),
+        init_from=tmp_path / "privileged" / "checkpoints" / "latest.pt").checkpoint)["critic"]
+    first = "module.2.module.0.weight"
+    assert source_critic[first].shape == (512, 80) and warm_critic[first].shape == (512, 140)
+    assert torch.equal(warm_critic[first][:, :77], source_critic[first][:, :77])
+    assert torch.equal(warm_critic[first][:, 77:137], torch.zeros(512, 60))
+    assert torch.equal(warm_critic[first][:, 137:], source_critic[first][:, 77:])
+    # Checkpoints from before the history observe the present only.
+    assert _common.checkpoint_observation_history({"config": {"task": {}}}) == 0
 
 
 def test_swing_lift_anneals_with_the_iteration_and_reaches_the_envs(tmp_path, monkeypatch):

@@ -31,7 +31,8 @@ def make_locomotion_env(
     ``render_meshes=False`` leaves the robot's visual meshes out: same dynamics, ~16 instead of ~85 MB per
     env (benchmarks/README.md), no rendering (training envs).
 
-    Output keys: ``"observation"`` (77-d policy input; 79 with a gait clock), ``("robot", ...)`` ground-truth state for the
+    Output keys: ``"observation"`` (77-d policy input; 79 with a gait clock; 30 more per step of
+    ``LocomotionConfig.observation_history``), ``("robot", ...)`` ground-truth state for the
     AMP projection (``base_ang_vel``, ``joint_pos``, ``joint_vel``, ``projected_gravity``, ``ee_pos``,
     ``ee_quat``), ``("commands", ...)``, ``("reward_terms", NAME)``, ``("metrics", NAME)`` per-step
     tracking errors and ``"terrain_level"``. ``terrain`` is ``"rough"`` (the paper's tile mix with

@@ -23,7 +23,9 @@ from pamp.tasks import rewards
 from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, set_ground_collision
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
-from pamp.tasks.observation_layout import LOCOMOTION_OBSERVATION, ObservationLayout, locomotion_observation
+from pamp.tasks.observation_layout import (HISTORY_COMPONENT_NAME, HISTORY_STEP_SIZE, LOCOMOTION_OBSERVATION,
+                                           ObservationLayout, history_source_indices, history_steps,
+                                           locomotion_observation)
 from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
 from pamp.tasks.validation import check_unit_share
 
@@ -156,6 +158,11 @@ class LocomotionConfig:
     #: A trot clock in the observation (79 entries instead of 77) and the reward's contact schedule;
     #: None: the paper's 77-d observation, ``gait_schedule`` is 0.
     gait_clock: GaitClockConfig | None = None
+    #: Control steps of proprioceptive history appended to the observation (:func:`proprio_history_component`:
+    #: 30 entries per step, the legs' joints, gravity and angular velocity as observed before; at an episode's
+    #: start the first observation stands for the past). Lets the blind policy tell its speed and the ground from
+    #: how its body moved. 0: the paper's observation. Not in the paper.
+    observation_history: int = 0
     #: Training scaffold for the arm: the share (0-1) of the arm's PD targets taken from the position-IK solution
     #: of the current EE command (:class:`pamp.robots.arm_ik.ArmIK`, solved once per command) instead of the
     #: policy's arm action: targets = (1 - share) * policy's + share * IK's. At 1 the arm reaches whatever the
@@ -198,6 +205,7 @@ class LocomotionConfig:
             raise ValueError(f"rough_lin_vel_sharpness_factor={self.rough_lin_vel_sharpness_factor!r} must be positive")
         if not 0 < self.soft_joint_limit <= 1:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
+        locomotion_observation(False, self.observation_history)  # ValueError naming a bad history length
         if self.gait_clock is not None and not isinstance(self.gait_clock, GaitClockConfig):
             raise TypeError(f"gait_clock must be a GaitClockConfig or None, got {self.gait_clock!r}")
         if self.gait_clock is None and self.reward_weights.get("gait_schedule", 0.0) != 0:
@@ -207,7 +215,7 @@ class LocomotionConfig:
     @property
     def observation_layout(self) -> ObservationLayout:
         """The policy observation this MDP produces (:func:`locomotion_observation`)."""
-        return locomotion_observation(self.gait_clock is not None)
+        return locomotion_observation(self.gait_clock is not None, self.observation_history)
 
 
 #: Where ``"height_scan"`` samples the ground (m, (points, 2) in the trunk's heading frame: x forward, y left):
@@ -243,6 +251,7 @@ class LocomotionTask(RobotTask):
         self.observation_layout = self._config.observation_layout
         self._gait_phase = 0.0  # cycles in [0, 1); advanced only with a gait clock
         self._scheduled_contact = np.ones(len(layout.FOOT_NAMES))  # the last step's, for the swing lift
+        self._history = ProprioHistory(history_steps(self.observation_layout))
         arena = TerrainArena(config=self._config.terrain, seed=terrain_seed)
         set_ground_collision(arena.ground_geoms)
         super().__init__(arena=arena, physics_config=physics_config, render_meshes=render_meshes)
@@ -381,6 +390,7 @@ class LocomotionTask(RobotTask):
         self._terminated = False
         self._episode_started = True
         self._steps_in_episode = 0
+        self._history.clear()
         self._last_base_xy = self._spawn_xy.copy()
         self._feet_air_time = np.zeros(len(layout.FOOT_NAMES))
         self._feet_peak_height = np.zeros(len(layout.FOOT_NAMES))
@@ -1044,21 +1054,63 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
     """The (noisy) policy observations of several envs sharing one config, (N, layout size).
 
     Each task has an ``observation_layout``, ``_config.observation_noise``, ``_random`` (its episode's
-    random state), ``_heading_noise`` and ``_noise_scale`` (the layout's noise, heading entries zeroed).
+    random state), ``_heading_noise`` and ``_noise_scale`` (the layout's noise, heading entries zeroed); with a
+    proprioceptive history in the layout also ``_history`` (:class:`ProprioHistory`) and ``_steps_in_episode``.
     """
     first = tasks[0]
     layout_ = first.observation_layout
+    history = history_steps(layout_)
+    if history:  # filled in last, from the observations before this one (already noised)
+        parts = {**parts, HISTORY_COMPONENT_NAME: np.zeros((len(tasks), history * HISTORY_STEP_SIZE))}
     if not first._config.observation_noise:
-        return layout_.assemble(parts)
-    # Each env draws from its own random state, in the single-env order: heading, then the vector.
-    # One call per env: RandomState.uniform(size=1 + n) gives the numbers of uniform() then uniform(size=n).
-    size = layout_.size
-    draws = np.empty((len(tasks), 1 + size))
-    for k, task in enumerate(tasks):
-        draws[k] = task._random.uniform(-1.0, 1.0, size=1 + size)
-    heading_draws, vector_draws = draws[:, 0], draws[:, 1:]
-    # The heading command is noised as an angle, before its sine/cosine encoding.
-    heading = parts["heading_cmd"]
-    angle = np.arctan2(heading[:, 0], heading[:, 1]) + heading_draws * first._heading_noise
-    parts = {**parts, "heading_cmd": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
-    return layout_.assemble(parts) + vector_draws * first._noise_scale
+        observation = layout_.assemble(parts)
+    else:
+        # Each env draws from its own random state, in the single-env order: heading, then the vector.
+        # One call per env: RandomState.uniform(size=1 + n) gives the numbers of uniform() then uniform(size=n).
+        # The history (last in the layout) draws nothing, so the entries before it are noised as without it.
+        noised = layout_.size - history * HISTORY_STEP_SIZE
+        draws = np.empty((len(tasks), 1 + noised))
+        for k, task in enumerate(tasks):
+            draws[k] = task._random.uniform(-1.0, 1.0, size=1 + noised)
+        heading_draws, vector_draws = draws[:, 0], draws[:, 1:]
+        # The heading command is noised as an angle, before its sine/cosine encoding.
+        heading = parts["heading_cmd"]
+        angle = np.arctan2(heading[:, 0], heading[:, 1]) + heading_draws * first._heading_noise
+        parts = {**parts, "heading_cmd": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
+        observation = layout_.assemble(parts)
+        observation[:, :noised] += vector_draws * first._noise_scale[:noised]
+    if history:
+        columns, sources = layout_.slice(HISTORY_COMPONENT_NAME), history_source_indices(layout_)
+        for k, task in enumerate(tasks):
+            observation[k, columns] = task._history.observe(observation[k, sources], task._steps_in_episode)
+    return observation
+
+
+class ProprioHistory:
+    """One env's last ``steps`` observed :data:`~pamp.tasks.observation_layout.HISTORY_SOURCES` rows, oldest first.
+
+    :meth:`observe` is keyed by the episode's step count, so an observation evaluated twice in one step
+    (composer evaluates the first one of an episode twice, with fresh noise each time) does not shift the
+    history twice, and the history of a first observation always repeats the observation returned last.
+    """
+
+    def __init__(self, steps: int) -> None:
+        self.steps = steps
+        self.clear()
+
+    def clear(self) -> None:
+        """Forgets the episode's past (a reset)."""
+        self._rows: np.ndarray | None = None
+        self._pending: np.ndarray | None = None  # this step's row, part of the history from the next step on
+        self._step = -1
+        self._padded = False  # the rows are the padding of this step's own observation
+
+    def observe(self, current: np.ndarray, step: int) -> np.ndarray:
+        """The history part of step ``step``'s observation (flat), given its own ``current`` row."""
+        if self._rows is None or (self._padded and step == self._step):
+            # An episode's first observation: the past is taken to look like the present.
+            self._rows, self._padded = np.tile(current, (self.steps, 1)), True
+        elif step != self._step:
+            self._rows, self._padded = np.concatenate([self._rows[1:], self._pending[None]]), False
+        self._pending, self._step = current.copy(), step
+        return self._rows.ravel()

@@ -38,7 +38,7 @@ from typing import Mapping
 
 import numpy as np
 
-from pamp.robots.layout import NUM_ACTIONS, NUM_JOINTS
+from pamp.robots.layout import NUM_ACTIONS, NUM_JOINTS, NUM_LEG_JOINTS
 
 
 @dataclass(frozen=True)
@@ -125,10 +125,55 @@ GAIT_CLOCK_COMPONENT = ObservationComponent("gait_clock", 2, 0.0)
 LOCOMOTION_CLOCK_OBSERVATION = LOCOMOTION_OBSERVATION.extend(GAIT_CLOCK_COMPONENT)
 
 
-def locomotion_observation(gait_clock: bool) -> ObservationLayout:
-    """The stage-1 layout: the paper's 77 entries, plus the gait clock's two when ``gait_clock``."""
-    return LOCOMOTION_CLOCK_OBSERVATION if gait_clock else LOCOMOTION_OBSERVATION
+#: What one step of the proprioceptive history holds (:func:`proprio_history_component`): the legs' joint positions
+#: and velocities, the projected gravity and the base angular velocity, as the policy observed them (noise included),
+#: as (component, entries of it). Not in the paper: its blind MLP sees only the present step.
+HISTORY_SOURCES: tuple[tuple[str, slice], ...] = (
+    ("joint_pos", slice(0, NUM_LEG_JOINTS)),
+    ("joint_vel", slice(0, NUM_LEG_JOINTS)),
+    ("projected_gravity", slice(0, 3)),
+    ("base_ang_vel", slice(0, 3)),
+)
+#: Entries per step of history.
+HISTORY_STEP_SIZE: int = sum(part.stop - part.start for _, part in HISTORY_SOURCES)
+HISTORY_COMPONENT_NAME = "proprio_history"
 
 
-#: Every stage-1 observation size a checkpoint may have (77 without, 79 with the gait clock).
-LOCOMOTION_OBSERVATION_SIZES: tuple[int, ...] = (LOCOMOTION_OBSERVATION.size, LOCOMOTION_CLOCK_OBSERVATION.size)
+def proprio_history_component(steps: int) -> ObservationComponent:
+    """The previous ``steps`` control steps' :data:`HISTORY_SOURCES` entries, oldest first ((steps x 30) entries).
+
+    Its noise is 0 because its entries were noised when they were observed.
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"observation history steps={steps!r} must be an integer >= 1")
+    return ObservationComponent(HISTORY_COMPONENT_NAME, steps * HISTORY_STEP_SIZE, 0.0)
+
+
+def history_source_indices(layout: "ObservationLayout") -> np.ndarray:
+    """Where in ``layout``'s vector each entry of one history step comes from ((30,) indices into the vector)."""
+    return np.concatenate([np.arange(layout.size)[layout.slice(name)][part] for name, part in HISTORY_SOURCES])
+
+
+def history_steps(layout: "ObservationLayout") -> int:
+    """How many steps of proprioceptive history ``layout`` ends with (0: none)."""
+    if HISTORY_COMPONENT_NAME not in layout.names:
+        return 0
+    return layout.components[layout.names.index(HISTORY_COMPONENT_NAME)].size // HISTORY_STEP_SIZE
+
+
+@functools.lru_cache(maxsize=None)
+def locomotion_observation(gait_clock: bool, history: int = 0) -> ObservationLayout:
+    """The stage-1 layout: the paper's 77 entries, plus the gait clock's two when ``gait_clock``, plus ``history``
+    steps of :func:`proprio_history_component` at the end (0: none)."""
+    layout = LOCOMOTION_CLOCK_OBSERVATION if gait_clock else LOCOMOTION_OBSERVATION
+    if isinstance(history, bool) or not isinstance(history, int) or history < 0:
+        raise ValueError(f"observation history={history!r} must be an integer >= 0 (steps)")
+    return layout.extend(proprio_history_component(history)) if history else layout
+
+
+def is_locomotion_observation_size(size: object) -> bool:
+    """Whether a stage-1 layout has ``size`` entries: 77 or 79 (the gait clock), plus 30 per step of history."""
+    if isinstance(size, bool) or not isinstance(size, int):
+        return False
+    return any(size >= base and (size - base) % HISTORY_STEP_SIZE == 0
+               for base in (LOCOMOTION_OBSERVATION.size, LOCOMOTION_CLOCK_OBSERVATION.size))
