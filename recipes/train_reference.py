@@ -7,6 +7,8 @@ Usage::
     python recipes/train_reference.py --resume runs/reference/checkpoints/latest.pt --total-frames 2e8
     python recipes/train_reference.py --config recipes/config_reference_arm_weight.toml \
         --init-from runs/reference_v10/checkpoints/iteration_001100.pt   # a new run from another's weights
+    python recipes/train_reference.py --config recipes/config_reference_rough_lenient_speed_history5.toml \
+        --init-from checkpoints/reference/policy.pt --continue-schedules  # ... with the source's schedules going on
 
 Hyper-parameters (``config_reference.toml``): the paper's PPO learning rate 1e-4, discount 0.99,
 clipping 0.2 and [512, 256, 128] actor and critic MLPs; the paper does not give the rest, which
@@ -853,7 +855,7 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
 
     ``init_from`` starts a new run from another run's actor, critic and normalizer (see
     :func:`load_initial_weights`); its optimizer, counters, curriculum and RNG start afresh. When this
-    config's observation appends inputs to the source's (the gait clock), the actor's weights on them start
+    config's observation appends inputs to the source's (the gait clock, a history), the actor's weights on them start
     at ``appended_input_scale`` times PyTorch's default initialization (0: the source's actions exactly;
     the critic's start at 0 either way; see :func:`extend_observation_inputs`). With ``continue_schedules``
     the config's iteration-indexed schedules (command curriculum, gait swing lift, arm IK share, advantage
@@ -877,11 +879,8 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
         saved_config = with_legacy_defaults(checkpoint["meta"]["config"])
         check_resume_config(saved_config, config_to_dict(config), checkpoint=resume, source=config_source)
     # Checked before any env exists: a bad file fails fast and leaves no worker processes behind.
-    initial = load_initial_weights(init_from, config, appended_input_scale) if init_from is not None else None
-    if initial is not None and continue_schedules:
-        initial = dataclasses.replace(initial, continue_schedules=True,
-                                      provenance={**initial.provenance,
-                                                  "schedules_continued_from": initial.source_schedule_iteration})
+    initial = (load_initial_weights(init_from, config, appended_input_scale, continue_schedules=continue_schedules)
+               if init_from is not None else None)
     previous_threads = torch.get_num_threads()
     if config.torch_num_threads:
         torch.set_num_threads(config.torch_num_threads)
@@ -900,11 +899,10 @@ class InitialWeights:
     action_high: list[float]
     provenance: dict[str, Any]  # recorded in the new run's checkpoints as meta.init_from
     reset_action_std: bool  # the new run's config sets another initial std: start from it, not the learned one
-    observation_layout: ObservationLayout  # the source's; the new run's may append components (the gait clock)
+    observation_layout: ObservationLayout  # the source's; the new run's may append components (gait clock, history)
     appended_input_scale: float = 0.0  # the actor's initial weights on appended inputs (extend_observation_inputs)
     adds_privileged_inputs: bool = False  # the new run's critic reads privileged inputs after the source's (if any)
-    source_schedule_iteration: int = 0  # where the source's schedules stood when it was saved
-    continue_schedules: bool = False  # the new run's schedules start there (train's continue_schedules)
+    schedule_offset: int = 0  # the new run's Counters.schedule_offset: the source's schedule iteration, or 0
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
@@ -916,7 +914,8 @@ EXPLORATION_STD_SETTINGS: tuple[str, ...] = ("model.init_action_std", "model.arm
 PRIVILEGED_INPUTS_SETTING = "model.critic_privileged_inputs"
 
 
-def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appended_input_scale: float = 0.0) -> InitialWeights:
+def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appended_input_scale: float = 0.0,
+                         continue_schedules: bool = False) -> InitialWeights:
     """The actor, critic and normalizer of a train_reference checkpoint, for a new run under ``config``.
 
     The checkpoint must come from this recipe, with the same ``[model]`` settings, and lie outside
@@ -924,7 +923,8 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     file and the mismatch. The env's action box is compared once the env exists. Only the
     :data:`EXPLORATION_STD_SETTINGS` may differ (then the actor's std starts at the new config's
     initial value, every joint, instead of the source's learned one) and :data:`PRIVILEGED_INPUTS_SETTING`
-    may grow at its end (then the critic's input layer widens).
+    may grow at its end (then the critic's input layer widens). With ``continue_schedules`` the new run's
+    schedules start at the source's schedule iteration (its own offset plus its iterations).
     """
     path = Path(path)
     checkpoint = load_checkpoint(path)  # checks the format and the observation and action sizes
@@ -968,11 +968,13 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
             raise ValueError(f"init_from {path}: a warm start either appends observation inputs ({appended}) or adds "
                              f"privileged critic inputs, not both at once")
         provenance["critic_privileged_inputs_added"] = requested_privileged[len(saved_privileged):]
-    source_counters = Counters(**checkpoint["counters"])
+    schedule_iteration = Counters(**checkpoint["counters"]).schedule_iteration()
+    if continue_schedules:
+        provenance["schedules_continued_from"] = schedule_iteration
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
                           source_layout, float(appended_input_scale), adds_privileged,
-                          source_schedule_iteration=source_counters.schedule_iteration())
+                          schedule_offset=schedule_iteration if continue_schedules else 0)
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -1036,8 +1038,7 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             normalizer.load_state_dict(state["normalizer"])
             collector.update_policy_weights_()
             initialized_from = initial.provenance
-            if initial.continue_schedules:
-                counters.schedule_offset = initial.source_schedule_iteration
+            counters.schedule_offset = initial.schedule_offset
         if checkpoint is not None:
             actor.load_state_dict(checkpoint["actor"])
             critic.load_state_dict(checkpoint["critic"])
@@ -1681,7 +1682,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                              "settings but the initial std, which then resets the actor's std; fresh optimizer, "
                              "counters and curriculum)")
     parser.add_argument("--appended-input-scale", type=float, default=0.0,
-                        help="with --init-from onto a layout with more inputs (the gait clock): the actor's initial "
+                        help="with --init-from onto a layout with more inputs (gait clock, history): the actor's initial "
                              "weights on them, as a multiple of PyTorch's default init (default 0: the source's "
                              "actions exactly)")
     parser.add_argument("--continue-schedules", action="store_true",
