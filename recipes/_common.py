@@ -46,11 +46,13 @@ from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import HEIGHT_SCAN_SIZE, GaitClockConfig
 from pamp.tasks.observation_layout import (
+    GAIT_CLOCK_COMPONENT,
     HISTORY_COMPONENT_NAME,
     HISTORY_STEP_SIZE,
     LOCOMOTION_OBSERVATION,
     ObservationComponent,
     ObservationLayout,
+    check_history_steps,
     history_source_indices,
     is_locomotion_observation_size,
     locomotion_observation,
@@ -638,9 +640,10 @@ OBSERVATION_HISTORY_LEGACY_DEFAULTS: dict[str, Any] = {"observation_history": 0}
 
 
 def checkpoint_observation_history(meta: Mapping[str, Any]) -> int:
-    """The steps of proprioceptive history a train_reference checkpoint's policy observes (0: the paper's present)."""
+    """The steps of proprioceptive history a train_reference checkpoint's policy observes (0: the paper's present);
+    a bad value is a ValueError naming ``meta.config.task.observation_history``."""
     task = {**OBSERVATION_HISTORY_LEGACY_DEFAULTS, **meta.get("config", {}).get("task", {})}
-    return task["observation_history"]
+    return check_history_steps(task["observation_history"], "checkpoint meta.config.task.observation_history")
 
 
 def checkpoint_observation_layout(meta: Mapping[str, Any], *, source: str) -> ObservationLayout:
@@ -763,6 +766,9 @@ def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: Observa
     if first_layers > 1:
         raise ValueError(f"{first_layers} weight matrices take {old + trailing_inputs} inputs; expected at most one "
                          f"(the input layer)")
+    if first_layers == 0 and any(value.ndim == 2 for value in state.values()):  # a network, not a normalizer
+        raise ValueError(f"no weight matrix takes {old} + {trailing_inputs} inputs (the observation and the inputs "
+                         f"after it): not a network of layout {list(source.names)}")
     return extended
 
 
@@ -777,8 +783,11 @@ def _appended_statistic(statistic: torch.Tensor, appended: Sequence[ObservationC
         if component.name == HISTORY_COMPONENT_NAME:
             parts.append(statistic[torch.as_tensor(history_source_indices(layout))].repeat(
                 component.size // HISTORY_STEP_SIZE))
-        else:
+        elif component.name == GAIT_CLOCK_COMPONENT.name:
             parts.append(statistic.new_full((component.size,), APPENDED_INPUT_MEAN if is_mean else APPENDED_INPUT_VAR))
+        else:
+            raise ValueError(f"no initial normalizer statistics for the appended observation component "
+                             f"{component.name!r} (known: {GAIT_CLOCK_COMPONENT.name!r}, {HISTORY_COMPONENT_NAME!r})")
     return torch.cat(parts)
 
 

@@ -60,7 +60,7 @@ import shlex
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -75,8 +75,8 @@ from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.locomotion import TRACKING_METRICS, GaitClockConfig, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
-from recipes._common import (checkpoint_gait_clock, checkpoint_observation_history, curriculum_states, load_checkpoint, load_curriculum_states,
-                             mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
+from recipes._common import (checkpoint_gait_clock, checkpoint_observation_history, curriculum_states, load_checkpoint,
+                             load_curriculum_states, mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
@@ -396,6 +396,15 @@ def _with_tiles(states: Sequence[dict[str, Any]], tiles: np.ndarray) -> list[dic
     """Curriculum states (:func:`curriculum_states`) that put env k on ``tiles[k]`` (level, column)."""
     levels, columns = tiles[:, 0].tolist(), tiles[:, 1].tolist()
     return [dict(state, levels=levels, columns=columns) for state in states]
+
+
+#: Report settings that reports written before them lack, as those evaluations ran (no history before session 22).
+SETTING_DEFAULTS: dict[str, Any] = {"observation_history": 0}
+
+
+def with_setting_defaults(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """A report's ``settings`` with :data:`SETTING_DEFAULTS` filled in where it predates them."""
+    return {**SETTING_DEFAULTS, **settings}
 
 
 def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int,

@@ -79,7 +79,7 @@ from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, GaitClockConfig, LocomotionConfig
-from pamp.tasks.observation_layout import ObservationLayout
+from pamp.tasks.observation_layout import ObservationLayout, check_history_steps
 from pamp.tasks.validation import check_unit_share
 from recipes._common import (
     ACTION_STD_PARAMETER,
@@ -273,10 +273,7 @@ class TaskSection:
         _check_positive("task.feet_air_time_target", self.feet_air_time_target, "number of seconds")
         _check_positive("task.feet_swing_height_target", self.feet_swing_height_target, "height in m")
         clock = gait_clock_config(self.gait_clock_frequency, self.gait_duty_factor)  # ValueError naming the bad value
-        if isinstance(self.observation_history, bool) or not isinstance(self.observation_history, int) \
-                or self.observation_history < 0:
-            raise ValueError(f"task.observation_history={self.observation_history!r} must be an integer >= 0 "
-                             f"(control steps)")
+        check_history_steps(self.observation_history, "task.observation_history")
         check_unit_share("task.gait_swing_lift", self.gait_swing_lift, "rad")
         if self.gait_swing_lift and clock is None:
             raise ValueError(f"task.gait_swing_lift={self.gait_swing_lift} needs a gait clock "
@@ -854,12 +851,13 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
     """Runs (or resumes) PPO training; see the module docstring.
 
     ``init_from`` starts a new run from another run's actor, critic and normalizer (see
-    :func:`load_initial_weights`); its optimizer, counters, curriculum and RNG start afresh. When this
+    :func:`load_initial_weights`); its optimizer, counters, terrain curriculum and RNG start afresh. When this
     config's observation appends inputs to the source's (the gait clock, a history), the actor's weights on them start
     at ``appended_input_scale`` times PyTorch's default initialization (0: the source's actions exactly;
     the critic's start at 0 either way; see :func:`extend_observation_inputs`). With ``continue_schedules``
     the config's iteration-indexed schedules (command curriculum, gait swing lift, arm IK share, advantage
-    mixing's beta, the arm imitation weight) go on from the source's last iteration instead of from 0; the
+    mixing's beta, the arm imitation weight) go on from the source's schedule iteration (its offset plus its
+    iterations: the iteration it would have run next) instead of from 0; the
     run's own iteration and step counters, its terrain curriculum and its segment seeds still start at 0.
     """
     if init_from is not None and resume is not None:
@@ -1379,7 +1377,8 @@ def ppo_update(
 ) -> dict[str, float]:
     """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` :func:`ppo_step`; mean statistics.
 
-    ``iteration`` (the PPO iteration the batch was collected in) sets advantage mixing's beta and the arm
+    ``iteration`` (the schedule iteration the batch was collected in: the PPO iteration, plus the offset of a
+    warm start with continued schedules) sets advantage mixing's beta and the arm
     imitation loss's weight; only those need it. ``imitation``: :func:`make_arm_imitation_loss`'s, or None.
     """
     mixing = isinstance(loss_module, AdvantageMixingPPOLoss)
@@ -1680,7 +1679,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this checkpoint's actor, critic and normalizer (same [model] "
                              "settings but the initial std, which then resets the actor's std; fresh optimizer, "
-                             "counters and curriculum)")
+                             "counters and terrain curriculum; the schedules restart unless --continue-schedules)")
     parser.add_argument("--appended-input-scale", type=float, default=0.0,
                         help="with --init-from onto a layout with more inputs (gait clock, history): the actor's initial "
                              "weights on them, as a multiple of PyTorch's default init (default 0: the source's "

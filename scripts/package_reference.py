@@ -26,12 +26,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from plot_training import plot_training_curves  # noqa: E402  (scripts/ is on sys.path when run)
 
 from recipes._common import load_checkpoint  # noqa: E402
+from recipes.evaluate_reference import with_setting_defaults  # noqa: E402
 
 
 def merge_evaluations(reports: Sequence[dict[str, Any]], checkpoint: Path) -> dict[str, Any]:
     """One report holding every terrain of ``reports``; they must share settings and checkpoint meta."""
     if not reports:
         raise ValueError("no evaluation reports given")
+    reports = [{**report, "settings": with_setting_defaults(report["settings"])} for report in reports]
     merged = {key: reports[0][key] for key in ("checkpoint_meta", "settings")}
     merged["checkpoint"] = str(checkpoint)
     merged["results"] = {}

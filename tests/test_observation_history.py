@@ -14,6 +14,7 @@ from pamp.tasks.locomotion import GaitClockConfig, LocomotionConfig, ProprioHist
 from pamp.tasks.observation_layout import (HISTORY_STEP_SIZE, LOCOMOTION_CLOCK_OBSERVATION, LOCOMOTION_OBSERVATION,
                                            history_source_indices, history_steps, is_locomotion_observation_size,
                                            locomotion_observation)
+from tests.test_gait_clock import _assert_batched_matches_serial
 
 STEPS = 3
 
@@ -38,10 +39,11 @@ def test_history_layout_appends_the_legs_gravity_and_angular_velocity_per_step()
     assert [size for size in range(75, 200) if is_locomotion_observation_size(size)] == [77, 79, 107, 109, 137, 139,
                                                                                       167, 169, 197, 199]
     assert not is_locomotion_observation_size(True) and not is_locomotion_observation_size("77")
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match=rf"observation history={bad!r} must be an integer >= 0"):
+    locomotion_observation(False, 1)  # cached: a bool or float of the same value must still be refused
+    for bad in (-1, 1.5, True, 1.0):
+        with pytest.raises(ValueError, match=rf"observation_history={bad!r} must be an integer >= 0"):
             locomotion_observation(False, bad)
-    with pytest.raises(ValueError, match=r"observation history=-2 must be an integer >= 0"):
+    with pytest.raises(ValueError, match=r"observation_history=-2 must be an integer >= 0"):
         LocomotionConfig(observation_history=-2)
 
 
@@ -96,3 +98,8 @@ def test_the_gait_clock_and_the_history_together():
     sources = torch.as_tensor(history_source_indices(config.observation_layout))
     torch.testing.assert_close(observation[79:], observation[sources], rtol=0, atol=1e-6)
     env.close()
+
+
+def test_batched_history_env_matches_per_env_composer_steps():
+    """The batched step hooks fill the history bit for bit as the single-env ones, across episode resets."""
+    _assert_batched_matches_serial(LocomotionConfig(observation_history=3), steps=80)

@@ -1014,14 +1014,27 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(smoke_run, tmp_pat
 SCHEDULES = {"loss.advantage_mixing.arm_terms": ["track_ee_pos"], "loss.advantage_mixing.beta": [0.0, 1.0],
              "loss.advantage_mixing.iterations": [0, 6], "loss.arm_imitation.coeff": 1.0,
              "loss.arm_imitation.iterations": [0, 6], "task.arm_ik_share": 1.0, "task.arm_ik_share_iterations": [0, 6],
-             "task.command_curriculum.iterations": [0, 6]}
+             "task.command_curriculum.iterations": [0, 6], "task.gait_clock_frequency": 2.0,
+             "task.gait_swing_lift": 0.3, "task.gait_swing_lift_iterations": [0, 6]}
 
 
-def test_continue_schedules_starts_a_warm_run_where_the_sources_schedules_stood(tmp_path):
+def test_continue_schedules_starts_a_warm_run_where_the_sources_schedules_stood(tmp_path, monkeypatch):
     """``--init-from --continue-schedules``: every iteration-indexed schedule goes on from the source's iteration
-    (here 3 of 6: beta, the imitation weight, the IK share and the command curriculum at one half), through a
-    resume and a second warm start; without the flag they start again at 0."""
+    (here 3 of 6: beta, the imitation weight, the IK share, the swing lift and the command curriculum at one half),
+    in the update and in the envs, through a resume and a second warm start; without the flag they start again."""
     source = train_reference.train(smoke_config(tmp_path / "source", **SCHEDULES)).checkpoint
+    reached: dict[str, list] = {"share": [], "lift": [], "lin_vel_x": []}  # what the warm run's envs were given
+
+    def recording(name: str, setter, value_of):
+        def record(indices, tasks, value):
+            reached[name].append(value_of(value))
+            setter(indices, tasks, value)
+        return record
+
+    monkeypatch.setattr(train_reference, "set_arm_ik_share", recording("share", _common.set_arm_ik_share, float))
+    monkeypatch.setattr(train_reference, "set_swing_lift", recording("lift", _common.set_swing_lift, float))
+    monkeypatch.setattr(train_reference, "set_command_config",
+                        recording("lin_vel_x", _common.set_command_config, lambda commands: commands.lin_vel_x))
     assert load_checkpoint(source)["counters"]["iterations"] == 3
     warm_dir = tmp_path / "warm"
     config_file = tmp_path / "schedules.toml"  # the smoke config with SCHEDULES, for the command line
@@ -1038,6 +1051,10 @@ def test_continue_schedules_starts_a_warm_run_where_the_sources_schedules_stood(
                 "progress/command_curriculum": [3 / 6, 4 / 6]}
     for name, values in expected.items():
         assert [value for _, value in read_scalar(warm_dir, name)] == pytest.approx(values), name
+    curriculum = smoke_config(warm_dir, **SCHEDULES).task
+    assert reached == {"share": pytest.approx([3 / 6, 2 / 6]), "lift": pytest.approx([0.15, 0.1]),
+                       "lin_vel_x": [curriculum.commands_at(3).lin_vel_x, curriculum.commands_at(4).lin_vel_x]}
+    monkeypatch.undo()
     # The run's own counters start at 0: its segment seeds and checkpoint names are those of a fresh run.
     assert (warm_dir / "checkpoints" / "iteration_000002.pt").exists()
     # A resume keeps the offset.

@@ -378,6 +378,7 @@ def check_policy_observation_size(policy: torch.nn.Module | int, env: EnvBase) -
     if expected != actual:
         raise ValueError(
             f"the policy takes {expected}-d observations but the env produces {actual}-d observations "
-            "(a stage-1 policy has 77 inputs, 79 with a gait clock, which the Genesis env does not observe; "
+            "(a stage-1 policy has 77 inputs, 79 with a gait clock, 30 more per step of proprioceptive history; the "
+            "Genesis env observes neither; "
             "a stage-2 cart policy 83)"
         )

@@ -24,8 +24,8 @@ from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, Robot
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import (HISTORY_COMPONENT_NAME, HISTORY_STEP_SIZE, LOCOMOTION_OBSERVATION,
-                                           ObservationLayout, history_source_indices, history_steps,
-                                           locomotion_observation)
+                                           ObservationLayout, check_history_steps, history_source_indices,
+                                           history_steps, locomotion_observation)
 from pamp.tasks.randomization import DomainRandomizer, RandomizationConfig
 from pamp.tasks.validation import check_unit_share
 
@@ -205,7 +205,7 @@ class LocomotionConfig:
             raise ValueError(f"rough_lin_vel_sharpness_factor={self.rough_lin_vel_sharpness_factor!r} must be positive")
         if not 0 < self.soft_joint_limit <= 1:
             raise ValueError(f"soft_joint_limit={self.soft_joint_limit} must be in (0, 1]")
-        locomotion_observation(False, self.observation_history)  # ValueError naming a bad history length
+        check_history_steps(self.observation_history)
         if self.gait_clock is not None and not isinstance(self.gait_clock, GaitClockConfig):
             raise TypeError(f"gait_clock must be a GaitClockConfig or None, got {self.gait_clock!r}")
         if self.gait_clock is None and self.reward_weights.get("gait_schedule", 0.0) != 0:
@@ -230,7 +230,7 @@ HEIGHT_SCAN_SIZE: int = len(HEIGHT_SCAN_OFFSETS)
 class LocomotionTask(RobotTask):
     """The stage-1 composer task (one environment; batch several with :func:`make_locomotion_env`)."""
 
-    #: The paper's 77 entries; an instance with a gait clock has :data:`LOCOMOTION_CLOCK_OBSERVATION`'s 79.
+    #: The paper's 77 entries; an instance has its config's layout (79 with a gait clock, 30 more per history step).
     observation_layout: ObservationLayout = LOCOMOTION_OBSERVATION
 
     def __init__(
@@ -723,7 +723,8 @@ class LocomotionTask(RobotTask):
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
-        """Noise-free components of the policy observation (77-d, 79 with a gait clock), by layout name."""
+        """Noise-free components of the policy observation (77-d, 79 with a gait clock), by layout name; a
+        proprioceptive history is not among them (:func:`noisy_policy_observations` fills it in)."""
         robot = LeggedManipulator.read_batch([self._robot], [physics])
         return {name: value[0] for name, value in self._policy_observation_parts_batch([self], robot).items()}
 

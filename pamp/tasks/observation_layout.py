@@ -1,4 +1,5 @@
-"""The paper's 77-dimensional policy observation o_t, its index ranges and noise ranges.
+"""The paper's 77-dimensional policy observation o_t, its index ranges and noise ranges, and the optional
+components appended after it (a gait clock, a proprioceptive history; neither in the paper).
 
 One place defines the layout; tasks build the vector with :meth:`ObservationLayout.assemble`,
 the AMP projection presets and the sim-to-sim envs read the ranges from here.
@@ -139,13 +140,18 @@ HISTORY_STEP_SIZE: int = sum(part.stop - part.start for _, part in HISTORY_SOURC
 HISTORY_COMPONENT_NAME = "proprio_history"
 
 
-def proprio_history_component(steps: int) -> ObservationComponent:
-    """The previous ``steps`` control steps' :data:`HISTORY_SOURCES` entries, oldest first ((steps x 30) entries).
+def check_history_steps(steps: object, name: str = "observation_history") -> int:
+    """``steps`` if it is a valid history length (an int >= 0, not a bool), else ValueError naming ``name``."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"{name}={steps!r} must be an integer >= 0 (control steps of history; 0: none)")
+    return steps
 
-    Its noise is 0 because its entries were noised when they were observed.
-    """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"observation history steps={steps!r} must be an integer >= 1")
+
+def proprio_history_component(steps: int) -> ObservationComponent:
+    """The previous ``steps`` (>= 1) control steps' :data:`HISTORY_SOURCES` entries, oldest first ((steps x 30)
+    entries). Its noise is 0 because its entries were noised when they were observed."""
+    if check_history_steps(steps) == 0:
+        raise ValueError("observation_history=0 has no history component (the layout then ends without one)")
     return ObservationComponent(HISTORY_COMPONENT_NAME, steps * HISTORY_STEP_SIZE, 0.0)
 
 
@@ -161,13 +167,16 @@ def history_steps(layout: "ObservationLayout") -> int:
     return layout.components[layout.names.index(HISTORY_COMPONENT_NAME)].size // HISTORY_STEP_SIZE
 
 
-@functools.lru_cache(maxsize=None)
 def locomotion_observation(gait_clock: bool, history: int = 0) -> ObservationLayout:
     """The stage-1 layout: the paper's 77 entries, plus the gait clock's two when ``gait_clock``, plus ``history``
-    steps of :func:`proprio_history_component` at the end (0: none)."""
+    steps of :func:`proprio_history_component` at the end (0: none); one object per setting."""
+    # Checked before the cache, whose keys do not tell True or 1.0 from 1.
+    return _locomotion_observation(bool(gait_clock), check_history_steps(history))
+
+
+@functools.lru_cache(maxsize=None)
+def _locomotion_observation(gait_clock: bool, history: int) -> ObservationLayout:
     layout = LOCOMOTION_CLOCK_OBSERVATION if gait_clock else LOCOMOTION_OBSERVATION
-    if isinstance(history, bool) or not isinstance(history, int) or history < 0:
-        raise ValueError(f"observation history={history!r} must be an integer >= 0 (steps)")
     return layout.extend(proprio_history_component(history)) if history else layout
 
 
