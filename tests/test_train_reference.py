@@ -774,6 +774,19 @@ def test_checkpoint_evaluations_plot_against_iteration(smoke_run, tmp_path, caps
         plot_checkpoint_evaluations.load_evaluations(reports, "rough")
 
 
+def test_package_reference_merges_reports_from_before_and_after_the_history_setting(tmp_path):
+    """A report written before ``settings.observation_history`` existed ran without a history: it merges with a new
+    one that says 0, and not with one that says 5."""
+    meta = {"iterations": 7}
+    old = {"checkpoint_meta": meta, "settings": {"seed": 1}, "results": {"flat": {"episodes": 4}}}
+    new = {"checkpoint_meta": meta, "settings": {"seed": 1, "observation_history": 0}, "results": {"rough": {}}}
+    merged = package_reference.merge_evaluations([old, new], tmp_path / "policy.pt")
+    assert merged["settings"] == {"seed": 1, "observation_history": 0} and set(merged["results"]) == {"flat", "rough"}
+    with pytest.raises(ValueError, match=r"reports disagree on settings: .*'observation_history': 5"):
+        package_reference.merge_evaluations([old, {**new, "settings": {"seed": 1, "observation_history": 5}}],
+                                            tmp_path / "policy.pt")
+
+
 def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run, tmp_path):
     run_dir, _ = smoke_run
     interval = run_dir / "checkpoints" / "iteration_000002.pt"
