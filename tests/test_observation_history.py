@@ -79,7 +79,7 @@ def test_history_holds_the_previous_observations_and_leaves_the_rest_as_without_
 
 
 def test_an_observation_evaluated_twice_in_a_step_shifts_the_history_once():
-    history = ProprioHistory(2)
+    history = ProprioHistory(locomotion_observation(False, 2))
     first, again, second, third = (np.full(30, value) for value in (1.0, 1.5, 2.0, 3.0))
     history.observe(first, 0)
     np.testing.assert_array_equal(history.observe(again, 0), np.tile(again, 2))  # re-padded with the newer one

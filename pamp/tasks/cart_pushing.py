@@ -82,6 +82,7 @@ from pamp.tasks.locomotion import (
     TRACKING_METRICS,
     TerminationConfig,
     TrackingBatch,
+    ProprioHistory,
     noisy_policy_observations,
     pose_terminations,
     proprioception_parts,
@@ -640,6 +641,7 @@ class CartPushingTask(RobotTask):
             for geom in self._robot.foot_geoms
         )
         self._noise_scale = self.observation_layout.noise_vector()
+        self._history = ProprioHistory(self.observation_layout)  # none in the cart layout: noisy_policy_observations'
         layout_names = self.observation_layout.names
         self._heading_noise = self.observation_layout.components[layout_names.index("heading_cmd")].noise
         self._noise_scale[self.observation_layout.slice("heading_cmd")] = 0.0  # applied to the angle instead

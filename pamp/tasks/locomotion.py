@@ -251,7 +251,7 @@ class LocomotionTask(RobotTask):
         self.observation_layout = self._config.observation_layout
         self._gait_phase = 0.0  # cycles in [0, 1); advanced only with a gait clock
         self._scheduled_contact = np.ones(len(layout.FOOT_NAMES))  # the last step's, for the swing lift
-        self._history = ProprioHistory(history_steps(self.observation_layout))
+        self._history = ProprioHistory(self.observation_layout)
         arena = TerrainArena(config=self._config.terrain, seed=terrain_seed)
         set_ground_collision(arena.ground_geoms)
         super().__init__(arena=arena, physics_config=physics_config, render_meshes=render_meshes)
@@ -1056,20 +1056,20 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
 
     Each task has an ``observation_layout``, ``_config.observation_noise``, ``_random`` (its episode's
     random state), ``_heading_noise`` and ``_noise_scale`` (the layout's noise, heading entries zeroed); with a
-    proprioceptive history in the layout also ``_history`` (:class:`ProprioHistory`) and ``_steps_in_episode``.
+    ``_history`` (:class:`ProprioHistory` of the layout) and, with a history in it, ``_steps_in_episode``.
     """
     first = tasks[0]
     layout_ = first.observation_layout
-    history = history_steps(layout_)
-    if history:  # filled in last, from the observations before this one (already noised)
-        parts = {**parts, HISTORY_COMPONENT_NAME: np.zeros((len(tasks), history * HISTORY_STEP_SIZE))}
+    history = first._history  # where the layout's history goes and comes from, resolved once per task
+    if history.steps:  # filled in last, from the observations before this one (already noised)
+        parts = {**parts, HISTORY_COMPONENT_NAME: np.zeros((len(tasks), history.size))}
     if not first._config.observation_noise:
         observation = layout_.assemble(parts)
     else:
         # Each env draws from its own random state, in the single-env order: heading, then the vector.
         # One call per env: RandomState.uniform(size=1 + n) gives the numbers of uniform() then uniform(size=n).
         # The history (last in the layout) draws nothing, so the entries before it are noised as without it.
-        noised = layout_.size - history * HISTORY_STEP_SIZE
+        noised = layout_.size - history.size
         draws = np.empty((len(tasks), 1 + noised))
         for k, task in enumerate(tasks):
             draws[k] = task._random.uniform(-1.0, 1.0, size=1 + noised)
@@ -1080,23 +1080,28 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
         parts = {**parts, "heading_cmd": np.stack([np.sin(angle), np.cos(angle)], axis=-1)}
         observation = layout_.assemble(parts)
         observation[:, :noised] += vector_draws * first._noise_scale[:noised]
-    if history:
-        columns, sources = layout_.slice(HISTORY_COMPONENT_NAME), history_source_indices(layout_)
+    if history.steps:
         for k, task in enumerate(tasks):
-            observation[k, columns] = task._history.observe(observation[k, sources], task._steps_in_episode)
+            observation[k, history.columns] = task._history.observe(observation[k, history.sources],
+                                                                    task._steps_in_episode)
     return observation
 
 
 class ProprioHistory:
-    """One env's last ``steps`` observed :data:`~pamp.tasks.observation_layout.HISTORY_SOURCES` rows, oldest first.
+    """One env's last observed :data:`~pamp.tasks.observation_layout.HISTORY_SOURCES` rows, oldest first, for an
+    observation ``layout`` (which may hold no history: then ``steps`` is 0 and nothing is kept).
 
     :meth:`observe` is keyed by the episode's step count, so an observation evaluated twice in one step
     (composer evaluates the first one of an episode twice, with fresh noise each time) does not shift the
     history twice, and the history of a first observation always repeats the observation returned last.
     """
 
-    def __init__(self, steps: int) -> None:
-        self.steps = steps
+    def __init__(self, layout: ObservationLayout) -> None:
+        self.steps = history_steps(layout)
+        self.size = self.steps * HISTORY_STEP_SIZE  # entries at the end of the layout
+        # Resolved here, not on every step: the history's columns and the columns each of its rows repeats.
+        self.columns = layout.slice(HISTORY_COMPONENT_NAME) if self.steps else None
+        self.sources = history_source_indices(layout) if self.steps else None
         self.clear()
 
     def clear(self) -> None:
