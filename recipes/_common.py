@@ -44,7 +44,7 @@ from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from pamp.robots import layout as robot_layout
 from pamp.tasks.commands import CommandConfig
-from pamp.tasks.locomotion import HEIGHT_SCAN_SIZE, GaitClockConfig
+from pamp.tasks.locomotion import HEIGHT_SCAN_SIZE, GaitClockConfig, LocomotionConfig
 from pamp.tasks.observation_layout import (
     GAIT_CLOCK_COMPONENT,
     HISTORY_COMPONENT_NAME,
@@ -84,6 +84,7 @@ __all__ = [
     "amp_state_layout",
     "bounded_action_spec",
     "checkpoint_gait_clock",
+    "checkpoint_locomotion_config",
     "checkpoint_observation_history",
     "checkpoint_observation_layout",
     "config_from_dict",
@@ -646,9 +647,21 @@ def checkpoint_observation_history(meta: Mapping[str, Any]) -> int:
     return check_history_steps(task["observation_history"], "checkpoint meta.config.task.observation_history")
 
 
+def checkpoint_locomotion_config(meta: Mapping[str, Any], base: LocomotionConfig | None = None) -> LocomotionConfig:
+    """``base`` (default ``LocomotionConfig()``) observing what a train_reference checkpoint's policy observes.
+
+    The one place that knows which env options shape the policy's observation (its gait clock and its steps of
+    proprioceptive history): every script that rolls a checkpoint out builds its env config through here.
+    """
+    return dataclasses.replace(LocomotionConfig() if base is None else base,
+                               gait_clock=checkpoint_gait_clock(meta),
+                               observation_history=checkpoint_observation_history(meta))
+
+
 def checkpoint_observation_layout(meta: Mapping[str, Any], *, source: str) -> ObservationLayout:
     """The observation layout of a checkpoint's policy, checked against its recorded ``observation_size``."""
-    layout = locomotion_observation(checkpoint_gait_clock(meta) is not None, checkpoint_observation_history(meta))
+    config = checkpoint_locomotion_config(meta)
+    layout = locomotion_observation(config.gait_clock is not None, config.observation_history)
     if meta.get("observation_size") != layout.size:
         raise ValueError(f"checkpoint {source}: meta.observation_size={meta.get('observation_size')!r}, but its "
                          f"config's layout {list(layout.names)} has {layout.size} entries")

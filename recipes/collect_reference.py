@@ -34,12 +34,18 @@ from losses import ReferenceProvenance, ReferenceTransitions, check_projection_s
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.tasks.locomotion import LocomotionConfig
-from recipes._common import (amp_state_layout, checkpoint_gait_clock, checkpoint_observation_history, load_checkpoint,
-                             policy_from_checkpoint)
+from recipes._common import amp_state_layout, checkpoint_locomotion_config, load_checkpoint, policy_from_checkpoint
 from transforms import StateProjection
 
 PROJECTIONS = ("partial", "full")
 _METADATA_FILE = "metadata.json"  # what ReferenceTransitions.save writes into its directory
+
+
+def observation_description(config: LocomotionConfig) -> str:
+    """What the policy observes beyond the paper's 77 entries, for the dataset's provenance ('' for the paper's)."""
+    clock, history = config.gait_clock, config.observation_history
+    return ("" if clock is None else f", gait clock {clock.frequency:g} Hz duty {clock.duty_factor:g}") + (
+        f", {history} steps of proprioceptive history" if history else "")
 
 
 def make_projection(name: str) -> StateProjection:
@@ -89,11 +95,10 @@ def collect(
         check_output_directory(output / name, projection)
     loaded = load_checkpoint(checkpoint)
     meta = loaded["meta"]
-    gait_clock = checkpoint_gait_clock(meta)
+    config = checkpoint_locomotion_config(meta)
     policy = policy_from_checkpoint(loaded, source=str(checkpoint))  # checks the layout against the checkpoint's config
 
     start = time.perf_counter()
-    config = LocomotionConfig(gait_clock=gait_clock, observation_history=checkpoint_observation_history(meta))
     env = make_locomotion_env(num_envs, terrain="flat", physics=physics, config=config, seed=seed,
                               render_meshes=False)  # never rendered; same dynamics bit for bit
     env.append_transform(StepCounter())
@@ -103,8 +108,7 @@ def collect(
                           auto_register_policy_transforms=False)
     provenance = ReferenceProvenance(
         source_policy=f"{checkpoint} (iteration {meta.get('iterations')}, git {meta.get('git_commit')})",
-        env=f"pamp locomotion, flat, physics={physics}" + (
-            "" if gait_clock is None else f", gait clock {gait_clock.frequency:g} Hz duty {gait_clock.duty_factor:g}"),
+        env=f"pamp locomotion, flat, physics={physics}" + observation_description(config),
         num_steps=total_frames,
         extra={"num_envs": num_envs, "warmup_steps": warmup_steps, "seed": seed, "action": "deterministic (mean)",
                "excluded": "first warmup_steps of each episode, terminating transitions"},

@@ -32,11 +32,10 @@ from torchrl.envs import DoubleToFloat, TransformedEnv  # noqa: E402
 from pamp.envs import wrap_composer_task  # noqa: E402
 from pamp.tasks.commands import LocomotionCommand  # noqa: E402
 from pamp.tasks.geometry import quat_from_euler, wrap_angle, yaw_from_rotation  # noqa: E402
-from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask  # noqa: E402
+from pamp.tasks.locomotion import LocomotionTask  # noqa: E402
 from pamp.tasks.randomization import RandomizationConfig  # noqa: E402
 from pamp.viz import render_frame, write_video  # noqa: E402
-from recipes._common import (checkpoint_gait_clock, checkpoint_observation_history, load_checkpoint,  # noqa: E402
-                             policy_from_checkpoint)
+from recipes._common import checkpoint_locomotion_config, load_checkpoint, policy_from_checkpoint  # noqa: E402
 
 DEFAULT_CHECKPOINT = REPO_ROOT / "checkpoints" / "reference" / "policy.pt"
 
@@ -79,8 +78,7 @@ def main() -> None:
     meta = checkpoint["meta"]
     policy = policy_from_checkpoint(checkpoint, source=str(args.checkpoint))  # checks the layout against the config
 
-    base = LocomotionConfig(gait_clock=checkpoint_gait_clock(meta),  # the policy's observation layout
-                            observation_history=checkpoint_observation_history(meta))
+    base = checkpoint_locomotion_config(meta)  # the policy's observation layout
     config = dataclasses.replace(
         base,
         terrain=dataclasses.replace(base.terrain, flat=True),

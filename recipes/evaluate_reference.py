@@ -73,10 +73,10 @@ from torchrl.envs import EnvBase
 from pamp import physics as pamp_physics
 from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
-from pamp.tasks.locomotion import TRACKING_METRICS, GaitClockConfig, LocomotionConfig
+from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
-from recipes._common import (checkpoint_gait_clock, checkpoint_observation_history, curriculum_states, load_checkpoint,
-                             load_curriculum_states, mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
+from recipes._common import (checkpoint_locomotion_config, curriculum_states, load_checkpoint, load_curriculum_states,
+                             mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
@@ -408,12 +408,14 @@ def with_setting_defaults(settings: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def make_eval_env(terrain: str, num_envs: int, episode_length: float, physics: str, seed: int,
-                  gait_clock: GaitClockConfig | None = None, observation_history: int = 0) -> EnvBase:
-    """The stage-1 env for evaluation (with the policy's ``gait_clock`` and ``observation_history``); on the rough mix
-    its curriculum spans every level, and :func:`evaluate_terrain` moves the envs to the tiles of :func:`tile_schedule`
-    each round."""
-    config = dataclasses.replace(LocomotionConfig(), episode_length=episode_length, gait_clock=gait_clock,
-                                 observation_history=observation_history)
+                  config: LocomotionConfig | None = None) -> EnvBase:
+    """The stage-1 env for evaluation; on the rough mix its curriculum spans every level, and :func:`evaluate_terrain`
+    moves the envs to the tiles of :func:`tile_schedule` each round.
+
+    ``config`` (default ``LocomotionConfig()``) must observe what the policy observes: build it with
+    :func:`recipes._common.checkpoint_locomotion_config`. Its episode length is set to ``episode_length``.
+    """
+    config = dataclasses.replace(LocomotionConfig() if config is None else config, episode_length=episode_length)
     if terrain == "rough":
         config = dataclasses.replace(config, max_initial_terrain_level=config.terrain.num_levels - 1)
     # Never rendered: without the visual meshes (same dynamics bit for bit, ~16 instead of ~85 MB per env).
@@ -431,13 +433,12 @@ def evaluate_terrain(
     physics: str,
     seed: int,
     contact_threshold: float,
-    gait_clock: GaitClockConfig | None = None,
-    observation_history: int = 0,
+    config: LocomotionConfig | None = None,
 ) -> dict[str, Any]:
-    """Runs ``num_episodes`` episodes on one terrain (observing ``gait_clock`` and ``observation_history`` steps of
-    history, the policy's) and summarizes them."""
+    """Runs ``num_episodes`` episodes on one terrain in the env of :func:`make_eval_env` (``config`` observes what
+    the policy observes) and summarizes them."""
     start = time.perf_counter()
-    env = make_eval_env(terrain, num_envs, episode_length, physics, seed, gait_clock, observation_history)
+    env = make_eval_env(terrain, num_envs, episode_length, physics, seed, config)
     gait_available = FOOT_CONTACT_KEY in env.observation_spec.keys(True, True)
     # Two control steps of slack: the composer time limit may land one step after the nominal count.
     steps = math.ceil(episode_length / pamp_physics.CONTROL_TIMESTEP) + 2
@@ -507,7 +508,7 @@ def evaluate(
         raise ValueError(f"contact_threshold={contact_threshold!r} N must be finite and > 0")
     loaded = load_checkpoint(checkpoint)
     meta = loaded["meta"]
-    gait_clock, history = checkpoint_gait_clock(meta), checkpoint_observation_history(meta)
+    config = checkpoint_locomotion_config(meta)
     policy = policy_from_checkpoint(loaded, source=str(checkpoint))  # checks the layout against the checkpoint's config
     report = {
         "checkpoint": str(checkpoint),
@@ -516,15 +517,14 @@ def evaluate(
                      "physics": physics, "seed": seed, "contact_threshold_n": contact_threshold,
                      "domain_randomization": LocomotionConfig().randomization.enabled,
                      "action": "deterministic (mean)", "rough_tiles": "tile_schedule: every tile alike (since session 20)",
-                     "gait_clock": None if gait_clock is None else dataclasses.asdict(gait_clock),
-                     "observation_history": history},
+                     "gait_clock": None if config.gait_clock is None else dataclasses.asdict(config.gait_clock),
+                     "observation_history": config.observation_history},
         "results": {},
     }
     for terrain in terrains:
         report["results"][terrain] = evaluate_terrain(
             policy, terrain, num_episodes=num_episodes, num_envs=num_envs, episode_length=episode_length,
-            physics=physics, seed=seed, contact_threshold=contact_threshold, gait_clock=gait_clock,
-            observation_history=history,
+            physics=physics, seed=seed, contact_threshold=contact_threshold, config=config,
         )
     return report
 

@@ -43,8 +43,7 @@ from pamp.tasks import rewards  # noqa: E402
 from pamp.tasks.locomotion import pose_terminations  # noqa: E402
 from recipes import evaluate_reference  # noqa: E402
 from recipes._common import (  # noqa: E402
-    checkpoint_gait_clock,
-    checkpoint_observation_history,
+    checkpoint_locomotion_config,
     get_tasks,
     load_checkpoint,
     policy_from_checkpoint,
@@ -106,8 +105,7 @@ def run(checkpoint_path: str, terrain: str, num_envs: int, seconds: float, seed:
     checkpoint = load_checkpoint(checkpoint_path)
     policy = policy_from_checkpoint(checkpoint, source=checkpoint_path)
     env = evaluate_reference.make_eval_env(terrain, num_envs, seconds, "training", seed,
-                                           checkpoint_gait_clock(checkpoint["meta"]),
-                                           checkpoint_observation_history(checkpoint["meta"]))
+                                           checkpoint_locomotion_config(checkpoint["meta"]))
     composer_envs, tasks = base_batched_env(env).composer_envs, get_tasks(env)
     types = terrain_types(env) if terrain == "rough" else ["flat"] * num_envs
     classes = [_GeomClasses(task, e.physics) for task, e in zip(tasks, composer_envs)]

@@ -30,8 +30,7 @@ from pamp import physics as pamp_physics  # noqa: E402
 from pamp.robots import layout  # noqa: E402
 from pamp.robots.arm_ik import ArmIK  # noqa: E402
 from recipes import evaluate_reference  # noqa: E402
-from recipes._common import (checkpoint_gait_clock, checkpoint_observation_history, load_checkpoint,  # noqa: E402
-                             policy_from_checkpoint)
+from recipes._common import checkpoint_locomotion_config, load_checkpoint, policy_from_checkpoint  # noqa: E402
 
 ARM_ACTIONS = list(layout.ARM_ACTUATORS)
 
@@ -48,8 +47,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     checkpoint = load_checkpoint(args.checkpoint)
     policy = policy_from_checkpoint(checkpoint, source=str(args.checkpoint))
     env = evaluate_reference.make_eval_env("flat", args.episodes, args.seconds, args.physics, args.seed,
-                                           checkpoint_gait_clock(checkpoint["meta"]),
-                                           checkpoint_observation_history(checkpoint["meta"]))
+                                           checkpoint_locomotion_config(checkpoint["meta"]))
     composer_env = base_batched_env(env).composer_envs[0]
     ik = ArmIK(composer_env.physics, composer_env.task.robot)
     solutions: dict[tuple, tuple[float, np.ndarray]] = {}

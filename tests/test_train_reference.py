@@ -1241,6 +1241,29 @@ def test_init_from_appends_a_proprio_history_whose_normalizer_starts_from_its_so
     assert _common.checkpoint_observation_history({"config": {"task": {}}}) == 0
 
 
+def test_checkpoint_locomotion_config_observes_what_the_checkpoints_policy_observes():
+    """The gait clock and the history come from the checkpoint's config, every other field from ``base``; the
+    evaluation env built from it has the checkpoint's observation size."""
+    meta = {"config": {"task": {"gait_clock_frequency": 2.0, "gait_duty_factor": 0.6, "observation_history": 3}},
+            "observation_size": 79 + 3 * 30}
+    base = dataclasses.replace(LocomotionConfig(), episode_length=3.0, observation_noise=False)
+    config = _common.checkpoint_locomotion_config(meta, base)
+    assert config.gait_clock == GaitClockConfig(2.0, 0.6) and config.observation_history == 3
+    assert config == dataclasses.replace(base, gait_clock=GaitClockConfig(2.0, 0.6), observation_history=3)
+    assert _common.checkpoint_observation_layout(meta, source="meta").size == 169
+    env = evaluate_reference.make_eval_env("flat", 1, 0.25, "training", 0, config)
+    try:
+        assert env.observation_spec["observation"].shape[-1] == 169
+        assert {task.config.episode_length for task in _common.get_tasks(env)} == {0.25}
+    finally:
+        env.close()
+    # A checkpoint from before both options: the paper's observation, whatever ``base`` held.
+    legacy = _common.checkpoint_locomotion_config({"config": {"task": {}}}, config)
+    assert legacy.gait_clock is None and legacy.observation_history == 0 and legacy.episode_length == 3.0
+    with pytest.raises(ValueError, match=r"meta\.config\.task\.observation_history=-1"):
+        _common.checkpoint_locomotion_config({"config": {"task": {"observation_history": -1}}})
+
+
 def test_swing_lift_anneals_with_the_iteration_and_reaches_the_envs(tmp_path, monkeypatch):
     config = smoke_config(tmp_path / "lift", **{"task.gait_clock_frequency": 2.0, "task.gait_swing_lift": 0.3,
                                                 "task.gait_swing_lift_iterations": [1, 3]})
