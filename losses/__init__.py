@@ -8,6 +8,8 @@
   legs and arm).
 * :class:`ActionImitationLoss` -- the mean squared error of some of a policy's deterministic actions to a
   teacher's (an IK solution, say), added to PPO's losses so that a scaffolded action group still learns.
+* :class:`StateEstimationLoss` -- the mean squared error of an estimator (inside the policy, say) to a privileged
+  target in the batch (the trunk's velocity), added to PPO's losses: concurrent state estimation.
 * :class:`ReferenceTransitions` -- a replay buffer of reference (phi(s), phi(s')) pairs saved to
   disk and loaded back memory-mapped, with its projection spec and provenance.
 
@@ -51,6 +53,7 @@ from losses.reference_storage import (
     check_projection_spec,
     normalize_projection_spec,
 )
+from losses.state_estimation import StateEstimationLoss
 
 __all__ = [
     "AMPDiscriminator",
@@ -60,6 +63,7 @@ __all__ = [
     "PartialAMPLoss",
     "ReferenceProvenance",
     "ReferenceTransitions",
+    "StateEstimationLoss",
     "check_projection_spec",
     "least_squares_style_reward",
     "MultiObjectiveGAE",

@@ -12,7 +12,6 @@ The module depends on torch, tensordict and torchrl only (no MuJoCo, no ``pamp``
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -20,18 +19,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
+
+from losses.weighted import WeightedAuxiliaryLoss, check_coeff
 
 __all__ = ["ActionImitationLoss", "check_coeff"]
 
 
-def check_coeff(coeff: object, name: str = "coeff") -> None:
-    """Raises ValueError naming ``name`` unless ``coeff`` is a finite real number (not a bool) >= 0."""
-    if isinstance(coeff, bool) or not isinstance(coeff, (int, float)) or not (0 <= coeff < math.inf):
-        raise ValueError(f"{name}={coeff!r} must be a finite number >= 0")
-
-
-class ActionImitationLoss(LossModule):
+class ActionImitationLoss(WeightedAuxiliaryLoss):
     """``coeff`` x the mean squared error between a policy's deterministic actions (some dimensions) and a target.
 
     Args:
@@ -72,21 +66,6 @@ class ActionImitationLoss(LossModule):
         self.actor_network = actor_network
         self.register_buffer("_action_dims", torch.tensor(dims, dtype=torch.long))
         self.set_coeff(coeff)
-
-    @property
-    def functional(self) -> bool:
-        """False: the loss runs the actor with its own parameters (see the class docstring)."""
-        return False
-
-    @property
-    def coeff(self) -> float:
-        """The loss's current weight."""
-        return self._coeff
-
-    def set_coeff(self, coeff: float) -> None:
-        """Sets the weight of the next forward passes (>= 0, finite)."""
-        check_coeff(coeff)
-        self._coeff = float(coeff)
 
     @property
     def in_keys(self) -> list[NestedKey]:

@@ -49,7 +49,6 @@ from pamp.tasks.observation_layout import (
     GAIT_CLOCK_COMPONENT,
     HISTORY_COMPONENT_NAME,
     HISTORY_STEP_SIZE,
-    LOCOMOTION_OBSERVATION,
     ObservationComponent,
     ObservationLayout,
     check_history_steps,
@@ -73,11 +72,16 @@ __all__ = [
     "NORMALIZED_OBSERVATION_KEY",
     "OBSERVATION_KEY",
     "PPOModels",
+    "VELOCITY_ESTIMATE_KEY",
+    "VELOCITY_ESTIMATE_SIZE",
+    "VELOCITY_ESTIMATE_TARGET",
+    "DetachedConcat",
     "HEIGHT_SCAN_INPUT",
     "PRIVILEGED_CRITIC_INPUTS",
     "PRIVILEGED_NORMALIZED_KEY",
     "PrivilegedInputNormalizer",
     "add_privileged_critic_inputs",
+    "add_velocity_estimator",
     "privileged_input_key",
     "update_input_normalizers",
     "RunningMeanStd",
@@ -103,6 +107,7 @@ __all__ = [
     "policy_from_checkpoint",
     "make_logger",
     "make_ppo_models",
+    "velocity_estimator",
     "widen_value_head",
     "mean_ci95",
     "restore_rng_states",
@@ -150,6 +155,14 @@ def privileged_input_key(name: str) -> str | tuple[str, ...]:
     return parts[0] if len(parts) == 1 else parts
 
 
+#: What a velocity estimator (``[model] velocity_estimator_hidden_sizes``) regresses: the trunk's linear velocity in
+#: its own frame (m/s), the env's noise-free ``("robot", "base_lin_vel")``.
+VELOCITY_ESTIMATE_TARGET = "robot.base_lin_vel"
+VELOCITY_ESTIMATE_SIZE = PRIVILEGED_CRITIC_INPUTS[VELOCITY_ESTIMATE_TARGET]
+#: Where the actor's velocity estimator writes its estimate (m/s, trunk frame), and where the actor's MLP reads the
+#: normalized observation with the estimate, detached, after it.
+VELOCITY_ESTIMATE_KEY = "estimated_lin_vel"
+ACTOR_INPUT_KEY = "actor_input"
 #: Where the actor writes its pre-tanh Gaussian parameters (the collector stores them with each step).
 DIST_PARAM_KEYS: tuple[str, str] = ("loc", "scale")
 #: Version tag of the checkpoint dict layout written by :func:`save_checkpoint`.
@@ -295,6 +308,11 @@ class ModelConfig:
     #: Env entries the critic reads beside the observation (names of :data:`PRIVILEGED_CRITIC_INPUTS`), normalized
     #: by a second normalizer of their own; empty: the critic reads what the actor does. Not in the paper.
     critic_privileged_inputs: tuple[str, ...]
+    #: Hidden sizes of a velocity estimator: an MLP on the normalized observation that regresses the trunk's linear
+    #: velocity (:data:`VELOCITY_ESTIMATE_TARGET`, the simulator's) and whose estimate, detached, the actor reads after
+    #: the observation (concurrent state estimation; its loss is ``[loss] velocity_estimation_coeff``). Empty (the
+    #: default): none, the paper's actor. Not in the paper.
+    velocity_estimator_hidden_sizes: tuple[int, ...]
 
     def __post_init__(self) -> None:
         for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
@@ -317,12 +335,25 @@ class ModelConfig:
         if len(self.leg_action_bound) != 3 or not all(0 < bound <= 1 for bound in self.leg_action_bound):
             raise ValueError(f"model.leg_action_bound={list(self.leg_action_bound)} must lie in (0, 1] "
                              f"(hip, thigh, calf)")
+        if any(isinstance(s, bool) or not isinstance(s, int) or s <= 0 for s in self.velocity_estimator_hidden_sizes):
+            raise ValueError(f"model.velocity_estimator_hidden_sizes={list(self.velocity_estimator_hidden_sizes)} must "
+                             f"be positive ints ([] for no estimator)")
         unknown = [name for name in self.critic_privileged_inputs if name not in PRIVILEGED_CRITIC_INPUTS]
         if unknown:
             raise ValueError(f"model.critic_privileged_inputs has unknown entries {unknown}; "
                              f"valid: {sorted(PRIVILEGED_CRITIC_INPUTS)}")
         if len(set(self.critic_privileged_inputs)) != len(self.critic_privileged_inputs):
             raise ValueError(f"model.critic_privileged_inputs={list(self.critic_privileged_inputs)} repeats an entry")
+
+    @property
+    def estimates_velocity(self) -> bool:
+        """Whether the actor has a velocity estimator (and reads its estimate)."""
+        return bool(self.velocity_estimator_hidden_sizes)
+
+    @property
+    def actor_extra_inputs(self) -> int:
+        """How many inputs the actor's MLP reads after the observation: the velocity estimate's, or none."""
+        return VELOCITY_ESTIMATE_SIZE if self.estimates_velocity else 0
 
     @property
     def privileged_input_size(self) -> int:
@@ -348,7 +379,8 @@ class ModelConfig:
 
 #: ``[model]`` settings that checkpoints written before them predate, as those checkpoints ran.
 MODEL_LEGACY_DEFAULTS: dict[str, Any] = {"leg_action_bound": [1.0, 1.0, 1.0], "min_action_std": 1e-4,
-                                         "arm_init_std_factor": 1.0, "critic_privileged_inputs": []}
+                                         "arm_init_std_factor": 1.0, "critic_privileged_inputs": [],
+                                         "velocity_estimator_hidden_sizes": []}
 
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -439,6 +471,24 @@ class PPOModels(NamedTuple):
     normalizer: RunningMeanStd
 
 
+class DetachedConcat(nn.Module):
+    """Concatenates its inputs on the last axis, all but the first detached: the actor reads an estimate without
+    sending PPO's gradient into the estimator (which its own regression loss trains)."""
+
+    def forward(self, first: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+        """``cat([first, *(r.detach() for r in rest)], -1)``."""
+        return torch.cat([first, *(tensor.detach().to(first.dtype) for tensor in rest)], dim=-1)
+
+
+def velocity_estimator(actor: ProbabilisticActor) -> TensorDictSequential | None:
+    """The part of ``actor`` that computes its velocity estimate (normalizer and estimator, the actor's own modules,
+    written to :data:`VELOCITY_ESTIMATE_KEY`); None for an actor without one."""
+    network = actor.module[0]  # ProbabilisticActor: [the network that writes loc and scale, the distribution module]
+    if VELOCITY_ESTIMATE_KEY not in network.out_keys:
+        return None
+    return network.select_subsequence(out_keys=[VELOCITY_ESTIMATE_KEY])
+
+
 def make_ppo_models(
     config: ModelConfig,
     observation_size: int,
@@ -451,7 +501,9 @@ def make_ppo_models(
 
     Actor: normalizer -> MLP -> (loc, state-independent scale) -> ``TanhNormal(low, high)`` over
     ``config.policy_action_spec(action_spec)``; its deterministic action is ``tanh(loc)`` mapped into
-    that box. Critic: normalizer -> MLP -> state value (``value_size`` of them: one per objective under
+    that box. With ``config.velocity_estimator_hidden_sizes`` an estimator MLP on the normalized observation
+    writes :data:`VELOCITY_ESTIMATE_KEY`, and the actor's MLP reads the normalized observation with the estimate
+    (detached) after it (:func:`velocity_estimator` returns the estimator's part, for its regression loss). Critic: normalizer -> MLP -> state value (``value_size`` of them: one per objective under
     advantage mixing); with ``config.critic_privileged_inputs`` the MLP also reads those entries, concatenated and
     normalized by a :class:`PrivilegedInputNormalizer` of the critic's own (in its state dict).
     """
@@ -469,13 +521,24 @@ def make_ppo_models(
     with torch.no_grad():  # actions past the legs' drive the arm and the gripper (layout.ACTUATED_JOINT_NAMES)
         getattr(scale, ACTION_STD_PARAMETER)[robot_layout.NUM_LEG_JOINTS:] += math.log(config.arm_init_std_factor)
     actor_net = nn.Sequential(
-        MLP(in_features=observation_size, out_features=action_size, num_cells=list(config.actor_hidden_sizes),
-            activation_class=activation),
+        MLP(in_features=observation_size + config.actor_extra_inputs, out_features=action_size,
+            num_cells=list(config.actor_hidden_sizes), activation_class=activation),
         scale,
     )
+    actor_modules: list[TensorDictModuleBase] = [normalize]
+    actor_input = NORMALIZED_OBSERVATION_KEY
+    if config.estimates_velocity:
+        estimator = MLP(in_features=observation_size, out_features=VELOCITY_ESTIMATE_SIZE,
+                        num_cells=list(config.velocity_estimator_hidden_sizes), activation_class=activation)
+        actor_modules += [
+            TensorDictModule(estimator, in_keys=[NORMALIZED_OBSERVATION_KEY], out_keys=[VELOCITY_ESTIMATE_KEY]),
+            TensorDictModule(DetachedConcat(), in_keys=[NORMALIZED_OBSERVATION_KEY, VELOCITY_ESTIMATE_KEY],
+                             out_keys=[ACTOR_INPUT_KEY]),
+        ]
+        actor_input = ACTOR_INPUT_KEY
     actor = ProbabilisticActor(
         TensorDictSequential(
-            normalize, TensorDictModule(actor_net, in_keys=[NORMALIZED_OBSERVATION_KEY], out_keys=list(DIST_PARAM_KEYS))
+            *actor_modules, TensorDictModule(actor_net, in_keys=[actor_input], out_keys=list(DIST_PARAM_KEYS))
         ),
         in_keys=list(DIST_PARAM_KEYS),
         spec=action_spec,
@@ -741,6 +804,46 @@ def add_privileged_critic_inputs(state: Mapping[str, torch.Tensor], template: Ma
         if name.startswith(("module.0.", "module.1.")) and value.shape != target.shape:
             raise ValueError(f"critic entry {name!r}: shape {tuple(value.shape)} cannot become {tuple(target.shape)}")
         result[name] = value
+    return result
+
+
+#: State-dict prefixes of an actor's modules: the network's sequence without a velocity estimator is [normalizer, MLP],
+#: with one [normalizer, estimator, DetachedConcat, MLP] (:func:`make_ppo_models`).
+_ACTOR_NORMALIZER_PREFIX, _ACTOR_MLP_PREFIX = "module.0.module.0.", "module.0.module.1."
+_ACTOR_ESTIMATOR_PREFIX, _ESTIMATOR_ACTOR_MLP_PREFIX = "module.0.module.1.", "module.0.module.3."
+
+
+def add_velocity_estimator(state: Mapping[str, torch.Tensor], template: Mapping[str, torch.Tensor],
+                           observation_size: int) -> dict[str, torch.Tensor]:
+    """An actor's state dict (``state``, without a velocity estimator) for ``template``'s actor, which has one.
+
+    The normalizer and the MLP keep their weights; the MLP's input layer gets :data:`VELOCITY_ESTIMATE_SIZE` columns
+    at 0 for the estimate, after the observation's, so the actor acts as it did (up to float rounding) until training
+    moves them; the estimator starts as the template's (freshly initialized: its regression loss fits it within
+    a few hundred updates, while the actor does not read it yet). Entries that match no such actor are a ValueError.
+    """
+    mlp = {_ESTIMATOR_ACTOR_MLP_PREFIX + name[len(_ACTOR_MLP_PREFIX):]: name
+           for name in state if name.startswith(_ACTOR_MLP_PREFIX)}
+    unknown = [name for name in state if not name.startswith((_ACTOR_NORMALIZER_PREFIX, _ACTOR_MLP_PREFIX))]
+    if unknown or set(mlp) != {name for name in template if name.startswith(_ESTIMATOR_ACTOR_MLP_PREFIX)}:
+        raise ValueError(f"actor entries {sorted(state)} do not match an actor without a velocity estimator for the "
+                         f"actor {sorted(template)}")
+    result, widened = {}, 0
+    for name, target in template.items():
+        if name.startswith(_ESTIMATOR_ACTOR_MLP_PREFIX):
+            value = state[mlp[name]]
+            if value.ndim == 2 and value.shape[1] == observation_size:  # the MLP's input layer (out, in)
+                value = _with_input_columns(value, VELOCITY_ESTIMATE_SIZE, 0.0, None)
+                widened += 1
+        elif name.startswith(_ACTOR_ESTIMATOR_PREFIX):
+            value = target.clone()
+        else:
+            value = state[name]
+        if value.shape != target.shape:
+            raise ValueError(f"actor entry {name!r}: shape {tuple(value.shape)} cannot become {tuple(target.shape)}")
+        result[name] = value
+    if widened != 1:
+        raise ValueError(f"{widened} of the actor MLP's weight matrices take {observation_size} inputs; expected one")
     return result
 
 

@@ -75,8 +75,8 @@ from pamp.envs import make_locomotion_env
 from pamp.robots import layout as robot_layout
 from pamp.tasks.locomotion import TRACKING_METRICS, LocomotionConfig
 from pamp.tasks.rewards import FOOT_CONTACT_THRESHOLD
-from recipes._common import (checkpoint_locomotion_config, curriculum_states, load_checkpoint, load_curriculum_states,
-                             mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
+from recipes._common import (VELOCITY_ESTIMATE_KEY, checkpoint_locomotion_config, curriculum_states, load_checkpoint,
+                             load_curriculum_states, mean_ci95, policy_from_checkpoint, proportion_ci95, terrain_types)
 
 FOOT_CONTACT_KEY = ("robot", "foot_contact_force")
 EE_COMMAND_KEY, EE_POSITION_KEY = ("commands", "ee_pos"), ("robot", "ee_pos")  # both in the trunk frame
@@ -205,6 +205,10 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
     speed_command, speed = (nxt[key][..., 0].cpu().numpy() for key in (SPEED_COMMAND_KEY, SPEED_KEY))
     forces = nxt[FOOT_CONTACT_KEY].cpu().numpy() if contact_threshold is not None else None
     resampled = np.concatenate([nxt[key].cpu().numpy() for key in RESAMPLED_COMMAND_KEYS], axis=-1)
+    # A policy with a velocity estimator: its estimate from each step's observation against that step's trunk velocity.
+    estimate = velocity = None
+    if VELOCITY_ESTIMATE_KEY in rollout.keys():
+        estimate, velocity = (rollout[key].cpu().numpy() for key in (VELOCITY_ESTIMATE_KEY, SPEED_KEY))
     records = []
     for env_index in range(done.shape[0]):
         finished = np.flatnonzero(done[env_index])
@@ -232,6 +236,10 @@ def episode_records(rollout: TensorDictBase, contact_threshold: float | None,
             walking_gait = gait_statistics(contact, walking) if walking.sum() >= WALKING_GAIT_MIN_STEPS else {
                 key: float("nan") for key in episode_gait}
             record.update({f"walking/{key}": value for key, value in walking_gait.items()})
+        if estimate is not None:
+            error = estimate[env_index, :length] - velocity[env_index, :length]
+            record["velocity_estimate_error"] = float(np.linalg.norm(error[:, :2], axis=-1).mean())
+            record["velocity_estimate_bias_x"] = float(error[:, 0].mean())
         record["speed_bins"] = speed_bin_sums(speed_command[env_index, :length], speed[env_index, :length])
         record["ee_reach_bins"] = ee_reach_bin_sums(ee_command[env_index, :length], ee_reached[env_index, :length])
         records.append(record)
@@ -355,6 +363,9 @@ def summarize(records: Sequence[dict[str, Any]], gait_available: bool) -> dict[s
         # The same over the walking steps only (commands >= WALKING_GAIT_SPEED); n counts the episodes with 1 s of them.
         summary["gait_walking"] = {key: mean_ci95([r[f"walking/{key}"] for r in records], allow_undefined=True)
                                    for key in gait_keys}
+    if all("velocity_estimate_error" in r for r in records):  # a policy with a velocity estimator
+        summary["velocity_estimate_error"] = mean_ci95([r["velocity_estimate_error"] for r in records])
+        summary["velocity_estimate_bias_x"] = mean_ci95([r["velocity_estimate_bias_x"] for r in records])
     levels, counts = np.unique([r["terrain_level"] for r in records], return_counts=True)
     summary["terrain_levels"] = {str(int(level)): int(count) for level, count in zip(levels, counts)}
     summary["speed_by_command"] = _speed_by_command(records)

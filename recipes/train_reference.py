@@ -73,6 +73,8 @@ from torchrl.objectives.value import GAE
 
 from losses.action_imitation import ActionImitationLoss, check_coeff
 from losses.advantage_mixing import AdvantageMixingPPOLoss, MultiObjectiveGAE
+from losses.state_estimation import StateEstimationLoss
+from losses.weighted import WeightedAuxiliaryLoss
 from pamp import physics as pamp_physics
 from pamp.arenas import TerrainConfig
 from pamp.envs import make_locomotion_env
@@ -94,7 +96,10 @@ from recipes._common import (
     ModelConfig,
     PPOModels,
     PRIVILEGED_CRITIC_INPUTS,
+    VELOCITY_ESTIMATE_KEY,
+    VELOCITY_ESTIMATE_TARGET,
     add_privileged_critic_inputs,
+    add_velocity_estimator,
     bounded_action_spec,
     call_with_tasks,
     checkpoint_observation_layout,
@@ -120,6 +125,7 @@ from recipes._common import (
     update_input_normalizers,
     set_arm_ik_share,
     set_swing_lift,
+    velocity_estimator,
     widen_value_head,
 )
 from transforms.reward_split import RewardSplit
@@ -460,8 +466,12 @@ class LossSection:
     normalize_advantage: bool  # per minibatch
     advantage_mixing: AdvantageMixingSection
     arm_imitation: ArmImitationSection
+    #: The weight of the velocity estimator's regression loss (:class:`losses.StateEstimationLoss`: the mean squared
+    #: error of ``[model] velocity_estimator_hidden_sizes``' estimate in (m/s)^2), added to PPO's; unused without one.
+    velocity_estimation_coeff: float
 
     def __post_init__(self) -> None:
+        check_coeff(self.velocity_estimation_coeff, "loss.velocity_estimation_coeff")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.clip_epsilon > 0):
             raise ValueError(f"loss.gamma={self.gamma}, gae_lambda={self.gae_lambda}, clip_epsilon={self.clip_epsilon} "
                              "out of range")
@@ -656,7 +666,8 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01, "adaptive_lr_bounds": list(ADAPTIVE_LR_BOUNDS)},
     # Before session 13: no advantage mixing.
     "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"},
-             "arm_imitation": {"coeff": 0.0, "iterations": [0, 0]}},  # before session 15: no arm imitation
+             "arm_imitation": {"coeff": 0.0, "iterations": [0, 0]},  # before session 15: no arm imitation
+             "velocity_estimation_coeff": 1.0},  # before session 23: no estimator (the weight is then unused)
 }
 
 
@@ -792,15 +803,19 @@ def objective_reward_split(config: ReferenceTrainConfig) -> RewardSplit:
 
 
 def check_privileged_inputs(env: EnvBase, model: ModelConfig) -> None:
-    """Raises ValueError unless ``env`` reports every privileged critic input of ``model`` with its size."""
+    """Raises ValueError unless ``env`` reports every privileged critic input of ``model`` with its size, and the
+    velocity estimator's target when ``model`` has one."""
     spec = env.observation_spec
-    for name in model.critic_privileged_inputs:
+    wanted = [("model.critic_privileged_inputs", name) for name in model.critic_privileged_inputs]
+    if model.estimates_velocity:
+        wanted.append(("model.velocity_estimator_hidden_sizes (its target)", VELOCITY_ESTIMATE_TARGET))
+    for setting, name in wanted:
         key = privileged_input_key(name)
         if key not in spec.keys(include_nested=True):
-            raise ValueError(f"model.critic_privileged_inputs: the env reports no {name!r} entry")
+            raise ValueError(f"{setting}: the env reports no {name!r} entry")
         size = spec[key].shape[-1]
         if size != PRIVILEGED_CRITIC_INPUTS[name]:
-            raise ValueError(f"model.critic_privileged_inputs: the env's {name!r} has {size} entries, "
+            raise ValueError(f"{setting}: the env's {name!r} has {size} entries, "
                              f"expected {PRIVILEGED_CRITIC_INPUTS[name]}")
 
 
@@ -900,6 +915,7 @@ class InitialWeights:
     observation_layout: ObservationLayout  # the source's; the new run's may append components (gait clock, history)
     appended_input_scale: float = 0.0  # the actor's initial weights on appended inputs (extend_observation_inputs)
     adds_privileged_inputs: bool = False  # the new run's critic reads privileged inputs after the source's (if any)
+    adds_velocity_estimator: bool = False  # the new run's actor has a velocity estimator, the source's none
     schedule_offset: int = 0  # the new run's Counters.schedule_offset: the source's schedule iteration, or 0
 
 
@@ -910,6 +926,9 @@ EXPLORATION_STD_SETTINGS: tuple[str, ...] = ("model.init_action_std", "model.arm
 #: The ``[model]`` setting a warm start may extend at its end (from none, or from the source's list): the critic's
 #: privileged inputs (:func:`add_privileged_critic_inputs` widens the source's critic).
 PRIVILEGED_INPUTS_SETTING = "model.critic_privileged_inputs"
+#: The ``[model]`` setting a warm start may switch on (from ``[]``): the actor's velocity estimator
+#: (:func:`add_velocity_estimator` gives the source's actor one, its estimate's weights at 0).
+VELOCITY_ESTIMATOR_SETTING = "model.velocity_estimator_hidden_sizes"
 
 
 def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appended_input_scale: float = 0.0,
@@ -920,8 +939,9 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     the new run's ``output_dir`` (whose checkpoints would overwrite it); else ValueError naming the
     file and the mismatch. The env's action box is compared once the env exists. Only the
     :data:`EXPLORATION_STD_SETTINGS` may differ (then the actor's std starts at the new config's
-    initial value, every joint, instead of the source's learned one) and :data:`PRIVILEGED_INPUTS_SETTING`
-    may grow at its end (then the critic's input layer widens). With ``continue_schedules`` the new run's
+    initial value, every joint, instead of the source's learned one), :data:`PRIVILEGED_INPUTS_SETTING`
+    may grow at its end (then the critic's input layer widens) and :data:`VELOCITY_ESTIMATOR_SETTING` may switch on
+    (then the actor gets an estimator and reads its estimate). With ``continue_schedules`` the new run's
     schedules start at the source's schedule iteration (its own offset plus its iterations).
     """
     path = Path(path)
@@ -943,14 +963,16 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     requested_privileged = list(config.model.critic_privileged_inputs)
     adds_privileged = (len(requested_privileged) > len(saved_privileged)
                        and requested_privileged[:len(saved_privileged)] == saved_privileged)
-    ignored = (*EXPLORATION_STD_SETTINGS, *((PRIVILEGED_INPUTS_SETTING,) if adds_privileged else ()))
+    adds_estimator = not saved_model["velocity_estimator_hidden_sizes"] and config.model.estimates_velocity
+    ignored = (*EXPLORATION_STD_SETTINGS, *((PRIVILEGED_INPUTS_SETTING,) if adds_privileged else ()),
+               *((VELOCITY_ESTIMATOR_SETTING,) if adds_estimator else ()))
     differences = config_differences(saved_model, requested_model, prefix="model.", ignore=ignored)
     if differences:
         raise ValueError(f"init_from {path}: its networks were built with other [model] settings: " + "; ".join(differences)
-                         + ("" if adds_privileged else f" (a warm start may append entries to "
-                            f"{PRIVILEGED_INPUTS_SETTING}, not change or remove them)"))
+                         + f" (a warm start may append entries to {PRIVILEGED_INPUTS_SETTING} and switch "
+                           f"{VELOCITY_ESTIMATOR_SETTING} on, not change or remove them)")
     std_changes = config_differences(saved_model, requested_model, prefix="model.",
-                                     ignore=(PRIVILEGED_INPUTS_SETTING,))
+                                     ignore=(PRIVILEGED_INPUTS_SETTING, VELOCITY_ESTIMATOR_SETTING))
     provenance = {"path": repo_relative(path), "git_commit": meta.get("git_commit"), "iterations": meta["iterations"],
                   "env_steps": meta["env_steps"], "config_source": meta.get("config_source"),
                   "init_from": meta.get("init_from"), "action_std_reset": std_changes}
@@ -966,12 +988,14 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
             raise ValueError(f"init_from {path}: a warm start either appends observation inputs ({appended}) or adds "
                              f"privileged critic inputs, not both at once")
         provenance["critic_privileged_inputs_added"] = requested_privileged[len(saved_privileged):]
+    if adds_estimator:
+        provenance["velocity_estimator_added"] = list(config.model.velocity_estimator_hidden_sizes)
     schedule_iteration = Counters(**checkpoint["counters"]).schedule_iteration()
     if continue_schedules:
         provenance["schedules_continued_from"] = schedule_iteration
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
-                          source_layout, float(appended_input_scale), adds_privileged,
+                          source_layout, float(appended_input_scale), adds_privileged, adds_estimator,
                           schedule_offset=schedule_iteration if continue_schedules else 0)
 
 
@@ -1024,6 +1048,8 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             if initial.adds_privileged_inputs:
                 state["critic"] = add_privileged_critic_inputs(state["critic"], critic.state_dict(), observation_size,
                                                                generator=generator)
+            if initial.adds_velocity_estimator:
+                state["actor"] = add_velocity_estimator(state["actor"], actor.state_dict(), observation_size)
             actor_state = state["actor"]
             if initial.reset_action_std:  # keep this config's freshly initialized std
                 actor_state.update({name: value for name, value in actor.state_dict().items()
@@ -1254,6 +1280,18 @@ def make_arm_imitation_loss(config: ReferenceTrainConfig,
     return loss
 
 
+def make_velocity_estimation_loss(config: ReferenceTrainConfig,
+                                  actor: ProbabilisticTensorDictSequential) -> StateEstimationLoss | None:
+    """The regression loss of ``actor``'s velocity estimator (the actor PPO trains) at ``[loss]
+    velocity_estimation_coeff``; None for an actor without one (``[model] velocity_estimator_hidden_sizes = []``)."""
+    estimator = velocity_estimator(actor)
+    if estimator is None:
+        return None
+    loss = StateEstimationLoss(estimator, coeff=config.loss.velocity_estimation_coeff)
+    loss.set_keys(estimate=VELOCITY_ESTIMATE_KEY, target=privileged_input_key(VELOCITY_ESTIMATE_TARGET))
+    return loss
+
+
 def optimized_parameters(optimizer: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
     """Every parameter ``optimizer`` updates (what the gradient norm is clipped over)."""
     return [parameter for group in optimizer.param_groups for parameter in group["params"]]
@@ -1264,10 +1302,17 @@ def imitation_target_keys(config: ReferenceTrainConfig) -> tuple[NestedKey, ...]
     return (ARM_IK_ACTION_KEY,) if config.loss.arm_imitation.enabled else ()
 
 
+def auxiliary_target_keys(config: ReferenceTrainConfig) -> tuple[NestedKey, ...]:
+    """The batch entries the losses beside PPO read beyond the actor's inputs: the arm imitation's target and the
+    velocity estimator's (the simulator's trunk velocity), each when its loss is on."""
+    estimation = (privileged_input_key(VELOCITY_ESTIMATE_TARGET),) if config.model.estimates_velocity else ()
+    return (*imitation_target_keys(config), *estimation)
+
+
 def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLoss,
                    extra_keys: Sequence[NestedKey] = ()) -> TensorDictBase:
     """The entries of a collected batch that GAE, ``ClipPPOLoss``, the KL and the normalizer update read, plus
-    ``extra_keys`` (the imitation loss's target, :func:`imitation_target_keys`): what :class:`LearnerProcess` ships,
+    ``extra_keys`` (the targets of the losses beside PPO, :func:`auxiliary_target_keys`): what :class:`LearnerProcess` ships,
     ~10 of the ~95 entries the collector logs."""
     value_keys, adv, loss = loss_module.critic_network.in_keys, advantage.tensor_keys, loss_module.tensor_keys
     keys = {*loss_module.actor_network.in_keys, *value_keys, loss.action, loss.sample_log_prob, *DIST_PARAM_KEYS,
@@ -1277,13 +1322,15 @@ def learner_inputs(data: TensorDictBase, advantage: GAE, loss_module: ClipPPOLos
 
 
 def minibatch_source(data: TensorDictBase, loss_module: ClipPPOLoss,
-                     imitation: ActionImitationLoss | None = None) -> TensorDictBase:
-    """The batch, flattened, with only the entries that ``loss_module``, ``imitation`` and :func:`gaussian_kl` read
-    once the advantage is in: minibatches then gather ~10 entries instead of the ~95 the collector logs (6 % of the
-    update)."""
+                     imitation: ActionImitationLoss | None = None,
+                     estimation: StateEstimationLoss | None = None) -> TensorDictBase:
+    """The batch, flattened, with only the entries that ``loss_module``, ``imitation``, ``estimation`` and
+    :func:`gaussian_kl` read once the advantage is in: minibatches then gather ~10 entries instead of the ~95 the
+    collector logs (6 % of the update)."""
     keys = loss_module.tensor_keys
     extra = (keys.sample_group_log_prob,) if isinstance(loss_module, AdvantageMixingPPOLoss) else ()
     extra += () if imitation is None else (imitation.tensor_keys.target_action,)
+    extra += () if estimation is None else (estimation.tensor_keys.target,)
     return data.select(*loss_module.actor_network.in_keys, *loss_module.critic_network.in_keys, keys.action,
                        keys.sample_log_prob, keys.advantage, keys.value_target, keys.value, *DIST_PARAM_KEYS,
                        *extra).reshape(-1)
@@ -1310,12 +1357,15 @@ def ppo_step(
     config: ReferenceTrainConfig,
     loss_context: Callable[[], ContextManager] = contextlib.nullcontext,
     imitation: ActionImitationLoss | None = None,
+    estimation: StateEstimationLoss | None = None,
 ) -> dict[str, float]:
     """One ClipPPOLoss step on ``minibatch`` (the adaptive lr set before the step); its losses, KL and gradient norm.
 
     ``loss_module``: :func:`make_ppo_loss`'s (it keeps the distribution the KL is read from).
     ``loss_context`` wraps the loss's forward pass (benchmarks/train_throughput.py measures autocast).
     ``imitation`` (at a weight above 0) adds its loss to PPO's, through the same actor.
+    ``estimation`` (:func:`make_velocity_estimation_loss`'s) adds the velocity estimator's regression loss; the
+    estimator's gradient is clipped on its own (``max_grad_norm`` each), so that its loss never shrinks PPO's step.
     """
     if not isinstance(loss_module, _KeepsCurrentDistribution):
         raise TypeError(f"ppo_step needs make_ppo_loss's loss module (it keeps the current distribution), got "
@@ -1332,16 +1382,24 @@ def ppo_step(
     stats["optim/lr"] = optimizer.param_groups[0]["lr"]  # this step's
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
     if imitation is not None:
-        # At weight 0 (annealed out) the error is still measured: whether the arm keeps the reach on its own.
-        with loss_context(), torch.set_grad_enabled(imitation.coeff > 0):
-            imitated = imitation(minibatch)
-        if imitation.coeff > 0:
-            total = total + imitated["loss_action_imitation"]
+        imitated, total = _add_auxiliary_loss(imitation, minibatch, total, loss_context)
         stats["loss/loss_action_imitation"] = imitated["loss_action_imitation"].item()
         stats["train/arm_imitation_rmse"] = imitated["action_imitation_rmse"].item()
+    if estimation is not None:
+        estimated, total = _add_auxiliary_loss(estimation, minibatch, total, loss_context)
+        stats["loss/loss_velocity_estimation"] = estimated["loss_state_estimation"].item()
+        stats["train/velocity_estimate_rmse"] = estimated["state_estimation_rmse"].item()
+        stats.update({f"train/velocity_estimate_mae/{axis}": value
+                      for axis, value in zip("xyz", estimated["state_estimation_mae"].tolist())})
     optimizer.zero_grad(set_to_none=True)
     total.backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
+    if estimation is None:
+        grad_norm = torch.nn.utils.clip_grad_norm_(parameters, config.optim.max_grad_norm)
+    else:
+        policy_parameters, estimator_parameters = split_estimator_parameters(parameters, estimation)
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy_parameters, config.optim.max_grad_norm)
+        stats["optim/velocity_estimator_grad_norm"] = torch.nn.utils.clip_grad_norm_(
+            estimator_parameters, config.optim.max_grad_norm).item()
     optimizer.step()
     for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
                 "explained_variance"):
@@ -1354,6 +1412,30 @@ def ppo_step(
                 stats[f"loss/{key}"] = value.item()
     stats["optim/grad_norm"] = grad_norm.item()
     return stats
+
+
+def _add_auxiliary_loss(loss: WeightedAuxiliaryLoss, minibatch: TensorDictBase, total: torch.Tensor,
+                        loss_context: Callable[[], ContextManager]) -> tuple[TensorDictBase, torch.Tensor]:
+    """``loss``'s outputs on ``minibatch``, and ``total`` with its weighted loss added. At weight 0 (annealed out) the
+    errors are still measured, without a graph: whether the policy keeps what the loss taught it on its own."""
+    with loss_context(), torch.set_grad_enabled(loss.coeff > 0):
+        out = loss(minibatch)
+    if loss.coeff > 0:
+        (name,) = [key for key in out.keys() if key.startswith("loss_")]
+        total = total + out[name]
+    return out, total
+
+
+def split_estimator_parameters(parameters: Sequence[torch.nn.Parameter], estimation: StateEstimationLoss
+                               ) -> tuple[list[torch.nn.Parameter], list[torch.nn.Parameter]]:
+    """``parameters`` (an optimizer's) split into the policy's and critic's, and the velocity estimator's; a
+    ValueError if the optimizer misses any of the estimator's."""
+    estimator = {id(parameter) for parameter in estimation.parameters()}
+    split = ([p for p in parameters if id(p) not in estimator], [p for p in parameters if id(p) in estimator])
+    if len(split[1]) != len(estimator):
+        raise ValueError(f"the optimizer updates {len(split[1])} of the velocity estimator's {len(estimator)} "
+                         f"parameters; it must update all of them")
+    return split
 
 
 def add_behaviour_group_log_prob(data: TensorDictBase, loss_module: ClipPPOLoss) -> None:
@@ -1374,12 +1456,14 @@ def ppo_update(
     config: ReferenceTrainConfig,
     iteration: int | None = None,
     imitation: ActionImitationLoss | None = None,
+    estimation: StateEstimationLoss | None = None,
 ) -> dict[str, float]:
     """GAE once on the batch, then ``ppo_epochs`` passes of ``num_minibatches`` :func:`ppo_step`; mean statistics.
 
     ``iteration`` (the schedule iteration the batch was collected in: the PPO iteration, plus the offset of a
     warm start with continued schedules) sets advantage mixing's beta and the arm
-    imitation loss's weight; only those need it. ``imitation``: :func:`make_arm_imitation_loss`'s, or None.
+    imitation loss's weight; only those need it. ``imitation``: :func:`make_arm_imitation_loss`'s, or None;
+    ``estimation``: :func:`make_velocity_estimation_loss`'s, or None.
     """
     mixing = isinstance(loss_module, AdvantageMixingPPOLoss)
     if (mixing or imitation is not None) and iteration is None:
@@ -1392,12 +1476,12 @@ def ppo_update(
         imitation.set_coeff(config.loss.arm_imitation.coeff_at(iteration))
     with torch.no_grad():
         advantage(data)
-    flat = minibatch_source(data, loss_module, imitation)
+    flat = minibatch_source(data, loss_module, imitation, estimation)
     records: dict[str, list[float]] = {}
     for _ in range(config.loss.ppo_epochs):
         for minibatch in epoch_minibatches(flat, config.loss.num_minibatches):
             for key, value in ppo_step(minibatch, loss_module, optimizer, parameters, config,
-                                       imitation=imitation).items():
+                                       imitation=imitation, estimation=estimation).items():
                 records.setdefault(key, []).append(value)
     stats = {key: float(np.mean(values)) for key, values in records.items()}
     # The adaptive schedule moves the lr within an update: from ~0 the KL to the collecting policy grows step by
@@ -1434,6 +1518,7 @@ class InProcessLearner:
         self._config, self._advantage, self._loss_module, self._optimizer = config, advantage, loss_module, optimizer
         self._normalizer, self._collector = normalizer, collector
         self._imitation = make_arm_imitation_loss(config, loss_module.actor_network)
+        self._estimation = make_velocity_estimation_loss(config, loss_module.actor_network)
         self._parameters = optimized_parameters(optimizer)
         self._data: TensorDictBase | None = None
         self._iteration: int | None = None
@@ -1446,7 +1531,7 @@ class InProcessLearner:
         """Runs the queued update (GAE, PPO epochs, then the normalizer absorbs the batch); its statistics."""
         data, self._data = self._data, None
         stats = ppo_update(data, self._advantage, self._loss_module, self._optimizer, self._parameters, self._config,
-                           self._iteration, self._imitation)
+                           self._iteration, self._imitation, self._estimation)
         update_input_normalizers(self._normalizer, self._loss_module.critic_network, data)
         self._collector.update_policy_weights_()
         return stats
@@ -1488,7 +1573,7 @@ class LearnerProcess:
         """
         self._models, self._optimizer, self._collector = models, optimizer, collector
         self._advantage, self._loss_module = advantage, loss_module
-        self._extra_keys = imitation_target_keys(config)
+        self._extra_keys = auxiliary_target_keys(config)
         self._buffer: TensorDictBase | None = None
         context = torch.multiprocessing.get_context("spawn")  # forking a process with MuJoCo and torch threads is unsafe
         self._connection, child = context.Pipe()
@@ -1619,6 +1704,7 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
         actor, critic = models.actor.to(device), models.critic.to(device)
         advantage, loss_module, optimizer = make_ppo_loss(config, actor, critic)
         imitation = make_arm_imitation_loss(config, actor)
+        estimation = make_velocity_estimation_loss(config, actor)
         parameters = optimized_parameters(optimizer)
         buffer: TensorDictBase | None = None
         while True:
@@ -1636,7 +1722,8 @@ def _learner_worker(connection: Any, config: ReferenceTrainConfig, observation_s
             elif command == "update":
                 start = time.perf_counter()
                 data = overlapped_update_batch(buffer.clone(), actor, loss_module, config)  # the buffer refills meanwhile
-                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload, imitation)
+                stats = ppo_update(data, advantage, loss_module, optimizer, parameters, config, payload, imitation,
+                                   estimation)
                 update_input_normalizers(models.normalizer, critic, data)
                 stats["time/learner_update_s"] = time.perf_counter() - start
                 connection.send(("update", (stats, actor.state_dict())))

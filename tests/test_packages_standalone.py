@@ -19,9 +19,11 @@ FORBIDDEN = ("mujoco", "dm_control", "pamp")
 
 _IMPORT_OURS = """
 from losses import (ActionImitationLoss, AdvantageMixingPPOLoss, AMPDiscriminator, MultiObjectiveGAE, PartialAMPLoss,
-                    ReferenceTransitions)
+                    ReferenceTransitions, StateEstimationLoss)
 from transforms import AMPStateLayout, RewardSplit, StateProjection
-import losses.action_imitation, losses.advantage_mixing, losses.amp, losses.reference_storage, transforms.reward_split, transforms.state_projection
+import losses.action_imitation, losses.advantage_mixing, losses.amp, losses.reference_storage
+import losses.state_estimation, losses.weighted
+import transforms.reward_split, transforms.state_projection
 """
 
 _ADDED_BY_OURS = f"""
@@ -63,6 +65,10 @@ out = ActionImitationLoss(actor, action_dims=[1])(
     TensorDict({{"obs": torch.randn(4, 3), "target_action": torch.zeros(4, 1)}}, [4]))
 out["loss_action_imitation"].backward()
 assert next(actor.parameters()).grad is not None
+estimator = TensorDictModule(torch.nn.Linear(3, 2), in_keys=["obs"], out_keys=["estimated_state"])
+out = StateEstimationLoss(estimator)(TensorDict({{"obs": torch.randn(4, 3), "target_state": torch.zeros(4, 2)}}, [4]))
+out["loss_state_estimation"].backward()
+assert estimator.module.weight.grad is not None
 print("ok")
 """
 
