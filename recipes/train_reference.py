@@ -491,8 +491,12 @@ class OptimSection:
     adam_eps: float
     max_grad_norm: float
     adaptive_lr_bounds: tuple[float, float]  # the adaptive schedule's lowest and highest lr (rsl_rl: 1e-5, 1e-2)
+    #: The velocity estimator's own learning rate (its parameter group; never adapted: the KL measures the policy).
+    velocity_estimator_lr: float
 
     def __post_init__(self) -> None:
+        if not (self.velocity_estimator_lr > 0 and math.isfinite(self.velocity_estimator_lr)):
+            raise ValueError(f"optim.velocity_estimator_lr={self.velocity_estimator_lr} must be positive and finite")
         if not (self.lr > 0 and self.adam_eps > 0 and self.max_grad_norm > 0 and self.desired_kl > 0):
             raise ValueError(f"optim.lr={self.lr}, adam_eps={self.adam_eps}, max_grad_norm={self.max_grad_norm}, "
                              f"desired_kl={self.desired_kl} must be positive")
@@ -564,7 +568,8 @@ def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl:
     """rsl_rl's schedule: lr / 1.5 when the KL exceeds 2x its target, x 1.5 below half of it, within
     ``bounds``; returns the lr.
 
-    The lr lives in the optimizer's param groups, so checkpoints (and resumes) carry it.
+    The lr lives in the optimizer's param groups, so checkpoints (and resumes) carry it. A group marked
+    ``adaptive: False`` (the velocity estimator's, :func:`make_ppo_loss`) keeps its own.
     """
     lr = optimizer.param_groups[0]["lr"]
     if kl > 2.0 * desired_kl:
@@ -572,7 +577,8 @@ def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl:
     elif 0.0 <= kl < 0.5 * desired_kl:
         lr = min(lr * 1.5, bounds[1])
     for group in optimizer.param_groups:
-        group["lr"] = lr
+        if group.get("adaptive", True):
+            group["lr"] = lr
     return lr
 
 
@@ -663,7 +669,8 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
              "commands": _PAPER_COMMANDS, "command_curriculum": {"iterations": [0, 0], "start": _PAPER_COMMANDS}},
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
-    "optim": {"lr_schedule": "fixed", "desired_kl": 0.01, "adaptive_lr_bounds": list(ADAPTIVE_LR_BOUNDS)},
+    "optim": {"lr_schedule": "fixed", "desired_kl": 0.01, "adaptive_lr_bounds": list(ADAPTIVE_LR_BOUNDS),
+              "velocity_estimator_lr": 1.0e-3},  # before session 23: no estimator (the lr is then unused)
     # Before session 13: no advantage mixing.
     "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"},
              "arm_imitation": {"coeff": 0.0, "iterations": [0, 0]},  # before session 15: no arm imitation
@@ -1244,8 +1251,10 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module, critic: 
                   fused_adam: bool = False) -> tuple[GAE, ClipPPOLoss, torch.optim.Optimizer]:
     """GAE, ``ClipPPOLoss`` and Adam over ``actor`` and ``critic``, as ``config`` sets them.
 
-    ``fused_adam``: torch's fused CPU Adam kernel (the same update in one kernel; benchmarks only, the recipe's
-    checkpoints hold the default Adam's state).
+    An actor with a velocity estimator has its estimator's parameters in a second param group, at
+    ``[optim] velocity_estimator_lr`` and outside the adaptive schedule (``adaptive: False``): the schedule follows
+    the policy's KL, which says nothing about a regression. ``fused_adam``: torch's fused CPU Adam kernel (the same
+    update in one kernel; benchmarks only, the recipe's checkpoints hold the default Adam's state).
     """
     loss_cfg = config.loss
     settings = dict(clip_epsilon=loss_cfg.clip_epsilon, entropy_coeff=loss_cfg.entropy_coeff,
@@ -1261,8 +1270,17 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module, critic: 
     else:
         advantage = GAE(gamma=loss_cfg.gamma, lmbda=loss_cfg.gae_lambda, value_network=critic, average_gae=False)
         loss_module = RecipeClipPPOLoss(actor, critic, **settings)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.optim.lr, eps=config.optim.adam_eps,
-                                 fused=fused_adam)
+    parameters: list[Any] = list(loss_module.parameters())
+    estimator = velocity_estimator(actor)
+    if estimator is not None:
+        estimator_ids = {id(parameter) for parameter in estimator.parameters()}
+        parameters = [{"params": [p for p in parameters if id(p) not in estimator_ids]},
+                      {"params": [p for p in parameters if id(p) in estimator_ids], "adaptive": False,
+                       "lr": config.optim.velocity_estimator_lr, "name": "velocity_estimator"}]
+        if len(parameters[1]["params"]) != len(estimator_ids):
+            raise ValueError(f"ClipPPOLoss holds {len(parameters[1]['params'])} of the velocity estimator's "
+                             f"{len(estimator_ids)} parameters")
+    optimizer = torch.optim.Adam(parameters, lr=config.optim.lr, eps=config.optim.adam_eps, fused=fused_adam)
     return advantage, loss_module, optimizer
 
 

@@ -159,6 +159,23 @@ def test_update_fits_the_estimator_and_leaves_ppos_step_as_it_was(tmp_path):
     assert estimation(flat)["state_estimation_rmse"].item() < 0.5 * before
 
 
+def test_the_estimator_learns_at_its_own_rate_outside_the_adaptive_schedule(tmp_path):
+    config = smoke_config(tmp_path, **ESTIMATOR, **{"optim.lr_schedule": "adaptive", "optim.velocity_estimator_lr": 3e-3})
+    models, data = fresh_models_and_batch(config)
+    advantage, loss_module, optimizer = train_reference.make_ppo_loss(config, models.actor, models.critic)
+    policy_group, estimator_group = optimizer.param_groups
+    estimator = _common.velocity_estimator(models.actor)
+    assert {id(p) for p in estimator_group["params"]} == {id(p) for p in estimator.parameters()}
+    assert not {id(p) for p in policy_group["params"]} & {id(p) for p in estimator.parameters()}
+    stats = train_reference.ppo_update(data, advantage, loss_module, optimizer,
+                                       train_reference.optimized_parameters(optimizer), config,
+                                       estimation=train_reference.make_velocity_estimation_loss(config, models.actor))
+    assert estimator_group["lr"] == 3e-3
+    assert policy_group["lr"] == stats["optim/lr_end"] != config.optim.lr  # the schedule moved the policy's
+    with pytest.raises(ValueError, match=r"optim\.velocity_estimator_lr=0\.0 must be positive"):
+        smoke_config(tmp_path, **{"optim.velocity_estimator_lr": 0.0})
+
+
 def test_in_process_training_with_an_estimator_logs_it(tmp_path):
     config = smoke_config(tmp_path, **ESTIMATOR)
     assert train_reference.train(config).counters.iterations == 3
