@@ -94,6 +94,7 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "curriculum_states",
+    "extend_actor_observation_inputs",
     "extend_observation_inputs",
     "flatten_config",
     "gait_clock_config",
@@ -603,7 +604,8 @@ def load_policy(checkpoint_path: str | Path, device: str | torch.device = "cpu")
     of :func:`checkpoint_observation_history`) is checked against the checkpoint's config.
 
     Reads ``"observation"`` (the 77-d policy input, 79 with a gait clock, more with a history) and writes
-    ``"action"`` (19, in [-1, 1]).
+    ``"action"`` (19, in [-1, 1]), with the actor's intermediate entries (the normalized observation, ``loc`` and
+    ``scale``; with a velocity estimator also :data:`VELOCITY_ESTIMATE_KEY`, which evaluation reports on).
     """
     return policy_from_checkpoint(load_checkpoint(checkpoint_path), source=str(checkpoint_path), device=device)
 
@@ -886,6 +888,24 @@ def extend_observation_inputs(state: Mapping[str, torch.Tensor], source: Observa
         raise ValueError(f"no weight matrix takes {old} + {trailing_inputs} inputs (the observation and the inputs "
                          f"after it): not a network of layout {list(source.names)}")
     return extended
+
+
+def extend_actor_observation_inputs(state: Mapping[str, torch.Tensor], source: ObservationLayout,
+                                    target: ObservationLayout, *, init_scale: float = 0.0,
+                                    generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """:func:`extend_observation_inputs` for an actor's state dict, with or without a velocity estimator.
+
+    With one, the MLP's input layer reads the estimate after the observation (the new columns go between, at
+    ``init_scale``), and the estimator's own input layer gets columns at 0 for the new inputs: it computes what it did
+    until its regression loss teaches it to use them.
+    """
+    if not any(name.startswith(_ESTIMATOR_ACTOR_MLP_PREFIX) for name in state):
+        return extend_observation_inputs(state, source, target, init_scale=init_scale, generator=generator)
+    estimator = {name: value for name, value in state.items() if name.startswith(_ACTOR_ESTIMATOR_PREFIX)}
+    rest = {name: value for name, value in state.items() if not name.startswith(_ACTOR_ESTIMATOR_PREFIX)}
+    return {**extend_observation_inputs(rest, source, target, init_scale=init_scale, generator=generator,
+                                        trailing_inputs=VELOCITY_ESTIMATE_SIZE),
+            **extend_observation_inputs(estimator, source, target, generator=generator)}
 
 
 def _appended_statistic(statistic: torch.Tensor, appended: Sequence[ObservationComponent], layout: ObservationLayout,

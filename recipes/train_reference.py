@@ -106,6 +106,7 @@ from recipes._common import (
     config_from_dict,
     config_to_dict,
     curriculum_states,
+    extend_actor_observation_inputs,
     extend_observation_inputs,
     flatten_config,
     gait_clock_config,
@@ -563,6 +564,11 @@ class RecipeAdvantageMixingPPOLoss(_KeepsCurrentDistribution, AdvantageMixingPPO
     """``AdvantageMixingPPOLoss`` that keeps the current policy's distribution of its last forward pass."""
 
 
+def policy_learning_rate(optimizer: torch.optim.Optimizer) -> float:
+    """The learning rate of the optimizer's adaptive param groups (all but a velocity estimator's)."""
+    return next(group["lr"] for group in optimizer.param_groups if group.get("adaptive", True))
+
+
 def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl: float,
                         bounds: tuple[float, float] = ADAPTIVE_LR_BOUNDS) -> float:
     """rsl_rl's schedule: lr / 1.5 when the KL exceeds 2x its target, x 1.5 below half of it, within
@@ -571,7 +577,7 @@ def adapt_learning_rate(optimizer: torch.optim.Optimizer, kl: float, desired_kl:
     The lr lives in the optimizer's param groups, so checkpoints (and resumes) carry it. A group marked
     ``adaptive: False`` (the velocity estimator's, :func:`make_ppo_loss`) keeps its own.
     """
-    lr = optimizer.param_groups[0]["lr"]
+    lr = policy_learning_rate(optimizer)
     if kl > 2.0 * desired_kl:
         lr = max(lr / 1.5, bounds[0])
     elif 0.0 <= kl < 0.5 * desired_kl:
@@ -670,7 +676,9 @@ LEGACY_DEFAULTS: dict[str, dict[str, Any]] = {
     "model": MODEL_LEGACY_DEFAULTS,
     "collector": {"overlap_update": False},
     "optim": {"lr_schedule": "fixed", "desired_kl": 0.01, "adaptive_lr_bounds": list(ADAPTIVE_LR_BOUNDS),
-              "velocity_estimator_lr": 1.0e-3},  # before session 23: no estimator (the lr is then unused)
+              # Before session 23: no estimator (the lr is then unused). Commit 244b8b9's estimator checkpoints, whose
+              # estimator shared the policy's param group, are refused on resume (_train names the group counts).
+              "velocity_estimator_lr": 1.0e-3},
     # Before session 13: no advantage mixing.
     "loss": {"advantage_mixing": {"arm_terms": [], "beta": [1.0, 1.0], "iterations": [0, 0], "standardize": "groups"},
              "arm_imitation": {"coeff": 0.0, "iterations": [0, 0]},  # before session 15: no arm imitation
@@ -1046,12 +1054,14 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             generator = torch.Generator().manual_seed(config.seed)
             # A critic with privileged inputs reads them after the observation: the new columns go between.
             # (A warm start that appends observation inputs adds no privileged ones: load_initial_weights.)
-            state = {name: extend_observation_inputs(initial.state[name], initial.observation_layout, layout,
-                                                     init_scale=initial.appended_input_scale if name == "actor" else 0.0,
-                                                     generator=generator,
-                                                     trailing_inputs=config.model.privileged_input_size
-                                                     if name == "critic" else 0)
-                     for name in ("actor", "critic", "normalizer")}
+            state = {"actor": extend_actor_observation_inputs(initial.state["actor"], initial.observation_layout, layout,
+                                                              init_scale=initial.appended_input_scale,
+                                                              generator=generator)}
+            state.update({name: extend_observation_inputs(initial.state[name], initial.observation_layout, layout,
+                                                          generator=generator,
+                                                          trailing_inputs=config.model.privileged_input_size
+                                                          if name == "critic" else 0)
+                          for name in ("critic", "normalizer")})
             if initial.adds_privileged_inputs:
                 state["critic"] = add_privileged_critic_inputs(state["critic"], critic.state_dict(), observation_size,
                                                                generator=generator)
@@ -1074,6 +1084,10 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             actor.load_state_dict(checkpoint["actor"])
             critic.load_state_dict(checkpoint["critic"])
             normalizer.load_state_dict(checkpoint["normalizer"])
+            saved_groups, groups = len(checkpoint["optimizer"]["param_groups"]), len(optimizer.param_groups)
+            if saved_groups != groups:  # only checkpoints of commit 244b8b9 (its estimator shared the policy's group)
+                raise ValueError(f"cannot resume {resume}: its optimizer has {saved_groups} param group(s), this "
+                                 f"config's {groups} (a velocity estimator has its own since session 23)")
             optimizer.load_state_dict(checkpoint["optimizer"])
             counters = Counters(**checkpoint["counters"])
             curriculum = checkpoint["curriculum"]
@@ -1252,8 +1266,9 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module, critic: 
     """GAE, ``ClipPPOLoss`` and Adam over ``actor`` and ``critic``, as ``config`` sets them.
 
     An actor with a velocity estimator has its estimator's parameters in a second param group, at
-    ``[optim] velocity_estimator_lr`` and outside the adaptive schedule (``adaptive: False``): the schedule follows
-    the policy's KL, which says nothing about a regression. ``fused_adam``: torch's fused CPU Adam kernel (the same
+    ``[optim] velocity_estimator_lr`` and outside the adaptive schedule (``adaptive: False``): the schedule's lr
+    follows the policy's KL, which would hold a regression at the policy's ~5e-5. (Once the actor reads the estimate,
+    the estimator's steps move the actions too, and the KL that adapts the policy's lr counts that.) ``fused_adam``: torch's fused CPU Adam kernel (the same
     update in one kernel; benchmarks only, the recipe's checkpoints hold the default Adam's state).
     """
     loss_cfg = config.loss
@@ -1397,7 +1412,7 @@ def ppo_step(
         stats["optim/kl_gaussian"] = gaussian_kl_of(minibatch, loss_module.current_distribution)
         adapt_learning_rate(optimizer, stats["optim/kl_gaussian"], config.optim.desired_kl,
                             config.optim.adaptive_lr_bounds)
-    stats["optim/lr"] = optimizer.param_groups[0]["lr"]  # this step's
+    stats["optim/lr"] = policy_learning_rate(optimizer)  # this step's
     total = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
     if imitation is not None:
         imitated, total = _add_auxiliary_loss(imitation, minibatch, total, loss_context)
@@ -1506,7 +1521,7 @@ def ppo_update(
     # step, so the lr rises 1.5x per minibatch until the KL reaches the target band, then falls back. The update's
     # mean lr is what it ran with; its last is where the next update starts (all that was logged before session 14).
     stats["optim/lr_max"] = float(np.max(records["optim/lr"]))
-    stats["optim/lr_end"] = optimizer.param_groups[0]["lr"]
+    stats["optim/lr_end"] = policy_learning_rate(optimizer)
     # How far the policy now is from the batch's recorded one, over the whole batch: this update's move, except under
     # overlap_update with a fixed lr, where the batch keeps the collecting policy (one version older). optim/kl_gaussian
     # averages the KL before each step, which starts at 0 on every update.

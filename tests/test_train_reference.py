@@ -243,7 +243,15 @@ def test_adaptive_learning_rate_follows_the_kl():
     for _ in range(50):
         train_reference.adapt_learning_rate(optimizer, kl=1.0, desired_kl=0.01, bounds=(1e-6, 1e-2))
     assert optimizer.param_groups[0]["lr"] == 1e-6
-    settings = dict(lr=1e-4, desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0, adaptive_lr_bounds=(1e-5, 1e-2))
+    # A group marked adaptive: False (the velocity estimator's) keeps its lr, first or not; the others follow group 0's.
+    for fixed_first in (True, False):
+        fixed = {"params": [torch.nn.Parameter(torch.zeros(1))], "lr": 1e-3, "adaptive": False}
+        adaptive = {"params": [torch.nn.Parameter(torch.zeros(1))]}
+        mixed = torch.optim.Adam([fixed, adaptive] if fixed_first else [adaptive, fixed], lr=1e-4)
+        assert train_reference.adapt_learning_rate(mixed, kl=0.001, desired_kl=0.01) == pytest.approx(1.5e-4)
+        assert sorted(group["lr"] for group in mixed.param_groups) == [pytest.approx(1.5e-4), 1e-3]
+    settings = dict(lr=1e-4, desired_kl=0.01, adam_eps=1e-8, max_grad_norm=1.0, adaptive_lr_bounds=(1e-5, 1e-2),
+                    velocity_estimator_lr=1e-3)
     with pytest.raises(ValueError, match="lr_schedule='cosine'"):
         train_reference.OptimSection(lr_schedule="cosine", **settings)
     with pytest.raises(ValueError, match=r"adaptive_lr_bounds=\[0.001, 1e-05\]"):

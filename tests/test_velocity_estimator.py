@@ -106,16 +106,23 @@ def test_training_with_an_estimator_fits_it_in_the_learner_process_and_resumes_e
     assert all(0 < v < 5 for v in rmse) and len(read_scalar(run, "train/velocity_estimate_mae/x")) == 4
     assert all(v > 0 for _, v in read_scalar(run, "optim/velocity_estimator_grad_norm"))
     checkpoints = run / "checkpoints"
-    final = load_checkpoint(checkpoints / "latest.pt")
-    torch.manual_seed(config.seed)  # the estimator's initial weights: the run's own, from its seed
-    initial = _common.make_ppo_models(config.model, 77, BOX).actor.state_dict()
-    estimator_weights = [n for n in initial if n.startswith("module.0.module.1.") and n.endswith("weight")]
+    final, at_2 = load_checkpoint(checkpoints / "latest.pt"), load_checkpoint(checkpoints / "iteration_000002.pt")
+    estimator_weights = [n for n in final["actor"] if n.startswith("module.0.module.1.") and n.endswith("weight")]
     assert len(estimator_weights) == 3
-    assert all(not torch.equal(final["actor"][n], initial[n]) for n in estimator_weights)
+    assert all(not torch.equal(final["actor"][n], at_2["actor"][n]) for n in estimator_weights)
     resumed = train_reference.main(["--resume", str(checkpoints / "iteration_000002.pt"),
                                     "--output-dir", str(tmp_path / "resumed")])
     assert resumed.counters.iterations == 4
     assert_same_training_state(load_checkpoint(resumed.checkpoint), final)
+    # A checkpoint whose estimator shared the policy's param group (commit 244b8b9's) is refused by name.
+    merged = copy.deepcopy(final)
+    policy_group, estimator_group = merged["optimizer"]["param_groups"]
+    policy_group["params"] = policy_group["params"] + estimator_group["params"]
+    merged["optimizer"]["param_groups"] = [policy_group]
+    torch.save(merged, tmp_path / "one_group.pt")
+    with pytest.raises(ValueError, match=r"cannot resume .*one_group\.pt: its optimizer has 1 param group\(s\), "
+                                         r"this config's 2"):
+        train_reference.main(["--resume", str(tmp_path / "one_group.pt"), "--output-dir", str(tmp_path / "again")])
     # The policy loader rebuilds the estimator from the checkpoint's meta.model.
     policy = load_policy(checkpoints / "latest.pt")
     assert _common.VELOCITY_ESTIMATE_KEY in policy(TensorDict({"observation": torch.zeros(77)}, [])).keys()
@@ -145,8 +152,7 @@ def test_update_fits_the_estimator_and_leaves_ppos_step_as_it_was(tmp_path):
     initial = models.actor.state_dict()
     for name in initial:
         if name in estimator_names:
-            assert torch.equal(still[name], initial[name]) and (name.endswith("count") or name.endswith(("mean", "var"))
-                                                                 or not torch.equal(fitted[name], initial[name])), name
+            assert torch.equal(still[name], initial[name]) and not torch.equal(fitted[name], initial[name]), name
         else:
             assert torch.equal(still[name], fitted[name]), name
     assert all(torch.equal(critic_still[n], critic_fitted[n]) for n in critic_still)
@@ -208,6 +214,22 @@ def test_init_from_adds_an_estimator_whose_estimate_starts_unread(smoke_run, tmp
     assert flat["episodes"] == 2
     # The report has the estimate's error (its xy distance from the trunk's velocity) and forward bias.
     assert flat["velocity_estimate_error"]["mean"] > 0 and math.isfinite(flat["velocity_estimate_bias_x"]["mean"])
+    # From an estimator checkpoint onto a history config: the MLP's new columns go between the observation's and the
+    # estimate's, at 0; the estimator's input layer widens with zero columns too.
+    marked = load_checkpoint(warm_path)
+    marked["actor"][warm_input][:, 77:] = 0.5
+    torch.save(marked, tmp_path / "marked.pt")
+    monkeypatch.setattr(train_reference, "ppo_update", lambda *args, **kwargs: {})
+    history = load_checkpoint(train_reference.train(
+        smoke_config(tmp_path / "history", **ESTIMATOR, **{"task.observation_history": 1, "collector.total_frames": 32}),
+        init_from=tmp_path / "marked.pt").checkpoint)
+    monkeypatch.undo()
+    widened = history["actor"][warm_input]
+    assert widened.shape == (512, 110) and torch.equal(widened[:, :77], marked["actor"][warm_input][:, :77])
+    assert torch.equal(widened[:, 77:107], torch.zeros(512, 30)) and torch.equal(widened[:, 107:], torch.full((512, 3), 0.5))
+    estimator_input = "module.0.module.1.module.0.weight"
+    assert torch.equal(history["actor"][estimator_input][:, :77], marked["actor"][estimator_input])
+    assert torch.equal(history["actor"][estimator_input][:, 77:], torch.zeros(32, 30))
     # The other way round is refused: a warm start cannot drop an estimator.
     with pytest.raises(ValueError, match=r"velocity_estimator_hidden_sizes: checkpoint \[32, 16\] vs \[\].*switch "
                                          r"model\.velocity_estimator_hidden_sizes on"):
@@ -218,3 +240,22 @@ def test_add_velocity_estimator_refuses_an_actor_that_has_one():
     with_estimator = _models().actor.state_dict()
     with pytest.raises(ValueError, match="do not match an actor without a velocity estimator"):
         _common.add_velocity_estimator(with_estimator, with_estimator, 77)
+
+
+def test_evaluation_pairs_each_estimate_with_the_velocity_of_its_own_step():
+    """The estimate made from step t's observation is scored against step t's trunk velocity (the rollout's root),
+    not the next step's."""
+    policy = _common.DeterministicPolicy(_models().actor)
+    env = evaluate_reference.make_eval_env("flat", 2, 0.25, "training", 0)
+    try:
+        with torch.no_grad():
+            rollout = env.rollout(12, policy, break_when_any_done=False)
+    finally:
+        env.close()
+    records = evaluate_reference.episode_records(rollout, None)
+    assert all(r["velocity_estimate_error"] > 0 for r in records)  # an untrained estimator
+    rollout[_common.VELOCITY_ESTIMATE_KEY] = rollout["robot", "base_lin_vel"].clone()
+    assert all(r["velocity_estimate_error"] == 0 and r["velocity_estimate_bias_x"] == 0
+               for r in evaluate_reference.episode_records(rollout, None))
+    rollout[_common.VELOCITY_ESTIMATE_KEY] = rollout["next", "robot", "base_lin_vel"].clone()
+    assert all(r["velocity_estimate_error"] > 0 for r in evaluate_reference.episode_records(rollout, None))
