@@ -54,7 +54,6 @@ from pamp.tasks.observation_layout import (
     check_history_steps,
     history_source_indices,
     is_locomotion_observation_size,
-    locomotion_observation,
 )
 from transforms import AMPStateLayout
 
@@ -725,8 +724,7 @@ def checkpoint_locomotion_config(meta: Mapping[str, Any], base: LocomotionConfig
 
 def checkpoint_observation_layout(meta: Mapping[str, Any], *, source: str) -> ObservationLayout:
     """The observation layout of a checkpoint's policy, checked against its recorded ``observation_size``."""
-    config = checkpoint_locomotion_config(meta)
-    layout = locomotion_observation(config.gait_clock is not None, config.observation_history)
+    layout = checkpoint_locomotion_config(meta).observation_layout
     if meta.get("observation_size") != layout.size:
         raise ValueError(f"checkpoint {source}: meta.observation_size={meta.get('observation_size')!r}, but its "
                          f"config's layout {list(layout.names)} has {layout.size} entries")
