@@ -1288,13 +1288,10 @@ def make_ppo_loss(config: ReferenceTrainConfig, actor: torch.nn.Module, critic: 
     parameters: list[Any] = list(loss_module.parameters())
     estimator = velocity_estimator(actor)
     if estimator is not None:
-        estimator_ids = {id(parameter) for parameter in estimator.parameters()}
-        parameters = [{"params": [p for p in parameters if id(p) not in estimator_ids]},
-                      {"params": [p for p in parameters if id(p) in estimator_ids], "adaptive": False,
-                       "lr": config.optim.velocity_estimator_lr, "name": "velocity_estimator"}]
-        if len(parameters[1]["params"]) != len(estimator_ids):
-            raise ValueError(f"ClipPPOLoss holds {len(parameters[1]['params'])} of the velocity estimator's "
-                             f"{len(estimator_ids)} parameters")
+        policy_parameters, estimator_parameters = split_estimator_parameters(parameters, estimator)
+        parameters = [{"params": policy_parameters},
+                      {"params": estimator_parameters, "adaptive": False, "lr": config.optim.velocity_estimator_lr,
+                       "name": "velocity_estimator"}]
     optimizer = torch.optim.Adam(parameters, lr=config.optim.lr, eps=config.optim.adam_eps, fused=fused_adam)
     return advantage, loss_module, optimizer
 
@@ -1459,15 +1456,16 @@ def _add_auxiliary_loss(loss: WeightedAuxiliaryLoss, minibatch: TensorDictBase, 
     return out, total
 
 
-def split_estimator_parameters(parameters: Sequence[torch.nn.Parameter], estimation: StateEstimationLoss
+def split_estimator_parameters(parameters: Sequence[torch.nn.Parameter], estimator: torch.nn.Module
                                ) -> tuple[list[torch.nn.Parameter], list[torch.nn.Parameter]]:
-    """``parameters`` (an optimizer's) split into the policy's and critic's, and the velocity estimator's; a
-    ValueError if the optimizer misses any of the estimator's."""
-    estimator = {id(parameter) for parameter in estimation.parameters()}
-    split = ([p for p in parameters if id(p) not in estimator], [p for p in parameters if id(p) in estimator])
-    if len(split[1]) != len(estimator):
-        raise ValueError(f"the optimizer updates {len(split[1])} of the velocity estimator's {len(estimator)} "
-                         f"parameters; it must update all of them")
+    """``parameters`` (the PPO loss's or an optimizer's) split into the policy's and critic's, and those of
+    ``estimator`` (the velocity estimator, or its loss, which holds the same); a ValueError if ``parameters`` misses
+    any of the estimator's."""
+    estimator_ids = {id(parameter) for parameter in estimator.parameters()}
+    split = ([p for p in parameters if id(p) not in estimator_ids], [p for p in parameters if id(p) in estimator_ids])
+    if len(split[1]) != len(estimator_ids):
+        raise ValueError(f"{len(split[1])} of the velocity estimator's {len(estimator_ids)} parameters are among the "
+                         f"ones given; all of them must be")
     return split
 
 
