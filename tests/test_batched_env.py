@@ -19,11 +19,11 @@ from pamp.envs import (
     make_locomotion_env,
     wrap_composer_task,
 )
-from pamp.envs.batched import FastComposerEnvironment
+from pamp.envs.batched import FastComposerEnvironment, is_time_out
 from pamp.physics import sensordata_indices
 from pamp.robots import LeggedManipulator, layout
-from pamp.robots.legged_manipulator import force_magnitudes
-from pamp.tasks.base import RobotTask
+from pamp.robots.legged_manipulator import _BlockOrders, force_magnitudes
+from pamp.tasks.base import RobotTask, stack_rows
 from pamp.tasks.cart_pushing import (
     CartCommandConfig,
     CartCurriculum,
@@ -237,6 +237,64 @@ def test_robot_batch_reader_matches_single_env_readers():
     observations = batch.observations()
     for name, observable in robot.observables.as_dict(fully_qualified=False).items():
         np.testing.assert_array_equal(observations[name][0], observable(physics), err_msg=name)
+
+
+def test_robot_batch_reader_rows_are_each_envs_own_read_across_stages():
+    """One batch read over a stage-1 and a stage-2 env (the cart shifts the robot's ids in the model) gives each env
+    the rows its own read gives, and PD targets written as a batch are those written env by env."""
+    envs = [make_composer_environment(LocomotionTask(CONFIG), CONFIG.episode_length),
+            make_composer_environment(CartPushingTask(CART_CONFIG, curriculum=CartCurriculum(CART_STAGES)),
+                                      CART_STAGES.max_episode_length)]
+    rng = np.random.default_rng(0)
+    for steps, env in zip((3, 5), envs):
+        env.reset()
+        for _ in range(steps):
+            env.step(rng.uniform(-1.0, 1.0, layout.NUM_ACTIONS))
+    robots, physics = [env.task.robot for env in envs], [env.physics for env in envs]
+    assert physics[0].model.nq != physics[1].model.nq  # the cart's joints: different ids, same ordering
+    batch = LeggedManipulator.read_batch(robots, physics)
+    for k in range(2):
+        alone = LeggedManipulator.read_batch([robots[k]], [physics[k]])
+        for field in dataclasses.fields(batch):
+            np.testing.assert_array_equal(getattr(batch, field.name)[k], getattr(alone, field.name)[0], err_msg=field.name)
+        np.testing.assert_array_equal(batch.qvel[k], robots[k].joint_velocities(physics[k]))
+        np.testing.assert_array_equal(batch.foot_position[k, :, 2] > 0, True)
+    actions = rng.uniform(-1.0, 1.0, (2, layout.NUM_ACTIONS))
+    LeggedManipulator.apply_action_batch(robots, physics, actions)
+    batched_ctrl = [p.data.ctrl.copy() for p in physics]
+    for robot, env_physics, action, ctrl in zip(robots, physics, actions, batched_ctrl):
+        env_physics.data.ctrl[:] = 0.0
+        robot.apply_action(env_physics, action)
+        np.testing.assert_array_equal(env_physics.data.ctrl, ctrl)
+
+
+def test_robot_batch_reader_refuses_robots_whose_models_order_them_differently(monkeypatch):
+    envs = [make_composer_environment(RobotTask(), 1.0) for _ in range(2)]
+    robots, physics = [env.task.robot for env in envs], [env.physics for env in envs]
+    LeggedManipulator.read_batch(robots, physics)  # caches each robot's views
+    views = robots[1]._views(physics[1])
+    other = _BlockOrders.interned({**views.spans.orders, "feet": (1, 0, 2, 3)})
+    monkeypatch.setattr(robots[1], "_data_views", dataclasses.replace(views, spans=other))
+    with pytest.raises(ValueError, match="robot 1's model orders its joints"):
+        LeggedManipulator.read_batch(robots, physics)
+
+
+@pytest.mark.parametrize("discount", [1.0, 1.0 - 5e-6, 1.0 + 1e-5, 1.0 - 2e-5, 0.99, 0.0, np.nan, np.inf])
+def test_time_out_reading_is_torchrls_isclose(discount):
+    assert is_time_out(discount) == bool(np.isclose(discount, 1))
+    values = np.array([discount, 1.0, 0.0])
+    np.testing.assert_array_equal(is_time_out(values), np.isclose(values, 1))
+
+
+def test_stack_rows_is_np_stack():
+    rows = [np.arange(3.0) + k for k in range(4)]
+    stacked = stack_rows(rows)
+    np.testing.assert_array_equal(stacked, np.stack(rows))
+    assert stacked.dtype == np.float64 and stacked.shape == (4, 3)
+    assert not np.shares_memory(stacked, rows[0])
+    assert stack_rows([np.array([True, False])] * 2).dtype == bool
+    with pytest.raises(ValueError):
+        stack_rows([np.zeros(3), np.zeros(2)])
 
 
 def test_bad_arguments_are_named():

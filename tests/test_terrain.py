@@ -390,6 +390,10 @@ def test_curriculum_promotes_demotes_and_holds():
     np.testing.assert_array_equal(curriculum.levels, [2, 0, 0, 1])
     assert curriculum.mean_level == pytest.approx(0.75)
     assert curriculum.tile(0) == (2, curriculum.columns[0])
+    assert [curriculum.level(env) for env in range(4)] == [2, 0, 0, 1]
+    for bad in (4, -1, 1.0):
+        with pytest.raises(ValueError, match=rf"env_id must be an int in \[0, 4\), got {bad!r}"):
+            curriculum.level(bad)
 
 
 def test_curriculum_without_falls_demote_reads_only_the_distance():

@@ -287,9 +287,17 @@ class TerrainCurriculum:
 
     def tile(self, env_id: int) -> tuple[int, int]:
         """(level, column) of one env, ready for :meth:`TerrainArena.spawn_position`."""
+        self._check_env_id(env_id)
+        return int(self._levels[env_id]), int(self._columns[env_id])
+
+    def level(self, env_id: int) -> int:
+        """Current level of one env (without :attr:`levels`' copy of every env's)."""
+        self._check_env_id(env_id)
+        return int(self._levels[env_id])
+
+    def _check_env_id(self, env_id: int) -> None:
         if not _is_int(env_id) or not 0 <= env_id < self.num_envs:
             raise ValueError(f"env_id must be an int in [0, {self.num_envs}), got {env_id!r}")
-        return int(self._levels[env_id]), int(self._columns[env_id])
 
     def update(
         self,

@@ -432,6 +432,13 @@ def set_batched_specs(env: EnvBase, spec_source: ComposerWrapper, num_envs: int,
     env.full_done_spec = spec_source.full_done_spec.expand(num_envs)
 
 
+def is_time_out(discount: float | np.ndarray) -> bool | np.ndarray:
+    """Whether a LAST timestep's ``discount`` (a float or an array of them) reads as a time-out, as TorchRL's
+    ``DMControlWrapper`` decides it: ``np.isclose(discount, 1)``, written out as its formula (a float's test takes
+    ~0.1 us against np.isclose's ~25)."""
+    return abs(discount - 1.0) <= 1e-8 + 1e-5 * 1.0  # np.isclose's default atol + rtol * |1|
+
+
 def allocate_step_buffers(
     flat_spec: Mapping[str, specs.Array], num_envs: int, reward_shape: Sequence[int]
 ) -> tuple[list[np.ndarray], list[list[np.ndarray]], np.ndarray, np.ndarray, np.ndarray]:
@@ -767,8 +774,9 @@ class BatchedComposerEnv(EnvBase):
         rows = stepping if len(stepping) < len(self._envs) else slice(None)
         for name, array in zip(first.observation_names, self._observations):
             array[rows] = output.observations[name]
-        for j, (k, env) in enumerate(zip(stepping, envs)):
-            self._record(k, *env.complete_step(output.reward[j], output.discount[j], output.terminate[j]))
+        outcomes = [env.complete_step(reward, discount, terminate)
+                    for env, reward, discount, terminate in zip(envs, output.reward, output.discount, output.terminate)]
+        self._record_batch(rows, *(np.array(column) for column in zip(*outcomes)))
         return True
 
     def _step_through_reset(self, k: int) -> None:
@@ -780,9 +788,17 @@ class BatchedComposerEnv(EnvBase):
     def _record(self, k: int, reward: float, discount: float, episode_over: bool) -> None:
         # DMControlWrapper's reading of a LAST timestep: discount 1 is a time-out, else termination.
         self._reward[k] = reward
-        truncated = episode_over and bool(np.isclose(discount, 1))
+        truncated = episode_over and is_time_out(discount)
         self._truncated[k] = truncated
         self._terminated[k] = episode_over and not truncated
+
+    def _record_batch(self, rows: list[int] | slice, reward: np.ndarray, discount: np.ndarray,
+                      episode_over: np.ndarray) -> None:
+        """:meth:`_record` of the envs at ``rows``, each argument (rows,)."""
+        self._reward[rows] = reward.reshape(-1, *self._reward.shape[1:])
+        truncated = (episode_over & is_time_out(discount))[:, None]
+        self._truncated[rows] = truncated
+        self._terminated[rows] = episode_over[:, None] & ~truncated
 
     def _output(self, *, with_reward: bool) -> TensorDictBase:
         cast = np.float32 if self._dtype == torch.float32 else None

@@ -13,6 +13,7 @@ placement slightly ahead of the trunk's centre so the arm's weight sits over the
 from __future__ import annotations
 
 import dataclasses
+from typing import Mapping
 
 import numpy as np
 from dm_control import composer, mjcf
@@ -327,7 +328,7 @@ class LeggedManipulator(composer.Entity):
             targets = targets + _checked_offsets(target_offsets, actions.shape)
         for robot, env_physics, row in zip(robots, physics, targets):
             views = robot._views(env_physics)
-            views.ctrl[views.actuators] = row
+            views.ctrl_block[...] = row[views.spans.actuator_inverse]
             env_physics.mark_as_dirty()
 
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
@@ -385,22 +386,30 @@ class LeggedManipulator(composer.Entity):
         Every row holds exactly what the single-env readers above return for that env.
         """
         count = len(robots)
-        qpos, qvel = np.empty((count, layout.NUM_JOINTS)), np.empty((count, layout.NUM_JOINTS))
+        spans = robots[0]._views(physics[0]).spans
+        qpos, qvel = np.empty((count, spans.size("joint_qpos"))), np.empty((count, spans.size("joint_dof")))
         xmat, xpos = np.empty((count, 9)), np.empty((count, 3))
-        sensors = np.empty((count, _SENSOR_COLUMNS.stop))
-        torque = np.empty((count, layout.NUM_ACTIONS))
-        foot_pos = np.empty((count, len(layout.FOOT_NAMES), 3))
+        sensors = np.empty((count, spans.size("sensors")))
+        torque = np.empty((count, spans.size("actuators")))
+        foot_pos = np.empty((count, spans.size("feet"), 3))
+        # Each env's blocks are copied as they lie (a few times cheaper than a gather per env);
+        # the batch is put in pamp's order once at the end.
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
             robot._synced(env_physics)  # the recompute a binding read would trigger, before the views are read
             views = robot._views(env_physics)
-            # ndarray.take, not np.take: the same gather without numpy's Python-level dispatch.
-            views.qpos.take(views.joint_qpos, out=qpos[k])
-            views.qvel.take(views.joint_dof, out=qvel[k])
+            if views.spans is not spans:
+                raise ValueError(f"read_batch: robot {k}'s model orders its joints, actuators, sensors or feet unlike "
+                                 f"robot 0's ({views.spans} against {spans})")
+            qpos[k] = views.qpos_block
+            qvel[k] = views.qvel_block
             xmat[k] = views.base_xmat
             xpos[k] = views.base_xpos
-            views.sensordata.take(views.sensors, out=sensors[k])
-            views.actuator_force.take(views.actuators, out=torque[k])
-            views.geom_xpos.take(views.feet, axis=0, out=foot_pos[k])
+            sensors[k] = views.sensor_block
+            torque[k] = views.actuator_force_block
+            foot_pos[k] = views.feet_block
+        qpos, qvel = spans.reorder(qpos, "joint_qpos"), spans.reorder(qvel, "joint_dof")
+        sensors, torque = spans.reorder(sensors, "sensors"), spans.reorder(torque, "actuators")
+        foot_pos = spans.reorder(foot_pos, "feet")
         columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
         foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
         return RobotStateBatch(
@@ -423,7 +432,6 @@ _SENSOR_LAYOUT: dict[str, slice] = {
     "ee_pos": slice(18, 21),
     "ee_quat": slice(21, 25),
 }
-_SENSOR_COLUMNS = slice(0, 25)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -506,31 +514,80 @@ class _ModelIndices:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _DataViews:
-    """One ``MjData``'s arrays (numpy views, always current) and the ids the batched readers take from them."""
+    """One ``MjData``'s arrays (numpy views, always current) as the blocks the batched readers copy.
+
+    A block is a basic-slice view over evenly spaced ids (consecutive ones, or the feet's every fifth geom).
+    """
 
     data: object  # the ``mujoco.MjData`` viewed
-    qpos: np.ndarray
-    qvel: np.ndarray
-    ctrl: np.ndarray
-    sensordata: np.ndarray
-    actuator_force: np.ndarray
+    spans: "_BlockOrders"  # how the blocks' rows map to pamp's orderings
+    qpos_block: np.ndarray  # (20,): qpos over the joints' addresses
+    qvel_block: np.ndarray
+    ctrl_block: np.ndarray
+    sensor_block: np.ndarray
+    actuator_force_block: np.ndarray
+    feet_block: np.ndarray  # (4, 3): the foot geoms' rows of geom_xpos
     base_xmat: np.ndarray  # (9,) view of the trunk's row of xmat
     base_xpos: np.ndarray  # (3,) view of the trunk's row of xpos
-    geom_xpos: np.ndarray  # (ngeom, 3)
-    feet: np.ndarray
-    joint_qpos: np.ndarray
-    joint_dof: np.ndarray
-    actuators: np.ndarray
-    sensors: np.ndarray
 
     @classmethod
     def of(cls, data, indices: _ModelIndices) -> "_DataViews":
         """The views of ``data`` for a robot with ``indices`` (ids in ``data``'s model)."""
-        return cls(data=data, qpos=data.qpos, qvel=data.qvel, ctrl=data.ctrl, sensordata=data.sensordata,
-                   actuator_force=data.actuator_force, base_xmat=data.xmat[indices.base],
-                   base_xpos=data.xpos[indices.base], geom_xpos=data.geom_xpos, feet=indices.feet,
-                   joint_qpos=indices.joint_qpos, joint_dof=indices.joint_dof,
-                   actuators=indices.actuators, sensors=indices.sensors)
+        blocks = {}
+        for name, array in (("joint_qpos", data.qpos), ("joint_dof", data.qvel), ("actuators", data.ctrl),
+                            ("sensors", data.sensordata), ("feet", data.geom_xpos)):
+            ids = np.asarray(getattr(indices, name))
+            ordered = np.sort(ids)
+            step = int(ordered[1] - ordered[0]) if len(ids) > 1 else 1
+            if step < 1 or not np.all(np.diff(ordered) == step):
+                raise ValueError(f"the robot's {name} ids {ids.tolist()} are not evenly spaced in the model")
+            start = int(ordered[0])
+            blocks[name] = (array[start:int(ordered[-1]) + 1:step], tuple(((ids - start) // step).tolist()))
+        actuator_start = int(np.min(indices.actuators))
+        return cls(data=data, spans=_BlockOrders.interned({name: order for name, (_, order) in blocks.items()}),
+                   qpos_block=blocks["joint_qpos"][0], qvel_block=blocks["joint_dof"][0],
+                   ctrl_block=blocks["actuators"][0], sensor_block=blocks["sensors"][0],
+                   actuator_force_block=data.actuator_force[actuator_start:actuator_start + len(indices.actuators)],
+                   feet_block=blocks["feet"][0], base_xmat=data.xmat[indices.base], base_xpos=data.xpos[indices.base])
+
+
+class _BlockOrders:
+    """Where each of pamp's entries lies in its block (entry ``i`` is block row ``order[i]``), for
+    the joints' qpos and dof addresses, the actuators, the sensor entries and the foot geoms.
+
+    One shared instance per distinct set of orderings (:meth:`interned`), so that the batched reader checks
+    that every env's blocks line up with ``is``.
+    """
+
+    _interned: "dict[tuple, _BlockOrders]" = {}
+
+    def __init__(self, orders: Mapping[str, tuple[int, ...]]) -> None:
+        self.orders = dict(orders)
+        # None where the block is already in pamp's order: the batch needs no gather.
+        self._gathers = {name: None if order == tuple(range(len(order))) else np.array(order)
+                         for name, order in self.orders.items()}
+        #: Puts a row in actuator order into block order (``ctrl_block[...] = row[actuator_inverse]``).
+        self.actuator_inverse = np.argsort(self.orders["actuators"])
+
+    @classmethod
+    def interned(cls, orders: Mapping[str, tuple[int, ...]]) -> "_BlockOrders":
+        """The shared instance for these orderings."""
+        key = tuple(sorted(orders.items()))
+        if key not in cls._interned:
+            cls._interned[key] = cls(orders)
+        return cls._interned[key]
+
+    def size(self, name: str) -> int:
+        """Rows of block ``name``."""
+        return len(self.orders[name])
+
+    def reorder(self, batch: np.ndarray, name: str) -> np.ndarray:
+        """``batch`` (N, rows, ...) of block ``name`` with its rows in pamp's order (``batch`` itself if they are)."""
+        gather = self._gathers[name]
+        return batch if gather is None else batch[:, gather]
+
+    def __repr__(self) -> str:
+        return f"_BlockOrders({self.orders})"
 
 
 def _look_at_xyaxes(position: tuple[float, float, float]) -> tuple[float, ...]:

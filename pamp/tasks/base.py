@@ -26,6 +26,12 @@ BATCHED_ROBOT_OBSERVABLES: tuple[str, ...] = (
 SPAWN_HEIGHT = 0.345
 
 
+def stack_rows(rows: Sequence[np.ndarray]) -> np.ndarray:
+    """``np.stack(rows)`` of equal-shape per-env arrays, as one ``np.array`` call: the same array, 3-4x faster at
+    hundreds of rows (no per-row ``expand_dims``); rows of different shapes raise numpy's ValueError."""
+    return np.array(rows)
+
+
 def make_floor(size: tuple[float, float] = (20.0, 20.0)) -> composer.Arena:
     """A flat checkered floor arena, its ground geom in pamp's ground collision group."""
     arena = floors.Floor(size=size)

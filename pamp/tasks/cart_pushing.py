@@ -76,7 +76,7 @@ from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
 from pamp.tasks.validation import check_interval
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, make_floor
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, make_floor, stack_rows
 from pamp.tasks.geometry import quat_conjugate, quat_from_euler, quat_multiply, wrap_angle, yaw_from_rotation
 from pamp.tasks.locomotion import (
     TRACKING_METRICS,
@@ -571,8 +571,8 @@ class _CartCommandBatch:
             speed=np.array([c.speed for c in commands], dtype=np.float64),
             yaw_rate=np.array([c.yaw_rate for c in commands], dtype=np.float64),
             heading=np.array([c.heading for c in commands], dtype=np.float64),
-            ee_pos=np.stack([task._ee_target[0] for task in tasks]),
-            ee_quat=np.stack([task._ee_target[1] for task in tasks]),
+            ee_pos=stack_rows([task._ee_target[0] for task in tasks]),
+            ee_quat=stack_rows([task._ee_target[1] for task in tasks]),
         )
 
     @property
@@ -1178,7 +1178,7 @@ class CartPushingTask(RobotTask):
         robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
         cart = cart if cart is not None else _CartKinematics.read(tasks, physics)
         heading = commands.heading if commands is not None else np.array([task._command.heading for task in tasks])
-        foot_velocity = np.stack([
+        foot_velocity = stack_rows([
             env_physics.data.ptr.sensordata[task._ids["foot_linvel"]] for task, env_physics in zip(tasks, physics)
         ])
         return {
@@ -1266,8 +1266,8 @@ class CartPushingTask(RobotTask):
         """:meth:`_reward_terms` of several envs sharing one config: term name -> (N,) values."""
         first = tasks[0]
         qpos, qvel = state["qpos"], state["qvel"]
-        lower = np.stack([task._soft_limits[0] for task in tasks])
-        upper = np.stack([task._soft_limits[1] for task in tasks])
+        lower = stack_rows([task._soft_limits[0] for task in tasks])
+        upper = stack_rows([task._soft_limits[1] for task in tasks])
         return {
             **tracking_terms(CartPushingTask._tracking_batch(state, commands)),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
@@ -1410,8 +1410,8 @@ class CartPushingTask(RobotTask):
         for task, reason in zip(tasks, reasons):
             task._set_termination(reason)
         terminated = np.array([reason is not None for reason in reasons])
-        action = np.stack([task._last_action for task in tasks])
-        previous_action = np.stack([task._previous_action for task in tasks])
+        action = stack_rows([task._last_action for task in tasks])
+        previous_action = stack_rows([task._previous_action for task in tasks])
         terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
         metrics = cls._tracking_metrics_batch(state, terminated, commands)
         cls._record_terms_batch(tasks, terms, metrics)

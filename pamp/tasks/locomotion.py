@@ -13,14 +13,14 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
-from dm_control import composer, mjcf
+from dm_control import mjcf
 
 from pamp import physics as pamp_physics
 from pamp.arenas import FLAT, TerrainArena, TerrainConfig, TerrainCurriculum
 from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, set_ground_collision
+from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, set_ground_collision, stack_rows
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import (HISTORY_COMPONENT_NAME, HISTORY_STEP_SIZE, LOCOMOTION_OBSERVATION,
@@ -289,7 +289,7 @@ class LocomotionTask(RobotTask):
         }
         if self._config.arm_ik_observation:
             commands["arm_ik_action"] = self._arm_ik_action
-        extras = {"terrain_level": lambda physics: np.array([float(self._curriculum.levels[self._env_index])])}
+        extras = {"terrain_level": lambda physics: np.array([float(self._curriculum.level(self._env_index))])}
         if self._config.height_scan:
             extras["height_scan"] = self._height_scan
         self._task_observables = self._build_task_observables(
@@ -456,11 +456,11 @@ class LocomotionTask(RobotTask):
         LeggedManipulator.check_action_batch(actions, len(tasks))  # before the offsets broadcast against a bad shape
         offsets = np.zeros((len(tasks), layout.NUM_ACTIONS))
         if lift:
-            swing = 1.0 - np.stack([task._scheduled_contact for task in tasks])
+            swing = 1.0 - stack_rows([task._scheduled_contact for task in tasks])
             offsets[:, list(layout.CALF_ACTUATORS)] = -clock.swing_lift * swing  # more negative: a more bent knee
         if config.arm_ik_share:
             arm = list(layout.ARM_ACTUATORS)
-            solution = np.stack([task._arm_ik_solution(env_physics) for task, env_physics in zip(tasks, physics)])
+            solution = stack_rows([task._arm_ik_solution(env_physics) for task, env_physics in zip(tasks, physics)])
             policy_targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))[:, arm]
             offsets[:, arm] = config.arm_ik_share * (solution - policy_targets)
         return offsets
@@ -593,7 +593,7 @@ class LocomotionTask(RobotTask):
         commands = commands or _CommandBatch.of(tasks)
         qpos = state["qpos"]
         limits = [task._soft_joint_limits() for task in tasks]
-        lower, upper = np.stack([low for low, _ in limits]), np.stack([high for _, high in limits])
+        lower, upper = stack_rows([low for low, _ in limits]), stack_rows([high for _, high in limits])
         return {
             **tracking_terms(LocomotionTask._tracking_batch(state, commands), LocomotionTask._tracking_sharpness(tasks)),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
@@ -651,10 +651,10 @@ class LocomotionTask(RobotTask):
             for task, row in zip(tasks, scheduled):
                 task._scheduled_contact = row
         in_contact = np.asarray(foot_forces) > rewards.FOOT_CONTACT_THRESHOLD
-        air_time = np.stack([task._feet_air_time for task in tasks])
+        air_time = stack_rows([task._feet_air_time for task in tasks])
         touchdown = in_contact & (air_time > 0)
         elapsed = air_time + dt[:, None]
-        peak = np.maximum(np.stack([task._feet_peak_height for task in tasks]), foot_heights)
+        peak = np.maximum(stack_rows([task._feet_peak_height for task in tasks]), foot_heights)
         clocks = zip(tasks, np.where(in_contact, 0.0, elapsed), np.where(in_contact, 0.0, peak))
         for task, air_clock, swing_peak in clocks:
             task._feet_air_time = air_clock
@@ -794,8 +794,8 @@ class LocomotionTask(RobotTask):
         state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"],
                                               state["foot_heights"]))
         terminated = cls._termination_batch(tasks, state)
-        action = np.stack([task._last_action for task in tasks])
-        previous_action = np.stack([task._previous_action for task in tasks])
+        action = stack_rows([task._last_action for task in tasks])
+        previous_action = stack_rows([task._previous_action for task in tasks])
         terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
         metrics = cls._tracking_metrics_batch(tasks, state, commands)
         cls._record_terms_batch(tasks, terms, metrics)
@@ -815,7 +815,7 @@ class LocomotionTask(RobotTask):
             "commands/yaw_rate": state["yaw_rate_cmd"][:, None],
             "commands/ee_pos": commands.ee_pos,
             "commands/ee_quat": commands.ee_quat,
-            "terrain_level": np.array([[float(task._curriculum.levels[task._env_index])] for task in tasks]),
+            "terrain_level": np.array([[float(task._curriculum.level(task._env_index))] for task in tasks]),
         }
         if first._config.height_scan:
             observations["height_scan"] = height_scans(tasks, robot, yaw=state["yaw"])
@@ -919,12 +919,12 @@ class _CommandBatch:
     def of(cls, tasks: Sequence["LocomotionTask"]) -> "_CommandBatch":
         """Stacks ``task.command`` of every task."""
         commands = [task._command for task in tasks]
-        lin_vel = np.stack([c.lin_vel for c in commands])
+        lin_vel = stack_rows([c.lin_vel for c in commands])
         return cls(
             lin_vel=lin_vel,
             heading=np.array([c.heading for c in commands], dtype=np.float64),
-            ee_pos=np.stack([c.ee_pos for c in commands]),
-            ee_quat=np.stack([c.ee_quat for c in commands]),
+            ee_pos=stack_rows([c.ee_pos for c in commands]),
+            ee_quat=stack_rows([c.ee_quat for c in commands]),
             speed=planar_speed(lin_vel),
         )
 
@@ -1024,7 +1024,7 @@ def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dic
     The joint accelerations difference the joint velocities with each task's ``_previous_qvel``.
     """
     dt = np.array([task.control_timestep for task in tasks])[:, None]
-    previous_qvel = np.stack([task._previous_qvel for task in tasks])
+    previous_qvel = stack_rows([task._previous_qvel for task in tasks])
     return {
         "base_lin_vel": robot.velocimeter,
         "base_ang_vel": robot.gyro,
@@ -1047,7 +1047,7 @@ def proprioception_parts(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> 
         "joint_vel": robot.qvel,
         "projected_gravity": -robot.rotation[:, 2, :],
         "base_ang_vel": robot.gyro,
-        "prev_action": np.stack([task.previous_action for task in tasks]),
+        "prev_action": stack_rows([task.previous_action for task in tasks]),
     }
 
 
