@@ -277,6 +277,17 @@ def test_robot_batch_reader_refuses_robots_whose_models_order_them_differently(m
     monkeypatch.setattr(robots[1], "_data_views", dataclasses.replace(views, spans=other))
     with pytest.raises(ValueError, match="robot 1's model orders its joints"):
         LeggedManipulator.read_batch(robots, physics)
+    with pytest.raises(ValueError, match="robot 1's model orders its joints"):
+        LeggedManipulator.apply_action_batch(robots, physics, np.zeros((2, layout.NUM_ACTIONS)))
+
+
+def test_block_orders_put_rows_in_pamps_order_and_back():
+    orders = _BlockOrders.interned({"joints": (2, 0, 1), "feet": (0, 1)})
+    assert _BlockOrders.interned({"feet": (0, 1), "joints": (2, 0, 1)}) is orders
+    block = np.array([[10.0, 11.0, 12.0], [20.0, 21.0, 22.0]])  # (envs, block rows)
+    np.testing.assert_array_equal(orders.reorder(block, "joints"), [[12.0, 10.0, 11.0], [22.0, 20.0, 21.0]])
+    np.testing.assert_array_equal(orders.to_block(orders.reorder(block, "joints"), "joints"), block)
+    assert orders.reorder(block, "feet") is block and orders.to_block(block, "feet") is block  # no gather
 
 
 @pytest.mark.parametrize("discount", [1.0, 1.0 - 5e-6, 1.0 + 1e-5, 1.0 - 2e-5, 0.99, 0.0, np.nan, np.inf])

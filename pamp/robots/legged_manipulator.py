@@ -326,9 +326,12 @@ class LeggedManipulator(composer.Entity):
         targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
         if target_offsets is not None:
             targets = targets + _checked_offsets(target_offsets, actions.shape)
-        for robot, env_physics, row in zip(robots, physics, targets):
+        spans = robots[0]._views(physics[0]).spans
+        targets = spans.to_block(targets, "actuators")
+        for k, (robot, env_physics, row) in enumerate(zip(robots, physics, targets)):
             views = robot._views(env_physics)
-            views.ctrl_block[...] = row[views.spans.actuator_inverse]
+            spans.check_same(views.spans, k)
+            views.ctrl_block[...] = row
             env_physics.mark_as_dirty()
 
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
@@ -397,9 +400,7 @@ class LeggedManipulator(composer.Entity):
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
             robot._synced(env_physics)  # the recompute a binding read would trigger, before the views are read
             views = robot._views(env_physics)
-            if views.spans is not spans:
-                raise ValueError(f"read_batch: robot {k}'s model orders its joints, actuators, sensors or feet unlike "
-                                 f"robot 0's ({views.spans} against {spans})")
+            spans.check_same(views.spans, k)
             qpos[k] = views.qpos_block
             qvel[k] = views.qvel_block
             xmat[k] = views.base_xmat
@@ -566,8 +567,6 @@ class _BlockOrders:
         # None where the block is already in pamp's order: the batch needs no gather.
         self._gathers = {name: None if order == tuple(range(len(order))) else np.array(order)
                          for name, order in self.orders.items()}
-        #: Puts a row in actuator order into block order (``ctrl_block[...] = row[actuator_inverse]``).
-        self.actuator_inverse = np.argsort(self.orders["actuators"])
 
     @classmethod
     def interned(cls, orders: Mapping[str, tuple[int, ...]]) -> "_BlockOrders":
@@ -585,6 +584,17 @@ class _BlockOrders:
         """``batch`` (N, rows, ...) of block ``name`` with its rows in pamp's order (``batch`` itself if they are)."""
         gather = self._gathers[name]
         return batch if gather is None else batch[:, gather]
+
+    def to_block(self, batch: np.ndarray, name: str) -> np.ndarray:
+        """The inverse of :meth:`reorder`: ``batch`` (N, rows, ...) in pamp's order with its rows in block order."""
+        gather = self._gathers[name]
+        return batch if gather is None else batch[:, np.argsort(gather)]
+
+    def check_same(self, other: "_BlockOrders", robot: int) -> None:
+        """Raises ValueError unless robot ``robot``'s orderings (``other``) are these (robot 0's)."""
+        if other is not self:
+            raise ValueError(f"robot {robot}'s model orders its joints, actuators, sensors or feet unlike robot 0's "
+                             f"({other} against {self})")
 
     def __repr__(self) -> str:
         return f"_BlockOrders({self.orders})"
