@@ -89,6 +89,22 @@ def serial_reference():
     return actions, records, specs
 
 
+def test_batched_env_matches_serial_env_in_float64():
+    """Without the float32 cast: composer's float64 values, reductions over envs' rows included, bit for bit."""
+    make_task = lambda i: LocomotionTask(CONFIG, env_index=i, num_envs=NUM_ENVS)  # noqa: E731
+    reference_env = SerialEnv(NUM_ENVS, [lambda i=i: wrap_composer_task(make_task(i), CONFIG.episode_length)
+                                         for i in range(NUM_ENVS)])
+    reference_env.set_seed(SEED)
+    actions = _actions(40, NUM_ENVS)
+    reference = _rollout(reference_env, actions)
+    reference_env.close()
+    assert reference[1]["reward_terms", "joint_vel"].dtype == torch.float64
+    env = BatchedComposerEnv(make_task, list(range(NUM_ENVS)), CONFIG.episode_length)
+    env.set_seed(SEED)
+    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
+    env.close()
+
+
 @pytest.mark.parametrize("physics_threads", [1, 2])
 def test_batched_env_matches_serial_env(serial_reference, physics_threads):
     actions, reference, specs = serial_reference
@@ -253,12 +269,19 @@ def test_robot_batch_reader_rows_are_each_envs_own_read_across_stages():
     robots, physics = [env.task.robot for env in envs], [env.physics for env in envs]
     assert physics[0].model.nq != physics[1].model.nq  # the cart's joints: different ids, same ordering
     batch = LeggedManipulator.read_batch(robots, physics)
-    for k in range(2):
-        alone = LeggedManipulator.read_batch([robots[k]], [physics[k]])
-        for field in dataclasses.fields(batch):
-            np.testing.assert_array_equal(getattr(batch, field.name)[k], getattr(alone, field.name)[0], err_msg=field.name)
-        np.testing.assert_array_equal(batch.qvel[k], robots[k].joint_velocities(physics[k]))
-        np.testing.assert_array_equal(batch.foot_position[k, :, 2] > 0, True)
+    for field in dataclasses.fields(batch):  # C-ordered, as np.stack of the rows would be: row sums round alike
+        assert getattr(batch, field.name).flags.c_contiguous, field.name
+    for k, (robot, env_physics) in enumerate(zip(robots, physics)):
+        single_readers = {
+            "qpos": robot.joint_positions, "qvel": robot.joint_velocities, "rotation": robot.base_rotation,
+            "base_position": robot.base_position, "gyro": robot.base_angular_velocity,
+            "velocimeter": robot.base_linear_velocity, "foot_force": robot.foot_contact_forces,
+            "ee_pos": lambda p: robot.ee_pose_in_base(p)[0], "ee_quat": lambda p: robot.ee_pose_in_base(p)[1],
+            "torque": robot.actuator_forces, "foot_position": lambda p: p.bind(robot.foot_geoms).xpos,
+        }
+        assert set(single_readers) == {field.name for field in dataclasses.fields(batch)}
+        for name, read in single_readers.items():
+            np.testing.assert_array_equal(getattr(batch, name)[k], read(env_physics), err_msg=f"env {k} {name}")
     actions = rng.uniform(-1.0, 1.0, (2, layout.NUM_ACTIONS))
     LeggedManipulator.apply_action_batch(robots, physics, actions)
     batched_ctrl = [p.data.ctrl.copy() for p in physics]
@@ -288,9 +311,14 @@ def test_block_orders_put_rows_in_pamps_order_and_back():
     np.testing.assert_array_equal(orders.reorder(block, "joints"), [[12.0, 10.0, 11.0], [22.0, 20.0, 21.0]])
     np.testing.assert_array_equal(orders.to_block(orders.reorder(block, "joints"), "joints"), block)
     assert orders.reorder(block, "feet") is block and orders.to_block(block, "feet") is block  # no gather
+    feet = np.arange(2 * 3 * 2.0).reshape(2, 3, 2)  # (envs, block rows, xyz-like)
+    assert orders.reorder(feet, "joints").flags.c_contiguous
+    np.testing.assert_array_equal(orders.reorder(feet, "joints")[:, 0], feet[:, 2])
 
 
-@pytest.mark.parametrize("discount", [1.0, 1.0 - 5e-6, 1.0 + 1e-5, 1.0 - 2e-5, 0.99, 0.0, np.nan, np.inf])
+@pytest.mark.parametrize("discount", [1.0, 1.0 - 5e-6, 1.0 + 1e-5, 1.0 - 2e-5, 0.99, 0.0, np.nan, np.inf,
+                                      1.0 + 1.001e-5, np.nextafter(1.0 + 1.001e-5, 2.0), 1.0 - 1.001e-5,
+                                      np.nextafter(1.0 - 1.001e-5, 0.0)])
 def test_time_out_reading_is_torchrls_isclose(discount):
     assert is_time_out(discount) == bool(np.isclose(discount, 1))
     values = np.array([discount, 1.0, 0.0])

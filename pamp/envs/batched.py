@@ -795,7 +795,7 @@ class BatchedComposerEnv(EnvBase):
     def _record_batch(self, rows: list[int] | slice, reward: np.ndarray, discount: np.ndarray,
                       episode_over: np.ndarray) -> None:
         """:meth:`_record` of the envs at ``rows``, each argument (rows,)."""
-        self._reward[rows] = reward.reshape(-1, *self._reward.shape[1:])
+        self._reward[rows] = reward.reshape(len(reward), *self._reward.shape[1:])
         truncated = (episode_over & is_time_out(discount))[:, None]
         self._truncated[rows] = truncated
         self._terminated[rows] = episode_over[:, None] & ~truncated

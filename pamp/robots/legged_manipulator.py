@@ -326,12 +326,12 @@ class LeggedManipulator(composer.Entity):
         targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
         if target_offsets is not None:
             targets = targets + _checked_offsets(target_offsets, actions.shape)
-        spans = robots[0]._views(physics[0]).spans
-        targets = spans.to_block(targets, "actuators")
-        for k, (robot, env_physics, row) in enumerate(zip(robots, physics, targets)):
-            views = robot._views(env_physics)
-            spans.check_same(views.spans, k)
-            views.ctrl_block[...] = row
+        views = [robot._views(env_physics) for robot, env_physics in zip(robots, physics)]
+        spans = views[0].spans
+        for k, env_views in enumerate(views):  # before any write
+            spans.check_same(env_views.spans, k)
+        for env_views, env_physics, row in zip(views, physics, spans.to_block(targets, "actuators")):
+            env_views.ctrl_block[...] = row
             env_physics.mark_as_dirty()
 
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
@@ -517,7 +517,8 @@ class _ModelIndices:
 class _DataViews:
     """One ``MjData``'s arrays (numpy views, always current) as the blocks the batched readers copy.
 
-    A block is a basic-slice view over evenly spaced ids (consecutive ones, or the feet's every fifth geom).
+    A block is a basic-slice view over evenly spaced ids: consecutive ones, or the foot geoms (one per leg, as many
+    geoms apart as a leg has: 5 without the render meshes, 12 with them).
     """
 
     data: object  # the ``mujoco.MjData`` viewed
@@ -534,22 +535,23 @@ class _DataViews:
     @classmethod
     def of(cls, data, indices: _ModelIndices) -> "_DataViews":
         """The views of ``data`` for a robot with ``indices`` (ids in ``data``'s model)."""
-        blocks = {}
-        for name, array in (("joint_qpos", data.qpos), ("joint_dof", data.qvel), ("actuators", data.ctrl),
-                            ("sensors", data.sensordata), ("feet", data.geom_xpos)):
+        orders, views = {}, {}
+        for name, arrays in (("joint_qpos", (data.qpos,)), ("joint_dof", (data.qvel,)),
+                             ("actuators", (data.ctrl, data.actuator_force)), ("sensors", (data.sensordata,)),
+                             ("feet", (data.geom_xpos,))):
             ids = np.asarray(getattr(indices, name))
             ordered = np.sort(ids)
             step = int(ordered[1] - ordered[0]) if len(ids) > 1 else 1
             if step < 1 or not np.all(np.diff(ordered) == step):
                 raise ValueError(f"the robot's {name} ids {ids.tolist()} are not evenly spaced in the model")
-            start = int(ordered[0])
-            blocks[name] = (array[start:int(ordered[-1]) + 1:step], tuple(((ids - start) // step).tolist()))
-        actuator_start = int(np.min(indices.actuators))
-        return cls(data=data, spans=_BlockOrders.interned({name: order for name, (_, order) in blocks.items()}),
-                   qpos_block=blocks["joint_qpos"][0], qvel_block=blocks["joint_dof"][0],
-                   ctrl_block=blocks["actuators"][0], sensor_block=blocks["sensors"][0],
-                   actuator_force_block=data.actuator_force[actuator_start:actuator_start + len(indices.actuators)],
-                   feet_block=blocks["feet"][0], base_xmat=data.xmat[indices.base], base_xpos=data.xpos[indices.base])
+            start, stop = int(ordered[0]), int(ordered[-1]) + 1
+            orders[name] = tuple(((ids - start) // step).tolist())
+            views[name] = [array[start:stop:step] for array in arrays]
+        return cls(data=data, spans=_BlockOrders.interned(orders),
+                   qpos_block=views["joint_qpos"][0], qvel_block=views["joint_dof"][0],
+                   ctrl_block=views["actuators"][0], actuator_force_block=views["actuators"][1],
+                   sensor_block=views["sensors"][0], feet_block=views["feet"][0],
+                   base_xmat=data.xmat[indices.base], base_xpos=data.xpos[indices.base])
 
 
 class _BlockOrders:
@@ -567,28 +569,32 @@ class _BlockOrders:
         # None where the block is already in pamp's order: the batch needs no gather.
         self._gathers = {name: None if order == tuple(range(len(order))) else np.array(order)
                          for name, order in self.orders.items()}
+        self._inverses = {name: None if gather is None else np.argsort(gather) for name, gather in self._gathers.items()}
 
     @classmethod
     def interned(cls, orders: Mapping[str, tuple[int, ...]]) -> "_BlockOrders":
         """The shared instance for these orderings."""
         key = tuple(sorted(orders.items()))
-        if key not in cls._interned:
-            cls._interned[key] = cls(orders)
-        return cls._interned[key]
+        shared = cls._interned.get(key)
+        return shared if shared is not None else cls._interned.setdefault(key, cls(orders))
 
     def size(self, name: str) -> int:
         """Rows of block ``name``."""
         return len(self.orders[name])
 
     def reorder(self, batch: np.ndarray, name: str) -> np.ndarray:
-        """``batch`` (N, rows, ...) of block ``name`` with its rows in pamp's order (``batch`` itself if they are)."""
+        """``batch`` (N, rows, ...) of block ``name`` with its rows in pamp's order (``batch`` itself if they are).
+
+        ``take``, not ``batch[:, gather]``: the fancy index returns a Fortran-ordered copy, whose row sums numpy
+        accumulates in another order than a C-ordered row's (float64 results would differ in the last bit).
+        """
         gather = self._gathers[name]
-        return batch if gather is None else batch[:, gather]
+        return batch if gather is None else batch.take(gather, axis=1)
 
     def to_block(self, batch: np.ndarray, name: str) -> np.ndarray:
         """The inverse of :meth:`reorder`: ``batch`` (N, rows, ...) in pamp's order with its rows in block order."""
-        gather = self._gathers[name]
-        return batch if gather is None else batch[:, np.argsort(gather)]
+        inverse = self._inverses[name]
+        return batch if inverse is None else batch.take(inverse, axis=1)
 
     def check_same(self, other: "_BlockOrders", robot: int) -> None:
         """Raises ValueError unless robot ``robot``'s orderings (``other``) are these (robot 0's)."""

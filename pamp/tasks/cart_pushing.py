@@ -1273,7 +1273,7 @@ class CartPushingTask(RobotTask):
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "vertical_velocity": rewards.vertical_velocity(state["base_lin_vel"][:, 2]),
             "feet_slide": rewards.feet_slide(state["foot_speeds"], state["foot_forces"] > rewards.FOOT_CONTACT_THRESHOLD),
-            "arm_joint_vel": rewards.squared_norm(qvel[:, _ARM]),
+            "arm_joint_vel": rewards.squared_norm(qvel.take(_ARM, axis=1)),
             "cart_height": rewards.cart_height_violation(
                 state["handle_height"], first._cart.nominal_handle_height, first._config.cart_height_tolerance
             ),
@@ -1443,7 +1443,7 @@ _ROBOT_OBSERVABLES = ("ee_pos", "ee_quat", "base_lin_vel", "base_height")
 _STATE_KEYS = ("cart_velocity", "cart_yaw_rate", "heading_error", "handle_height", "cart_tilt", "grasped",
                "base_lin_vel", "projected_gravity", "base_height", "qpos", "qvel", "qacc", "torque", "actuated_qvel",
                "foot_forces", "foot_speeds", "ee_pos", "ee_quat")
-_ARM = np.array(layout.ARM_INDICES)
+_ARM = np.array(layout.ARM_INDICES)  # taken with axis=1, C-ordered (see pamp.tasks.locomotion._ACTUATED)
 _X_AXIS = [0, 3, 6]  # the first column of a row-major 3x3 rotation (xmat)
 
 

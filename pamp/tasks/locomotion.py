@@ -598,8 +598,8 @@ class LocomotionTask(RobotTask):
             **tracking_terms(LocomotionTask._tracking_batch(state, commands), LocomotionTask._tracking_sharpness(tasks)),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
-            "thigh_posture": rewards.posture_deadband(qpos[:, _THIGH], *cfg.thigh_posture),
-            "calf_posture": rewards.posture_deadband(qpos[:, _CALF], *cfg.calf_posture),
+            "thigh_posture": rewards.posture_deadband(qpos.take(_THIGH, axis=1), *cfg.thigh_posture),
+            "calf_posture": rewards.posture_deadband(qpos.take(_CALF, axis=1), *cfg.calf_posture),
             "feet_air_time": rewards.feet_air_time(state["feet_swing_time"], state["feet_touchdown"], commands.speed,
                                                    cfg.feet_air_time_target),
             "diagonal_contact_mismatch": rewards.diagonal_contact_mismatch(state["feet_in_contact"], commands.speed),
@@ -836,6 +836,9 @@ _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang
                "ee_quat")
 #: The gait-clock entries :meth:`LocomotionTask._advance_gait_clocks` adds to a step's state.
 _GAIT_KEYS = ("feet_in_contact", "feet_touchdown", "feet_swing_time", "feet_swing_peak", "scheduled_contact")
+# Column selections of (N, 20) batches are ``batch.take(columns, axis=1)``: C-ordered like a single env's row, so
+# that row sums round as they do env by env (``batch[:, columns]`` is Fortran-ordered; numpy sums its rows in
+# another order, and float64 results differ in the last bit).
 _ACTUATED = np.array(layout.ACTUATED_INDICES)
 _HIP = np.array(layout.HIP_INDICES)
 _THIGH = np.array(layout.THIGH_INDICES)
@@ -1010,10 +1013,10 @@ def shared_regularization_terms(
         "joint_vel": rewards.squared_norm(state["qvel"]),
         "mechanical_power": rewards.mechanical_power(state["torque"], state["actuated_qvel"]),
         "joint_limit": rewards.joint_limit(qpos, lower, upper),
-        "hip_deviation": rewards.squared_norm(qpos[:, _HIP]),
+        "hip_deviation": rewards.squared_norm(qpos.take(_HIP, axis=1)),
         "flat_orientation": rewards.flat_orientation(state["projected_gravity"]),
         "foot_contact_force": rewards.foot_contact_force(state["foot_forces"]),
-        "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS)[:, _LEG], command_speed),
+        "stand_still": rewards.stand_still((qpos - layout.DEFAULT_JOINT_POS).take(_LEG, axis=1), command_speed),
         "termination": np.asarray(terminated, dtype=np.float64),
     }
 
@@ -1033,7 +1036,7 @@ def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dic
         "qvel": robot.qvel,
         "qacc": (robot.qvel - previous_qvel) / dt,
         "torque": robot.torque,
-        "actuated_qvel": robot.qvel[:, _ACTUATED],
+        "actuated_qvel": robot.qvel.take(_ACTUATED, axis=1),
         "foot_forces": robot.foot_force,
         "ee_pos": robot.ee_pos,
         "ee_quat": robot.ee_quat,
