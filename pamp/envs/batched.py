@@ -439,6 +439,16 @@ def is_time_out(discount: float | np.ndarray) -> bool | np.ndarray:
     return abs(discount - 1.0) <= 1e-8 + 1e-5 * 1.0  # np.isclose's default atol + rtol * |1|
 
 
+def record_step_outcome(reward_buffer: np.ndarray, terminated_buffer: np.ndarray, truncated_buffer: np.ndarray,
+                        k: int, reward: float, discount: float, episode_over: bool) -> None:
+    """Env ``k``'s step outcome into the buffers of :func:`allocate_step_buffers`, read as TorchRL's
+    ``DMControlWrapper`` reads a LAST timestep: discount 1 is a time-out, else a termination."""
+    reward_buffer[k] = reward
+    truncated = episode_over and is_time_out(discount)
+    truncated_buffer[k] = truncated
+    terminated_buffer[k] = episode_over and not truncated
+
+
 def allocate_step_buffers(
     flat_spec: Mapping[str, specs.Array], num_envs: int, reward_shape: Sequence[int]
 ) -> tuple[list[np.ndarray], list[list[np.ndarray]], np.ndarray, np.ndarray, np.ndarray]:
@@ -786,11 +796,7 @@ class BatchedComposerEnv(EnvBase):
         self._terminated[k] = self._truncated[k] = False
 
     def _record(self, k: int, reward: float, discount: float, episode_over: bool) -> None:
-        # DMControlWrapper's reading of a LAST timestep: discount 1 is a time-out, else termination.
-        self._reward[k] = reward
-        truncated = episode_over and is_time_out(discount)
-        self._truncated[k] = truncated
-        self._terminated[k] = episode_over and not truncated
+        record_step_outcome(self._reward, self._terminated, self._truncated, k, reward, discount, episode_over)
 
     def _record_batch(self, rows: list[int] | slice, reward: np.ndarray, discount: np.ndarray,
                       episode_over: np.ndarray) -> None:

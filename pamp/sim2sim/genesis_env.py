@@ -41,7 +41,8 @@ from torchrl._utils import seed_generator
 from torchrl.envs import DoubleToFloat, EnvBase, TransformedEnv
 
 from pamp import physics as pamp_physics
-from pamp.envs.batched import FastComposerEnvironment, allocate_step_buffers, is_time_out, set_batched_specs
+from pamp.envs.batched import (FastComposerEnvironment, allocate_step_buffers, record_step_outcome,
+                               set_batched_specs)
 from pamp.envs.cart import _per_env_sources
 from pamp.envs.composer_wrapper import ComposerWrapper, nest_by_separator
 from pamp.envs.factory import make_composer_environment
@@ -237,12 +238,7 @@ class GenesisMirrorEnv(EnvBase):
             twin.physics.data.time += control_timestep  # composer's time limit reads physics time
             twin.run_after_step()
             twin.write_observations(self._rows[k])
-            reward, discount, episode_over = twin.step_outcome()
-            # DMControlWrapper's reading of a LAST timestep: discount 1 is a time-out, else termination.
-            truncated = episode_over and is_time_out(discount)
-            self._reward[k] = reward
-            self._truncated[k] = truncated
-            self._terminated[k] = episode_over and not truncated
+            record_step_outcome(self._reward, self._terminated, self._truncated, k, *twin.step_outcome())
         self._reset_envs(resetting)  # after the Genesis step, which advanced these envs too
         return self._output(with_reward=True)
 
