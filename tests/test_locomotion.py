@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModule
 from pamp.envs import make_locomotion_env, wrap_composer_task
 from pamp.robots import layout
 from pamp.tasks import rewards
-from pamp.tasks.base import ContactPairs
+from pamp.tasks.base import ContactPairs, ContactQuestions
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate
 from pamp.tasks.geometry import quat_from_euler
 from pamp.tasks.locomotion import LOCOMOTION_REWARD_WEIGHTS, LocomotionConfig, LocomotionTask
@@ -284,6 +284,29 @@ def test_known_state_gives_known_observation():
     np.testing.assert_allclose(obs[sl("prev_action")], task.previous_action)
 
 
+def test_observation_noise_draws_are_numpys_uniform_bit_for_bit():
+    """noisy_policy_observations draws -1 + 2 * random_sample(n) for uniform(-1, 1, n): the same numbers, so that runs
+    started before the change resume with the same noise."""
+    env = _env(_config(observation_noise=True), seed=3)
+    env.reset()
+    task: LocomotionTask = env.task
+    physics = env.physics
+    parts = task.policy_observation_parts(physics)
+    clean = LOCOMOTION_OBSERVATION.assemble(parts)
+    state = task._random.get_state()
+    observed = task._policy_observation(physics)
+    replay = np.random.RandomState()
+    replay.set_state(state)
+    heading_draw = replay.uniform(-1.0, 1.0)
+    vector_draws = replay.uniform(-1.0, 1.0, size=LOCOMOTION_OBSERVATION.size)
+    expected = clean + vector_draws * task._noise_scale
+    heading = LOCOMOTION_OBSERVATION.slice("heading_cmd")
+    angle = np.arctan2(clean[heading][0], clean[heading][1]) + heading_draw * task._heading_noise
+    expected[heading] = [np.sin(angle), np.cos(angle)]
+    assert np.array_equal(observed, expected)
+    assert not np.array_equal(observed, clean)
+
+
 def test_observation_noise_within_paper_ranges():
     noisy_env = _env(_config(observation_noise=True), seed=2)
     noisy_env.reset()
@@ -396,6 +419,17 @@ _TWO_BOXES = """
 """
 
 
+_TWO_FREE_BOXES = """
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="2 2 0.1"/>
+    <body name="first" pos="0 0 0.1"><freejoint/><geom name="a" type="box" size="0.1 0.1 0.1"/></body>
+    <body name="second" pos="1 0 0.1"><freejoint/><geom name="b" type="box" size="0.1 0.1 0.1"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
 def test_contact_pairs_find_a_pair_in_either_order_and_nothing_else():
     model = mujoco.MjModel.from_xml_string(_TWO_BOXES)
     data = mujoco.MjData(model)
@@ -410,6 +444,40 @@ def test_contact_pairs_find_a_pair_in_either_order_and_nothing_else():
     mujoco.mj_forward(model, data)
     assert data.ncon == 0
     assert not ContactPairs.between(model.ngeom, [ids["a"]], [ids["floor"]]).active_in(data)
+
+
+def test_contact_questions_answer_each_env_as_its_contact_pairs_do():
+    """ContactQuestions.answer_batch gives, per env and question, ContactPairs.active_in, for envs with and without
+    contacts and with a second model whose table differs; equal questions share one table."""
+    model = mujoco.MjModel.from_xml_string(_TWO_FREE_BOXES)
+    ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in ("floor", "a", "b")}
+    pairs = [ContactPairs.between(model.ngeom, [ids["a"]], [ids["floor"]]),
+             ContactPairs.between(model.ngeom, [ids["b"]], [ids["floor"]]),
+             ContactPairs.between(model.ngeom, [ids["a"], ids["b"]], [ids["floor"]])]
+    questions = ContactQuestions.of(*pairs)
+    assert ContactQuestions.of(*pairs) is questions
+    swapped = ContactQuestions.of(pairs[1], pairs[0], pairs[2])  # another table: its first two bits trade places
+    datas = []
+    for a_down, b_down in [(True, False), (False, False), (False, True), (True, True), (True, False)]:
+        data = mujoco.MjData(model)
+        data.qpos[2] = 0.1 if a_down else 0.5  # box a's height, then box b's (7 entries per free joint)
+        data.qpos[9] = 0.1 if b_down else 0.5
+        mujoco.mj_forward(model, data)
+        datas.append(data)
+    per_env = [questions, questions, swapped, questions, swapped]
+    answers = ContactQuestions.answer_batch(datas, per_env)
+    assert answers.shape == (5, 3) and answers.dtype == bool
+    expected = []
+    for data, table in zip(datas, per_env):
+        order = pairs if table is questions else [pairs[1], pairs[0], pairs[2]]
+        expected.append([question.active_in(data) for question in order])
+    assert answers.tolist() == expected
+    assert {data.ncon > 0 for data in datas} == {True, False}  # both kinds of env are in the batch
+    assert expected[2] == [True, False, True] and expected[1] == [False, False, False]
+    with pytest.raises(ValueError, match="1 to 8 questions"):
+        ContactQuestions.of(*(pairs * 3))
+    with pytest.raises(ValueError, match="one model only"):
+        ContactQuestions.of(pairs[0], ContactPairs.between(model.ngeom + 1, [0], [1]))
 
 
 def test_fall_terminates_and_timeout_truncates():

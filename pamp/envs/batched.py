@@ -71,6 +71,8 @@ _OBSERVABLE_SETTINGS = operator.attrgetter("enabled", "update_interval", "delay"
                                            "corruptor")
 #: composer hooks the fast path never calls (FastComposerEnvironment._bind_fast_path decides on them).
 _SUBSTEP_HOOKS = ("before_substep", "after_substep")
+#: One tuple per distinct list of enabled observable names (see ``_bind_fast_path``).
+_OBSERVATION_NAMES: dict[tuple[str, ...], tuple[str, ...]] = {}
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
 
 
@@ -223,7 +225,8 @@ class FastComposerEnvironment(composer.Environment):
         self._bound_signature = self._observables_signature()
         self._sizing_observables = [item.observation_callable for item in enabled.values()
                                     if item.observable.array_spec is None]
-        self._observation_names = tuple(enabled)
+        # Interned: envs of one task config share one tuple, so the batched step compares names by identity.
+        self._observation_names = _OBSERVATION_NAMES.setdefault(tuple(enabled), tuple(enabled))
         default_schedule = all(
             item.update_interval == composer_updater.DEFAULT_UPDATE_INTERVAL
             and item.delay == composer_updater.DEFAULT_DELAY
@@ -695,7 +698,9 @@ class BatchedComposerEnv(EnvBase):
                 self._step_through_reset(k)
             else:
                 stepping.append(k)
-        if stepping and not self._begin_batched(stepping, actions):
+        # Decided once per step: resets (above) are the only place an env's batchability changes.
+        task_class = self._batch_class([envs[k] for k in stepping]) if stepping else None
+        if stepping and not self._begin_batched(task_class, stepping, actions):
             for k in stepping:
                 envs[k].begin_step(actions[k])
         t1 = clock()
@@ -714,9 +719,10 @@ class BatchedComposerEnv(EnvBase):
                 pass
         t2 = clock()
         # Diverged envs (rare) take the per-env path: their observables may not be evaluated.
-        batched = [k for k in stepping if not envs[k].divergent]
-        single = [k for k in stepping if envs[k].divergent]
-        if batched and not self._finish_batched(batched):
+        batched, single = [], []
+        for k in stepping:
+            (single if envs[k].divergent else batched).append(k)
+        if batched and not self._finish_batched(task_class, batched):
             single = stepping
         for k in single:
             self._record(k, *envs[k].finish_step(self._rows[k]))
@@ -754,12 +760,12 @@ class BatchedComposerEnv(EnvBase):
             return task_class
         return None
 
-    def _begin_batched(self, stepping: list[int], actions: np.ndarray) -> bool:
-        """The task's batched ``before_step`` for the stepped envs; False if it cannot batch them."""
-        envs = [self._envs[k] for k in stepping]
-        task_class = self._batch_class(envs)
+    def _begin_batched(self, task_class: type | None, stepping: list[int], actions: np.ndarray) -> bool:
+        """The task's batched ``before_step`` for the stepped envs (of ``task_class``, :meth:`_batch_class`'s);
+        False if it cannot batch them."""
         if task_class is None:
             return False
+        envs = [self._envs[k] for k in stepping]
         batched = task_class.batched_before_step(
             [env.task for env in envs], [env.hook_physics for env in envs], actions[stepping],
             [env.random_state for env in envs],
@@ -769,12 +775,16 @@ class BatchedComposerEnv(EnvBase):
                 env.count_step()
         return batched
 
-    def _finish_batched(self, stepping: list[int]) -> bool:
-        """The task's batched ``after_step`` for the stepped envs; False if it cannot batch them."""
+    def _finish_batched(self, task_class: type | None, stepping: list[int]) -> bool:
+        """The task's batched ``after_step`` for the stepped envs (of ``task_class``, :meth:`_batch_class`'s, which
+        holds for any subset of the envs it was decided for); False if it cannot batch them."""
+        if task_class is None:
+            return False
         envs = [self._envs[k] for k in stepping]
         first = envs[0]
-        task_class = self._batch_class(envs)
-        if task_class is None or not all(env.observation_names == first.observation_names for env in envs):
+        names = first.observation_names
+        # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
+        if not all(env.observation_names is names or env.observation_names == names for env in envs):
             return False
         output = task_class.batched_after_step(
             [env.task for env in envs], [env.hook_physics for env in envs], first.observation_names

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Mapping
 
+import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
@@ -273,12 +274,14 @@ class LeggedManipulator(composer.Entity):
             self._model_indices = indices
         return indices
 
-    def _views(self, physics: mjcf.Physics) -> "_DataViews":
-        """Views of ``physics.data``'s arrays that the batched readers index, cached while the MjData lives.
+    def _views(self, physics: mjcf.Physics, data: "mujoco.MjData | None" = None) -> "_DataViews":
+        """Views of ``physics.data``'s arrays that the batched readers index, cached while the MjData lives
+        (``data``: ``physics.data.ptr``, where the caller has it already).
 
         An ``MjData`` never reallocates its arrays, and a recompile (a new model) brings a new ``MjData``.
         """
-        data = physics.data.ptr
+        if data is None:
+            data = physics.data.ptr
         views = self.__dict__.get("_data_views")
         if views is None or views.data is not data:
             views = _DataViews.of(data, self._indices(physics))
@@ -398,8 +401,8 @@ class LeggedManipulator(composer.Entity):
         # Each env's blocks are copied as they lie (a few times cheaper than a gather per env);
         # the batch is put in pamp's order once at the end.
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
-            robot._synced(env_physics)  # the recompute a binding read would trigger, before the views are read
-            views = robot._views(env_physics)
+            # The recompute a binding read would trigger, before the views are read.
+            views = robot._views(env_physics, robot._synced(env_physics))
             spans.check_same(views.spans, k)
             qpos[k] = views.qpos_block
             qvel[k] = views.qvel_block

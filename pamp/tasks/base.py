@@ -80,6 +80,65 @@ class ContactPairs:
         return [g1 * ngeom + g2 for g1, g2 in data.contact.geom.tolist()]
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ContactQuestions:
+    """Several :class:`ContactPairs` of one compiled model as one flat table, to answer them for many envs at once:
+    entry ``geom1 * ngeom + geom2`` holds bit ``i`` when that pair is one of question ``i``'s."""
+
+    table: np.ndarray  # (ngeom * ngeom,) uint8
+    ngeom: int
+    count: int  # questions
+
+    @classmethod
+    def of(cls, *questions: ContactPairs) -> "ContactQuestions":
+        """The table of ``questions`` (at most 8, all of one model); equal questions give the same object, so that the
+        envs of one model layout share one table and :meth:`answer_batch` one lookup."""
+        if not 1 <= len(questions) <= 8:
+            raise ValueError(f"ContactQuestions holds 1 to 8 questions (one bit each), got {len(questions)}")
+        ngeom = questions[0].ngeom
+        if any(question.ngeom != ngeom for question in questions):
+            raise ValueError(f"questions of models with {sorted({q.ngeom for q in questions})} geoms: one model only")
+        key = (ngeom, tuple(question.codes for question in questions))
+        interned = _CONTACT_QUESTIONS.get(key)
+        if interned is None:
+            table = np.zeros(ngeom * ngeom, dtype=np.uint8)
+            for bit, question in enumerate(questions):
+                table[list(question.codes)] |= np.uint8(1 << bit)
+            interned = _CONTACT_QUESTIONS.setdefault(key, cls(table, ngeom, len(questions)))
+        return interned
+
+    @staticmethod
+    def answer_batch(datas: Sequence[mujoco.MjData], questions: Sequence["ContactQuestions"]) -> np.ndarray:
+        """(N, count) bool: whether an active contact of ``datas[k]`` is one of the pairs of each of ``questions[k]``
+        (:meth:`ContactPairs.active_in` of each question, for N envs; their questions all count alike).
+
+        The contacts of envs sharing a table are looked up together; per env only its contact list is read.
+        """
+        count = questions[0].count
+        bits = np.zeros(len(datas), dtype=np.uint8)
+        groups: dict[int, tuple[ContactQuestions, list[int], list[int], list[np.ndarray]]] = {}
+        for k, (data, question) in enumerate(zip(datas, questions)):
+            ncon = data.ncon
+            if ncon:
+                group = groups.get(id(question))
+                if group is None:
+                    group = groups[id(question)] = (question, [], [], [])
+                group[1].append(k)
+                group[2].append(ncon)
+                group[3].append(data.contact.geom)
+        for question, rows, counts, geoms in groups.values():
+            pairs = np.concatenate(geoms)
+            flags = question.table[pairs[:, 0] * question.ngeom + pairs[:, 1]]
+            starts = np.zeros(len(counts), dtype=np.intp)
+            np.cumsum(counts[:-1], out=starts[1:])
+            bits[rows] = np.bitwise_or.reduceat(flags, starts)
+        return (bits[:, None] >> np.arange(count, dtype=np.uint8)) & 1 == 1
+
+
+#: The interned :class:`ContactQuestions`, by (ngeom, the questions' pair codes).
+_CONTACT_QUESTIONS: dict[tuple, ContactQuestions] = {}
+
+
 class BatchRow(abc.Mapping):
     """Row ``k`` of a name -> per-env list mapping, as a read-only name -> value mapping."""
 

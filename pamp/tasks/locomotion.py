@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
+import mujoco
 import numpy as np
 from dm_control import mjcf
 
@@ -20,7 +21,8 @@ from pamp.arenas import FLAT, TerrainArena, TerrainConfig, TerrainCurriculum
 from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, set_ground_collision, stack_rows
+from pamp.tasks.base import (SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, ContactQuestions, RobotTask,
+                             set_ground_collision, stack_rows)
 from pamp.tasks.commands import CommandConfig, LocomotionCommand, heading_yaw_rate, planar_speed, sample_command
 from pamp.tasks.geometry import quat_distance, wrap_angle, yaw_from_rotation
 from pamp.tasks.observation_layout import (HISTORY_COMPONENT_NAME, HISTORY_STEP_SIZE, LOCOMOTION_OBSERVATION,
@@ -545,25 +547,27 @@ class LocomotionTask(RobotTask):
 
     @staticmethod
     def _state_batch(
-        tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], commands: "_CommandBatch | None" = None
+        tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], commands: "_CommandBatch | None" = None,
+        control_timesteps: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` state batch)."""
+        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` state batch); ``control_timesteps``: (N,)
+        s, read from the tasks when not given."""
         robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
         headings = (commands or _CommandBatch.of(tasks)).heading
         yaw = yaw_from_rotation(robot.rotation)
-        ground = _ground_heights(tasks, robot.base_position[:, 0], robot.base_position[:, 1])
-        feet = robot.foot_position
-        feet_ground = _ground_heights(tasks, feet[:, :, 0], feet[:, :, 1])
-        contacts = np.array([task._ground_contacts(env_physics) for task, env_physics in zip(tasks, physics)],
-                            dtype=bool).reshape(len(tasks), 2)
+        # The ground under the trunk and under each foot in one query (height_at works point by point).
+        base, feet = robot.base_position, robot.foot_position
+        ground = _ground_heights(tasks, np.column_stack([base[:, 0], feet[:, :, 0]]),
+                                 np.column_stack([base[:, 1], feet[:, :, 1]]))
+        contacts = ground_contacts_batch(tasks, physics)
         return {
-            **robot_state_batch(tasks, robot),
+            **robot_state_batch(tasks, robot, control_timesteps),
             "yaw": yaw,
             "heading_error": wrap_angle(headings - yaw),
             # Batched tasks share one config (batched_after_step checks it).
             "yaw_rate_cmd": np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, headings, yaw)),
-            "base_height": robot.base_position[:, 2] - ground,
-            "foot_heights": feet[:, :, 2] - feet_ground,
+            "base_height": base[:, 2] - ground[:, 0],
+            "foot_heights": feet[:, :, 2] - ground[:, 1:],
             "trunk_ground_contact": contacts[:, 0],
             "leg_ground_contact": contacts[:, 1],
             "robot": robot,
@@ -593,7 +597,10 @@ class LocomotionTask(RobotTask):
         commands = commands or _CommandBatch.of(tasks)
         qpos = state["qpos"]
         limits = [task._soft_joint_limits() for task in tasks]
-        lower, upper = stack_rows([low for low, _ in limits]), stack_rows([high for _, high in limits])
+        if all(pair is limits[0] for pair in limits):  # the usual case: one shared pair, broadcast (same values)
+            lower, upper = limits[0]
+        else:
+            lower, upper = stack_rows([low for low, _ in limits]), stack_rows([high for _, high in limits])
         return {
             **tracking_terms(LocomotionTask._tracking_batch(state, commands), LocomotionTask._tracking_sharpness(tasks)),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
@@ -626,7 +633,7 @@ class LocomotionTask(RobotTask):
     @staticmethod
     def _advance_gait_clocks(
         tasks: Sequence["LocomotionTask"], foot_forces: np.ndarray, command_speed: np.ndarray, yaw_rate_cmd: np.ndarray,
-        foot_heights: np.ndarray,
+        foot_heights: np.ndarray, control_timesteps: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """One control step of every task's per-foot air-time clock, swing peak height and gait-clock phase, from
         (N, 4) net foot forces and foot heights above the ground and the (N,) commanded speeds and yaw rates.
@@ -636,10 +643,11 @@ class LocomotionTask(RobotTask):
         ``feet_swing_peak`` (the highest each touching-down foot was during its swing, m; 0 elsewhere) and
         ``scheduled_contact`` (the gait clock's desired contact per foot: all four down for a stand
         command, i.e. below :data:`rewards.STILL_COMMAND_SPEED` and :data:`rewards.STILL_YAW_RATE_COMMAND`;
-        all ones without a clock). Tasks batched together share one config.
+        all ones without a clock). Tasks batched together share one config; ``control_timesteps``: (N,) s, read from
+        the tasks when not given.
         """
         gait_clock = tasks[0]._config.gait_clock
-        dt = np.array([task.control_timestep for task in tasks])
+        dt = control_timesteps if control_timesteps is not None else np.array([task.control_timestep for task in tasks])
         if gait_clock is None:
             scheduled = np.ones((len(tasks), len(layout.FOOT_NAMES)))
         else:
@@ -679,11 +687,15 @@ class LocomotionTask(RobotTask):
         )
 
     def _soft_joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) soft joint limits (20,) rad; tasks whose limits are equal share one (read-only) pair."""
         if not hasattr(self, "_joint_limits"):
             ranges = np.array([self._robot._joint_range(j) for j in self._robot.joints])
             centre = ranges.mean(axis=1)
             half = 0.5 * (ranges[:, 1] - ranges[:, 0]) * self._config.soft_joint_limit
-            self._joint_limits = (centre - half, centre + half)
+            lower, upper = centre - half, centre + half
+            lower.flags.writeable = upper.flags.writeable = False
+            key = (lower.tobytes(), upper.tobytes())
+            self._joint_limits = _SOFT_JOINT_LIMITS.setdefault(key, (lower, upper))
         return self._joint_limits
 
     def _tracking_metrics(self, state: Mapping[str, np.ndarray]) -> dict[str, float]:
@@ -710,16 +722,22 @@ class LocomotionTask(RobotTask):
 
     def _ground_contacts(self, physics: mjcf.Physics) -> tuple[bool, bool]:
         """(the trunk touches the ground, a leg's hip, thigh or calf does), from one pass over the active contacts."""
-        model = physics.model.ptr
-        if getattr(self, "_contact_lookup_model", None) is not model:
+        trunk, leg = ground_contacts_batch([self], [physics])[0].tolist()
+        return trunk, leg
+
+    def _contact_questions(self, physics: mjcf.Physics, data: mujoco.MjData) -> ContactQuestions:
+        """The trunk-ground and leg-ground pair tables of ``physics``'s model (``data``: its MjData), built once per
+        compiled model: a recompile brings a new MjData."""
+        cached = self.__dict__.get("_contact_questions_cache")
+        if cached is None or cached[0] is not data:
+            ngeom = physics.model.ptr.ngeom
             ground = physics.bind(self._terrain.ground_geoms).element_id
-            self._trunk_ground_pairs = ContactPairs.between(
-                model.ngeom, physics.bind(self._robot.trunk_geoms).element_id, ground)
-            self._leg_ground_pairs = ContactPairs.between(
-                model.ngeom, physics.bind(self._robot.leg_geoms).element_id, ground)
-            self._contact_lookup_model = model
-        codes = ContactPairs.active_codes(physics.data.ptr, model.ngeom)
-        return self._trunk_ground_pairs.any_of(codes), self._leg_ground_pairs.any_of(codes)
+            questions = ContactQuestions.of(
+                ContactPairs.between(ngeom, physics.bind(self._robot.trunk_geoms).element_id, ground),
+                ContactPairs.between(ngeom, physics.bind(self._robot.leg_geoms).element_id, ground),
+            )
+            cached = self._contact_questions_cache = (data, questions)
+        return cached[1]
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
@@ -734,9 +752,10 @@ class LocomotionTask(RobotTask):
         robot: RobotStateBatch,
         state: Mapping[str, np.ndarray] | None = None,
         commands: "_CommandBatch | None" = None,
+        previous_actions: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """:meth:`policy_observation_parts` of several envs, stacked; the heading terms from ``state``
-        (:meth:`_state_batch` of the same step) if already computed."""
+        (:meth:`_state_batch` of the same step) and the previous actions (N, 19) if already computed."""
         commands = commands or _CommandBatch.of(tasks)
         if state is None:
             yaw = yaw_from_rotation(robot.rotation)
@@ -745,7 +764,7 @@ class LocomotionTask(RobotTask):
         else:
             heading_error, yaw_rate_cmd = state["heading_error"], state["yaw_rate_cmd"]
         return {
-            **proprioception_parts(tasks, robot),
+            **proprioception_parts(tasks, robot, previous_actions),
             "lin_vel_cmd": commands.lin_vel,
             "yaw_rate_cmd": yaw_rate_cmd[:, None],
             "heading_cmd": np.stack([np.sin(heading_error), np.cos(heading_error)], axis=-1),
@@ -786,29 +805,33 @@ class LocomotionTask(RobotTask):
             return None
         first = tasks[0]
         commands = _CommandBatch.of(tasks)  # before_step has run: the commands of this step
-        for task, speed in zip(tasks, commands.speed.tolist()):
-            dt = task.control_timestep
+        timesteps = [task.control_timestep for task in tasks]  # read once: composer's property checks the root entity
+        for task, speed, dt in zip(tasks, commands.speed.tolist(), timesteps):
             task._time += dt
             task._commanded_distance += speed * dt
-        state = cls._state_batch(tasks, physics, commands)
+        dt = np.array(timesteps)
+        state = cls._state_batch(tasks, physics, commands, control_timesteps=dt)
         state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"],
-                                              state["foot_heights"]))
+                                              state["foot_heights"], control_timesteps=dt))
         terminated = cls._termination_batch(tasks, state)
         action = stack_rows([task._last_action for task in tasks])
         previous_action = stack_rows([task._previous_action for task in tasks])
         terms = cls._reward_terms_batch(tasks, state, action, previous_action, terminated, commands)
         metrics = cls._tracking_metrics_batch(tasks, state, commands)
         cls._record_terms_batch(tasks, terms, metrics)
-        base_xy = state["robot"].base_position[:, :2]
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            task._terminated = bool(terminated[k])
-            task._previous_qvel = state["qvel"][k]
+        base_xy = state["robot"].base_position[:, :2].copy()  # each task keeps a row (a view) of this step's copy
+        qvel = state["qvel"]
+        for k, (task, env_physics, over) in enumerate(zip(tasks, physics, terminated.tolist())):
+            task._terminated = over
+            task._previous_qvel = qvel[k]
             task._steps_in_episode += 1
-            task._last_base_xy = base_xy[k].copy()
+            task._last_base_xy = base_xy[k]
             RobotTask.after_step(task, env_physics, task._random)
 
         robot = state["robot"]
-        parts = cls._policy_observation_parts_batch(tasks, robot, state=state, commands=commands)
+        # RobotTask.after_step (above) made this step's action every task's previous action.
+        parts = cls._policy_observation_parts_batch(tasks, robot, state=state, commands=commands,
+                                                    previous_actions=action)
         observations = {
             "observation": noisy_policy_observations(tasks, parts),
             "commands/lin_vel": commands.lin_vel,
@@ -829,6 +852,8 @@ class LocomotionTask(RobotTask):
                                    terminated, terminated.tolist())
 
 
+#: Interned soft joint limits (:meth:`LocomotionTask._soft_joint_limits`), by their bytes.
+_SOFT_JOINT_LIMITS: dict[tuple[bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}
 #: The keys of :meth:`LocomotionTask._state`.
 _STATE_KEYS = ("yaw", "heading_error", "yaw_rate_cmd", "base_lin_vel", "base_ang_vel", "projected_gravity",
                "base_height", "foot_heights", "trunk_ground_contact", "leg_ground_contact",
@@ -867,6 +892,13 @@ def height_scans(tasks: Sequence["LocomotionTask"], robot: RobotStateBatch, yaw:
     x = base[:, 0:1] + cos * forward - sin * left
     y = base[:, 1:2] + sin * forward + cos * left
     return base[:, 2:3] - _ground_heights(tasks, x, y)
+
+
+def ground_contacts_batch(tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray:
+    """(N, 2) bool: :meth:`LocomotionTask._ground_contacts` of every env (trunk-ground, leg-ground)."""
+    datas = [env_physics.data.ptr for env_physics in physics]
+    questions = [task._contact_questions(env_physics, data) for task, env_physics, data in zip(tasks, physics, datas)]
+    return ContactQuestions.answer_batch(datas, questions)
 
 
 def _ground_heights(tasks: Sequence["LocomotionTask"], x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -1003,7 +1035,8 @@ def shared_regularization_terms(
     """The non-tracking terms of both stages' rewards, (N,) each.
 
     ``state`` holds (N, ...) ``qpos``, ``qvel``, ``qacc``, ``torque``, ``actuated_qvel``,
-    ``projected_gravity`` and ``foot_forces``; ``lower``/``upper`` are the soft joint limits (N, 20).
+    ``projected_gravity`` and ``foot_forces``; ``lower``/``upper`` are the soft joint limits, (N, 20) or one (20,)
+    pair for all.
     """
     qpos = state["qpos"]
     return {
@@ -1021,12 +1054,15 @@ def shared_regularization_terms(
     }
 
 
-def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dict[str, np.ndarray]:
+def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch,
+                      control_timesteps: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The robot quantities both stages' rewards, metrics and terminations read, stacked over envs.
 
-    The joint accelerations difference the joint velocities with each task's ``_previous_qvel``.
+    The joint accelerations difference the joint velocities with each task's ``_previous_qvel`` over
+    ``control_timesteps`` ((N,) s, read from the tasks when not given).
     """
-    dt = np.array([task.control_timestep for task in tasks])[:, None]
+    dt = (control_timesteps if control_timesteps is not None
+          else np.array([task.control_timestep for task in tasks]))[:, None]
     previous_qvel = stack_rows([task._previous_qvel for task in tasks])
     return {
         "base_lin_vel": robot.velocimeter,
@@ -1043,14 +1079,17 @@ def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dic
     }
 
 
-def proprioception_parts(tasks: Sequence[RobotTask], robot: RobotStateBatch) -> dict[str, np.ndarray]:
-    """The robot-state components of the policy observation (both stages' layouts), stacked over envs."""
+def proprioception_parts(tasks: Sequence[RobotTask], robot: RobotStateBatch,
+                         previous_actions: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The robot-state components of the policy observation (both stages' layouts), stacked over envs
+    (``previous_actions``: the tasks' ``previous_action`` rows, (N, 19), where the caller has them stacked)."""
     return {
         "joint_pos": robot.qpos - layout.DEFAULT_JOINT_POS,
         "joint_vel": robot.qvel,
         "projected_gravity": -robot.rotation[:, 2, :],
         "base_ang_vel": robot.gyro,
-        "prev_action": stack_rows([task.previous_action for task in tasks]),
+        "prev_action": (previous_actions if previous_actions is not None
+                        else stack_rows([task.previous_action for task in tasks])),
     }
 
 
@@ -1070,12 +1109,14 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
         observation = layout_.assemble(parts)
     else:
         # Each env draws from its own random state, in the single-env order: heading, then the vector.
-        # One call per env: RandomState.uniform(size=1 + n) gives the numbers of uniform() then uniform(size=n).
+        # One call per env: uniform(-1, 1, size=1 + n) gives the numbers of uniform() then uniform(size=n).
         # The history (last in the layout) draws nothing, so the entries before it are noised as without it.
         noised = layout_.size - history.size
-        draws = np.empty((len(tasks), 1 + noised))
+        samples = np.empty((len(tasks), 1 + noised))
         for k, task in enumerate(tasks):
-            draws[k] = task._random.uniform(-1.0, 1.0, size=1 + noised)
+            samples[k] = task._random.random_sample(1 + noised)
+        # uniform(-1, 1, size) is -1 + 2 * random_sample(size) in numpy's C code, bit for bit; at half the call cost.
+        draws = -1.0 + 2.0 * samples
         heading_draws, vector_draws = draws[:, 0], draws[:, 1:]
         # The heading command is noised as an angle, before its sine/cosine encoding.
         heading = parts["heading_cmd"]
