@@ -448,14 +448,19 @@ def test_contact_pairs_find_a_pair_in_either_order_and_nothing_else():
 
 def test_contact_questions_answer_each_env_as_its_contact_pairs_do():
     """ContactQuestions.answer_batch gives, per env and question, ContactPairs.active_in, for envs with and without
-    contacts and with a second model whose table differs; equal questions share one table."""
+    contacts, a second table of the same model and envs of another model (other geom count) in one batch; equal
+    questions, built apart, share one table."""
     model = mujoco.MjModel.from_xml_string(_TWO_FREE_BOXES)
     ids = {name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in ("floor", "a", "b")}
     pairs = [ContactPairs.between(model.ngeom, [ids["a"]], [ids["floor"]]),
              ContactPairs.between(model.ngeom, [ids["b"]], [ids["floor"]]),
              ContactPairs.between(model.ngeom, [ids["a"], ids["b"]], [ids["floor"]])]
     questions = ContactQuestions.of(*pairs)
-    assert ContactQuestions.of(*pairs) is questions
+    rebuilt = [ContactPairs.between(model.ngeom, [ids["a"]], [ids["floor"]]),
+               ContactPairs.between(model.ngeom, [ids["b"]], [ids["floor"]]),
+               ContactPairs.between(model.ngeom, [ids["b"], ids["a"]], [ids["floor"]])]
+    assert ContactQuestions.of(*rebuilt) is questions  # interned by value: each task builds its own pairs
+    assert not questions.table.flags.writeable
     swapped = ContactQuestions.of(pairs[1], pairs[0], pairs[2])  # another table: its first two bits trade places
     datas = []
     for a_down, b_down in [(True, False), (False, False), (False, True), (True, True), (True, False)]:
@@ -464,16 +469,28 @@ def test_contact_questions_answer_each_env_as_its_contact_pairs_do():
         data.qpos[9] = 0.1 if b_down else 0.5
         mujoco.mj_forward(model, data)
         datas.append(data)
-    per_env = [questions, questions, swapped, questions, swapped]
+    # Another model: a collision-free post first (4 geoms, ids shifted by one), box "a" resting on the floor.
+    post = '<geom name="post" type="sphere" size="0.05" pos="1 1 1" contype="0" conaffinity="0"/>'
+    other = mujoco.MjModel.from_xml_string(_TWO_BOXES.replace("<worldbody>", "<worldbody>" + post))
+    assert other.ngeom != model.ngeom
+    other_ids = {name: mujoco.mj_name2id(other, mujoco.mjtObj.mjOBJ_GEOM, name) for name in ("floor", "a", "b")}
+    other_pairs = [ContactPairs.between(other.ngeom, [other_ids["b"]], [other_ids["floor"]]),
+                   ContactPairs.between(other.ngeom, [other_ids["a"]], [other_ids["floor"]]),
+                   ContactPairs.between(other.ngeom, [other_ids["a"]], [other_ids["b"]])]
+    other_data = mujoco.MjData(other)
+    mujoco.mj_forward(other, other_data)
+    datas.insert(3, other_data)
+    per_env = [questions, questions, swapped, ContactQuestions.of(*other_pairs), questions, swapped]
+    orders = [pairs, pairs, [pairs[1], pairs[0], pairs[2]], other_pairs, pairs, [pairs[1], pairs[0], pairs[2]]]
     answers = ContactQuestions.answer_batch(datas, per_env)
-    assert answers.shape == (5, 3) and answers.dtype == bool
-    expected = []
-    for data, table in zip(datas, per_env):
-        order = pairs if table is questions else [pairs[1], pairs[0], pairs[2]]
-        expected.append([question.active_in(data) for question in order])
+    assert answers.shape == (6, 3) and answers.dtype == bool
+    expected = [[question.active_in(data) for question in order] for data, order in zip(datas, orders)]
+    assert expected[3] == [False, True, False]
     assert answers.tolist() == expected
     assert {data.ncon > 0 for data in datas} == {True, False}  # both kinds of env are in the batch
     assert expected[2] == [True, False, True] and expected[1] == [False, False, False]
+    with pytest.raises(ValueError, match="one kind only"):
+        ContactQuestions.answer_batch(datas[:1] * 2, [questions, ContactQuestions.of(pairs[0])])
     with pytest.raises(ValueError, match="1 to 8 questions"):
         ContactQuestions.of(*(pairs * 3))
     with pytest.raises(ValueError, match="one model only"):

@@ -292,7 +292,7 @@ class TerrainCurriculum:
 
     def level(self, env_id: int) -> int:
         """Current level of one env (without :attr:`levels`' copy of every env's)."""
-        if type(env_id) is not int or not 0 <= env_id < len(self._levels):  # a plain int in range: checked
+        if type(env_id) is not int or not 0 <= env_id < len(self._levels):  # a plain int in range needs no more
             self._check_env_id(env_id)
         return int(self._levels[env_id])
 

@@ -698,7 +698,8 @@ class BatchedComposerEnv(EnvBase):
                 self._step_through_reset(k)
             else:
                 stepping.append(k)
-        # Decided once per step: resets (above) are the only place an env's batchability changes.
+        # Decided once per step: nothing within a step changes an env's batchability (resets, above, and
+        # add_extra_hook, between steps, do).
         task_class = self._batch_class([envs[k] for k in stepping]) if stepping else None
         if stepping and not self._begin_batched(task_class, stepping, actions):
             for k in stepping:

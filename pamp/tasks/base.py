@@ -104,13 +104,16 @@ class ContactQuestions:
             table = np.zeros(ngeom * ngeom, dtype=np.uint8)
             for bit, question in enumerate(questions):
                 table[list(question.codes)] |= np.uint8(1 << bit)
+            table.flags.writeable = False  # shared by every env of the layout
             interned = _CONTACT_QUESTIONS.setdefault(key, cls(table, ngeom, len(questions)))
         return interned
 
     @staticmethod
     def answer_batch(datas: Sequence[mujoco.MjData], questions: Sequence["ContactQuestions"]) -> np.ndarray:
         """(N, count) bool: whether an active contact of ``datas[k]`` is one of the pairs of each of ``questions[k]``
-        (:meth:`ContactPairs.active_in` of each question, for N envs; their questions all count alike).
+        (:meth:`ContactPairs.active_in` of each question, for N envs; each ``questions[k]`` of ``datas[k]``'s model,
+        all with the same number of questions, else ValueError). A contact without two geoms (a flex's, geom id -1)
+        is a pair of no question, as for :class:`ContactPairs`.
 
         The contacts of envs sharing a table are looked up together; per env only its contact list is read.
         """
@@ -127,8 +130,11 @@ class ContactQuestions:
                 group[2].append(ncon)
                 group[3].append(data.contact.geom)
         for question, rows, counts, geoms in groups.values():
+            if question.count != count:
+                raise ValueError(f"questions of {question.count} and {count} questions in one batch: one kind only")
             pairs = np.concatenate(geoms)
-            flags = question.table[pairs[:, 0] * question.ngeom + pairs[:, 1]]
+            codes = pairs[:, 0] * question.ngeom + pairs[:, 1]
+            flags = np.where((pairs >= 0).all(axis=1), question.table[np.maximum(codes, 0)], 0)
             starts = np.zeros(len(counts), dtype=np.intp)
             np.cumsum(counts[:-1], out=starts[1:])
             bits[rows] = np.bitwise_or.reduceat(flags, starts)

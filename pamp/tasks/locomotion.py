@@ -721,7 +721,7 @@ class LocomotionTask(RobotTask):
         return too_low | tilted | np.asarray(state["trunk_ground_contact"], dtype=bool)
 
     def _ground_contacts(self, physics: mjcf.Physics) -> tuple[bool, bool]:
-        """(the trunk touches the ground, a leg's hip, thigh or calf does), from one pass over the active contacts."""
+        """(the trunk touches the ground, a leg's hip, thigh or calf does): :func:`ground_contacts_batch` of this env."""
         trunk, leg = ground_contacts_batch([self], [physics])[0].tolist()
         return trunk, leg
 
@@ -1108,14 +1108,14 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
     if not first._config.observation_noise:
         observation = layout_.assemble(parts)
     else:
-        # Each env draws from its own random state, in the single-env order: heading, then the vector.
-        # One call per env: uniform(-1, 1, size=1 + n) gives the numbers of uniform() then uniform(size=n).
+        # Each env draws from its own random state, in the single-env order: heading, then the vector, as
+        # uniform(-1, 1) then uniform(-1, 1, size=n) would, in one call per env: numpy's uniform(-1, 1, size) is
+        # -1 + 2 * random_sample(size), bit for bit, and random_sample costs half the call.
         # The history (last in the layout) draws nothing, so the entries before it are noised as without it.
         noised = layout_.size - history.size
         samples = np.empty((len(tasks), 1 + noised))
         for k, task in enumerate(tasks):
             samples[k] = task._random.random_sample(1 + noised)
-        # uniform(-1, 1, size) is -1 + 2 * random_sample(size) in numpy's C code, bit for bit; at half the call cost.
         draws = -1.0 + 2.0 * samples
         heading_draws, vector_draws = draws[:, 0], draws[:, 1:]
         # The heading command is noised as an angle, before its sine/cosine encoding.
