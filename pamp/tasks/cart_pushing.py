@@ -83,6 +83,7 @@ from pamp.tasks.locomotion import (
     TerminationConfig,
     TrackingBatch,
     ProprioHistory,
+    control_timesteps_of,
     noisy_policy_observations,
     pose_terminations,
     proprioception_parts,
@@ -1141,7 +1142,7 @@ class CartPushingTask(RobotTask):
         commands = [task._command for task in tasks]
         heading = np.array([c.heading for c in commands], dtype=np.float64)
         yaw_rate = np.array([c.yaw_rate for c in commands], dtype=np.float64)
-        dt = np.array([task.control_timestep for task in tasks])
+        dt = control_timesteps_of(tasks)
         max_lag = np.array([task._config.commands.max_heading_lag for task in tasks])
         lag = wrap_angle(heading + yaw_rate * dt - cart_yaw)
         for command, value in zip(commands, wrap_angle(cart_yaw + np.clip(lag, -max_lag, max_lag)).tolist()):

@@ -647,7 +647,7 @@ class LocomotionTask(RobotTask):
         the tasks when not given.
         """
         gait_clock = tasks[0]._config.gait_clock
-        dt = control_timesteps if control_timesteps is not None else np.array([task.control_timestep for task in tasks])
+        dt = control_timesteps_of(tasks, control_timesteps)
         if gait_clock is None:
             scheduled = np.ones((len(tasks), len(layout.FOOT_NAMES)))
         else:
@@ -1054,6 +1054,11 @@ def shared_regularization_terms(
     }
 
 
+def control_timesteps_of(tasks: Sequence[RobotTask], given: np.ndarray | None = None) -> np.ndarray:
+    """(N,) s: ``given`` (a step's batch has read them once already), else each task's ``control_timestep``."""
+    return given if given is not None else np.array([task.control_timestep for task in tasks])
+
+
 def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch,
                       control_timesteps: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The robot quantities both stages' rewards, metrics and terminations read, stacked over envs.
@@ -1061,8 +1066,7 @@ def robot_state_batch(tasks: Sequence[RobotTask], robot: RobotStateBatch,
     The joint accelerations difference the joint velocities with each task's ``_previous_qvel`` over
     ``control_timesteps`` ((N,) s, read from the tasks when not given).
     """
-    dt = (control_timesteps if control_timesteps is not None
-          else np.array([task.control_timestep for task in tasks]))[:, None]
+    dt = control_timesteps_of(tasks, control_timesteps)[:, None]
     previous_qvel = stack_rows([task._previous_qvel for task in tasks])
     return {
         "base_lin_vel": robot.velocimeter,
