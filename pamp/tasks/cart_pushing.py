@@ -76,7 +76,8 @@ from pamp.robots import LeggedManipulator, layout
 from pamp.robots.legged_manipulator import RobotStateBatch
 from pamp.tasks import rewards
 from pamp.tasks.validation import check_interval
-from pamp.tasks.base import SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, RobotTask, make_floor, stack_rows
+from pamp.tasks.base import (SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, ContactQuestions, RobotTask, make_floor,
+                             stack_rows)
 from pamp.tasks.geometry import quat_conjugate, quat_from_euler, quat_multiply, wrap_angle, yaw_from_rotation
 from pamp.tasks.locomotion import (
     TRACKING_METRICS,
@@ -848,9 +849,9 @@ class CartPushingTask(RobotTask):
             "foot_linvel": np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
             "finger_qadr": np.array(bind(self._finger_joints).qposadr),
         }
-        # A pair lookup over all geoms: cheaper than np.isin on every step.
-        self._ids["trunk_ground_pairs"] = ContactPairs.between(
-            physics.model.ngeom, self._ids["trunk"], self._ids["ground"])
+        # A pair table over all geoms, looked up for all envs' contacts at once (as stage 1's ground contacts).
+        self._ids["trunk_ground_questions"] = ContactQuestions.of(ContactPairs.between(
+            physics.model.ngeom, self._ids["trunk"], self._ids["ground"]))
         ranges = np.array(bind(self._robot.joints).range)
         centre = ranges.mean(axis=1)
         half = 0.5 * (ranges[:, 1] - ranges[:, 0]) * self._config.soft_joint_limit
@@ -1329,9 +1330,11 @@ class CartPushingTask(RobotTask):
         grasp_lost = np.array([task._contact_loss_time for task in tasks]) > cfg.max_contact_loss_time
         height_error = np.abs(state["handle_height"] - first._cart.nominal_handle_height)
         tipped = (height_error > cfg.max_handle_height_deviation) | (state["cart_tilt"] > cfg.max_cart_tilt)
+        trunk_on_ground = ContactQuestions.answer_batch(
+            [env_physics.data.ptr for env_physics in physics], [task._ids["trunk_ground_questions"] for task in tasks])[:, 0]
         reasons: list[str | None] = []
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            if fallen[k] or task._trunk_touches_ground(env_physics):
+        for k in range(len(tasks)):
+            if fallen[k] or trunk_on_ground[k]:
                 reasons.append("robot_fall")
             elif grasp_lost[k]:
                 reasons.append("grasp_lost")
@@ -1340,9 +1343,6 @@ class CartPushingTask(RobotTask):
             else:
                 reasons.append(None)
         return reasons
-
-    def _trunk_touches_ground(self, physics: mjcf.Physics) -> bool:
-        return self._ids["trunk_ground_pairs"].active_in(physics.data.ptr)
 
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
