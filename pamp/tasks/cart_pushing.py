@@ -1330,8 +1330,9 @@ class CartPushingTask(RobotTask):
         grasp_lost = np.array([task._contact_loss_time for task in tasks]) > cfg.max_contact_loss_time
         height_error = np.abs(state["handle_height"] - first._cart.nominal_handle_height)
         tipped = (height_error > cfg.max_handle_height_deviation) | (state["cart_tilt"] > cfg.max_cart_tilt)
-        trunk_on_ground = ContactQuestions.answer_batch(
-            [env_physics.data.ptr for env_physics in physics], [task._ids["trunk_ground_questions"] for task in tasks])[:, 0]
+        datas = [env_physics.data.ptr for env_physics in physics]
+        questions = [task._ids["trunk_ground_questions"] for task in tasks]
+        trunk_on_ground = ContactQuestions.answer_batch(datas, questions)[:, 0]
         reasons: list[str | None] = []
         for k in range(len(tasks)):
             if fallen[k] or trunk_on_ground[k]:
