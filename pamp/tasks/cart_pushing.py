@@ -61,9 +61,10 @@ lowest randomized friction (0.2) and the arm pushes along its approach axis by f
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, ClassVar, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -512,6 +513,116 @@ class _Stance:
     leg_qpos: np.ndarray  # (12,)
 
 
+@dataclass(frozen=True, eq=False)
+class _CartIndices:
+    """Where the cart step's quantities lie in one model layout's arrays.
+
+    One shared instance per distinct layout (:meth:`interned`), so that a batched read checks with ``is`` that
+    every env's arrays line up with the first env's.
+    """
+
+    cart_frame: int  # site ids
+    handle_site: int
+    ee_site: int
+    base: int  # the trunk's body id
+    handle: int  # the handle bar's geom id
+    fingers: tuple[int, ...]  # the carriages' collision geom ids
+    cart_linvel: np.ndarray  # (3,) sensordata entries
+    cart_angvel: np.ndarray  # (3,)
+    foot_linvel: np.ndarray  # (4, 3) sensordata entries, FL, FR, RL, RR
+
+    _interned: ClassVar[dict[tuple, "_CartIndices"]] = {}
+
+    @classmethod
+    def interned(cls, **ids: Any) -> "_CartIndices":
+        """The shared instance for these ids (integers or integer arrays)."""
+        key = tuple((name, np.asarray(value).tobytes(), np.shape(value)) for name, value in sorted(ids.items()))
+        shared = cls._interned.get(key)
+        if shared is None:
+            arrays = {name: np.array(value, dtype=np.intp) for name, value in ids.items()
+                      if name in ("cart_linvel", "cart_angvel", "foot_linvel")}
+            for array in arrays.values():
+                array.setflags(write=False)
+            shared = cls._interned.setdefault(key, cls(**{**ids, **arrays, "fingers": tuple(ids["fingers"])}))
+        return shared
+
+
+@dataclass(frozen=True, eq=False)
+class _CartViews:
+    """One ``MjData``'s arrays that the cart step copies whole (numpy views, current while the ``MjData`` lives)."""
+
+    data: Any  # the ``mujoco.MjData`` viewed
+    model: Any  # its ``mujoco.MjModel``
+    indices: _CartIndices
+    site_xpos: np.ndarray  # (nsite, 3)
+    site_xmat: np.ndarray  # (nsite, 9)
+    sensordata: np.ndarray
+    base_xquat: np.ndarray  # (4,) view of the trunk's row of xquat
+
+    @classmethod
+    def of(cls, model, data, indices: _CartIndices) -> "_CartViews":
+        """The views of ``data`` (of ``model``, where ``indices`` hold)."""
+        return cls(data=data, model=model, indices=indices, site_xpos=data.site_xpos, site_xmat=data.site_xmat,
+                   sensordata=data.sensordata, base_xquat=data.xquat[indices.base])
+
+
+@dataclass(frozen=True)
+class _CartReads:
+    """What the cart step reads of N envs: each env's site poses, sensors and trunk orientation, copied once, and
+    the robots' state (:meth:`LeggedManipulator.read_batch`, on first use).
+
+    Copying the whole (small) arrays as they lie costs less per env than gathering the few rows used;
+    the columns are then selected for the whole batch.
+    """
+
+    tasks: Sequence["CartPushingTask"]
+    physics: Sequence[mjcf.Physics]
+    indices: _CartIndices
+    views: list[_CartViews]  # per env
+    site_xpos: np.ndarray  # (N, nsite, 3)
+    site_xmat: np.ndarray  # (N, nsite, 9)
+    sensordata: np.ndarray  # (N, nsensordata)
+    base_xquat: np.ndarray  # (N, 4)
+
+    @classmethod
+    def read(cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], *,
+             sync: bool = True) -> "_CartReads":
+        """The arrays of every env; ``sync``: after the recompute a binding read would trigger (``mjcf.Physics``
+        semantics), else as they are (the caller has just computed the poses)."""
+        count = len(tasks)
+        views = [task._cart_views(env_physics, sync=sync) for task, env_physics in zip(tasks, physics)]
+        first = views[0]
+        indices = first.indices
+        site_xpos = np.empty((count, *first.site_xpos.shape))
+        site_xmat = np.empty((count, *first.site_xmat.shape))
+        sensordata, base_xquat = np.empty((count, first.sensordata.size)), np.empty((count, 4))
+        for k, env_views in enumerate(views):
+            if env_views.indices is not indices:
+                raise ValueError(f"env {k}'s model lays out the cart, the gripper or the sensors unlike env 0's "
+                                 f"({env_views.indices} against {indices}): one cart model per batch")
+            site_xpos[k] = env_views.site_xpos
+            site_xmat[k] = env_views.site_xmat
+            sensordata[k] = env_views.sensordata
+            base_xquat[k] = env_views.base_xquat
+        return cls(tasks=tasks, physics=physics, indices=indices, views=views, site_xpos=site_xpos,
+                   site_xmat=site_xmat, sensordata=sensordata, base_xquat=base_xquat)
+
+    def site(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Position (N, 3) and row-major rotation (N, 9) of the site ``indices.<name>`` in every env."""
+        site = getattr(self.indices, name)
+        return self.site_xpos[:, site], self.site_xmat[:, site]
+
+    @functools.cached_property
+    def robot(self) -> RobotStateBatch:
+        """The robots' state in every env."""
+        return LeggedManipulator.read_batch([task._robot for task in self.tasks], self.physics)
+
+    @functools.cached_property
+    def cart(self) -> "_CartKinematics":
+        """The cart's planar state in every env."""
+        return _CartKinematics.of(self)
+
+
 @dataclass(frozen=True)
 class _CartKinematics:
     """The cart's planar state (world frame) and its height/tilt in N physics states, (N,) each."""
@@ -527,18 +638,16 @@ class _CartKinematics:
 
     @classmethod
     def read(cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]) -> "_CartKinematics":
-        """The cart state of every env, read from the raw MuJoCo arrays."""
-        count = len(tasks)
-        position, xmat = np.empty((count, 3)), np.empty((count, 9))
-        linear, yaw_rate, handle_height = np.empty((count, 3)), np.empty(count), np.empty(count)
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            task._cache_ids(env_physics)  # observables may run before the first episode
-            ids, data = task._ids, env_physics.data.ptr
-            position[k] = data.site_xpos[ids["cart_frame"]]
-            xmat[k] = data.site_xmat[ids["cart_frame"]]  # row-major 3x3: xmat[3 * i + j] = R[i, j]
-            linear[k] = data.sensordata[ids["cart_linvel"]]
-            yaw_rate[k] = data.sensordata[ids["cart_angvel"]][2]
-            handle_height[k] = data.site_xpos[ids["handle_site"], 2]
+        """The cart state of every env, read from the raw MuJoCo arrays (as they are: no recompute)."""
+        return _CartReads.read(tasks, physics, sync=False).cart
+
+    @classmethod
+    def of(cls, reads: _CartReads) -> "_CartKinematics":
+        """The cart state in ``reads``."""
+        indices = reads.indices
+        position, xmat = reads.site("cart_frame")  # xmat row-major 3x3: xmat[3 * i + j] = R[i, j]
+        linear = reads.sensordata[:, indices.cart_linvel]
+        yaw_rate = reads.sensordata[:, indices.cart_angvel[2]]
         yaw = np.arctan2(xmat[:, 3], xmat[:, 0])
         cos, sin = np.cos(yaw), np.sin(yaw)
         return cls(
@@ -551,7 +660,7 @@ class _CartKinematics:
             skid=(linear[:, 0] * -sin + linear[:, 1] * cos) + yaw_rate * REAR_AXLE_X,
             yaw_rate=yaw_rate,
             tilt=np.arccos(np.clip(xmat[:, 8], -1.0, 1.0)),
-            handle_height=handle_height,
+            handle_height=reads.site_xpos[:, indices.handle_site, 2],
         )
 
 
@@ -650,6 +759,7 @@ class CartPushingTask(RobotTask):
         self._random = np.random.RandomState(0)
         self._stance: _Stance | None = None
         self._ids: dict[str, Any] | None = None
+        self._cart_indices: _CartIndices | None = None
         # Placeholders until the first episode (composer evaluates observables at compile time).
         self._command = CartCommand(speed=0.0, yaw_rate=0.0, heading=0.0)
         self._ee_target = (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
@@ -847,8 +957,12 @@ class CartPushingTask(RobotTask):
             "cart_linvel": _sensor_slice(physics, self._cart.sensors["linear_velocity"]),
             "cart_angvel": _sensor_slice(physics, self._cart.sensors["angular_velocity"]),
             "foot_linvel": np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
-            "finger_qadr": np.array(bind(self._finger_joints).qposadr),
         }
+        ids = self._ids
+        self._cart_indices = _CartIndices.interned(
+            cart_frame=ids["cart_frame"], handle_site=ids["handle_site"], ee_site=ids["ee_site"], base=ids["base"],
+            handle=ids["handle"], fingers=ids["fingers"].tolist(), cart_linvel=np.r_[ids["cart_linvel"]],
+            cart_angvel=np.r_[ids["cart_angvel"]], foot_linvel=ids["foot_linvel"])
         # A pair table over all geoms, looked up for all envs' contacts at once (as stage 1's ground contacts).
         self._ids["trunk_ground_questions"] = ContactQuestions.of(ContactPairs.between(
             physics.model.ngeom, self._ids["trunk"], self._ids["ground"]))
@@ -859,6 +973,20 @@ class CartPushingTask(RobotTask):
         self._nominal_robot_mass = np.array(bind(self._robot_bodies).mass)
         self._nominal_robot_inertia = np.array(bind(self._robot_bodies).inertia)
         self._nominal_friction = np.array(bind(self._friction_geoms).friction[:, 0])
+
+    def _cart_views(self, physics: mjcf.Physics, *, sync: bool) -> _CartViews:
+        """Views of ``physics.data``'s arrays that :class:`_CartReads` copies, cached while the ``MjData`` lives
+        (``sync``: after the recompute a binding read would trigger).
+
+        An ``MjData`` never reallocates its arrays, and a recompile (a new model) brings a new ``MjData``.
+        """
+        self._cache_ids(physics)  # observables may run before the first episode
+        data = LeggedManipulator._synced(physics) if sync else physics.data.ptr
+        views = self.__dict__.get("_data_views")
+        if views is None or views.data is not data:
+            views = _CartViews.of(physics.model.ptr, data, self._cart_indices)
+            self._data_views = views
+        return views
 
     def _restore_nominal_robot(self, physics: mjcf.Physics) -> None:
         """The compiled robot masses and foot/floor friction (what an override may have changed)."""
@@ -991,24 +1119,15 @@ class CartPushingTask(RobotTask):
         ``kinematics_current``: the caller has just computed the poses (``mj_kinematics``), so the
         recompute that a dirty physics would otherwise get first is skipped.
         """
-        position, quat = self._grasp_targets_world_batch([self], [physics], kinematics_current=kinematics_current)
+        position, quat = self._grasp_targets_world_batch(_CartReads.read([self], [physics], sync=not kinematics_current))
         return position[0], quat[0]
 
     @staticmethod
-    def _grasp_targets_world_batch(
-        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], *, kinematics_current: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_grasp_target_world` of several envs: (N, 3) positions, (N, 4) quaternions."""
-        count = len(tasks)
-        position, xmat, quat = np.empty((count, 3)), np.empty((count, 9)), np.empty((count, 4))
-        handle_quat = np.empty(4)
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            task._cache_ids(env_physics)
-            # Else the recompute a binding read of the site pose would trigger (mjcf.Physics semantics).
-            data = env_physics.data.ptr if kinematics_current else LeggedManipulator._synced(env_physics)
-            site = task._ids["handle_site"]
-            position[k] = data.site_xpos[site]
-            xmat[k] = data.site_xmat[site]
+    def _grasp_targets_world_batch(reads: _CartReads) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_grasp_target_world` of the envs in ``reads``: (N, 3) positions, (N, 4) quaternions."""
+        position, xmat = reads.site("handle_site")
+        quat, handle_quat = np.empty((len(position), 4)), np.empty(4)
+        for k in range(len(position)):
             # MuJoCo's quaternion routines: a numpy product costs more than the rest of the step's geometry.
             mujoco.mju_mat2Quat(handle_quat, xmat[k])
             mujoco.mju_mulQuat(quat[k], handle_quat, GRASP_QUAT)
@@ -1019,29 +1138,24 @@ class CartPushingTask(RobotTask):
     ) -> tuple[np.ndarray, np.ndarray]:
         """The EE command: the grasp pose on the handle in the trunk frame (``kinematics_current``: as
         for :meth:`_grasp_target_world`)."""
-        position, quat = self._grasp_targets_in_base_batch([self], [physics], kinematics_current=kinematics_current)
+        reads = _CartReads.read([self], [physics], sync=not kinematics_current)
+        position, quat = self._grasp_targets_in_base_batch(reads)
         return position[0], quat[0]
 
     @classmethod
-    def _grasp_targets_in_base_batch(
-        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], *, kinematics_current: bool = False
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_grasp_target_in_base` of several envs: (N, 3) positions, (N, 4) quaternions."""
-        position, quat = cls._grasp_targets_world_batch(tasks, physics, kinematics_current=kinematics_current)
-        count = len(tasks)
-        base_position, base_xmat, relative_quat = np.empty((count, 3)), np.empty((count, 9)), np.empty((count, 4))
-        inverse = np.empty(4)
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            data, base = env_physics.data.ptr, task._ids["base"]  # synced by the world-frame read
-            base_position[k] = data.xpos[base]
-            base_xmat[k] = data.xmat[base]
-            mujoco.mju_negQuat(inverse, data.xquat[base])
+    def _grasp_targets_in_base_batch(cls, reads: _CartReads) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_grasp_target_in_base` of the envs in ``reads``: (N, 3) positions, (N, 4) quaternions."""
+        position, quat = cls._grasp_targets_world_batch(reads)
+        count = len(position)
+        relative_quat, inverse = np.empty((count, 4)), np.empty(4)
+        for k in range(count):
+            mujoco.mju_negQuat(inverse, reads.base_xquat[k])
             mujoco.mju_mulQuat(relative_quat[k], inverse, quat[k])
         # One sign convention, like MuJoCo's framequat sensor output.
         relative_quat = np.where(relative_quat[:, :1] < 0, -relative_quat, relative_quat)
         # R^T (p - p_base) as an elementwise product and sum: the same bits for a row whatever N.
-        rotation = base_xmat.reshape(count, 3, 3)
-        return np.sum(rotation * (position - base_position)[:, :, None], axis=1), relative_quat
+        robot = reads.robot
+        return np.sum(robot.rotation * (position - robot.base_position)[:, :, None], axis=1), relative_quat
 
     def _solve_arm_ik(self, physics: mjcf.Physics, target_pos: np.ndarray, target_quat: np.ndarray) -> np.ndarray:
         """Damped Gauss-Newton on MuJoCo's site Jacobian: the arm joints that put the tip site on the target."""
@@ -1109,9 +1223,11 @@ class CartPushingTask(RobotTask):
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         """Reward terms, metrics and terminations of this control step, then the next command."""
         self._steps += 1
-        self._advance_heading_targets([self], _CartKinematics.read([self], [physics]).yaw)
-        self._ee_target = self._grasp_target_in_base(physics)
-        state = self._state(physics)
+        reads = _CartReads.read([self], [physics])
+        self._advance_heading_targets([self], reads.cart.yaw)
+        position, quat = self._grasp_targets_in_base_batch(reads)
+        self._ee_target = (position[0], quat[0])
+        state = self._state(physics, reads)
         self._update_grasp_timer(state["grasped"])
         self._set_termination(self._termination_reason(physics, state))
         self._terms = self._reward_terms(state, action=self._last_action, previous_action=self._previous_action)
@@ -1164,25 +1280,23 @@ class CartPushingTask(RobotTask):
     # -- state, rewards, metrics ----------------------------------------------------------------------
     # As in stage 1, every per-step quantity is computed by a ``*_batch`` function over N envs and
     # the single-env methods call it with N = 1, so the per-env and batched steps agree bit for bit.
-    def _state(self, physics: mjcf.Physics) -> dict[str, Any]:
-        """The quantities the reward, the metrics and the terminations read."""
-        batch = self._state_batch([self], [physics])
+    def _state(self, physics: mjcf.Physics, reads: _CartReads | None = None) -> dict[str, Any]:
+        """The quantities the reward, the metrics and the terminations read (``reads``: this physics', if read)."""
+        batch = self._state_batch([self], [physics], reads)
         return {name: batch[name][0].item() if batch[name].ndim == 1 else batch[name][0] for name in _STATE_KEYS}
 
     @staticmethod
     def _state_batch(
         tasks: Sequence["CartPushingTask"],
         physics: Sequence[mjcf.Physics],
-        cart: _CartKinematics | None = None,
+        reads: _CartReads | None = None,
         commands: _CartCommandBatch | None = None,
     ) -> dict[str, Any]:
-        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` and ``"cart"`` states)."""
-        robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
-        cart = cart if cart is not None else _CartKinematics.read(tasks, physics)
+        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"``, ``"cart"`` and ``"reads"`` states)."""
+        reads = reads if reads is not None else _CartReads.read(tasks, physics)
+        robot, cart = reads.robot, reads.cart
         heading = commands.heading if commands is not None else np.array([task._command.heading for task in tasks])
-        foot_velocity = stack_rows([
-            env_physics.data.ptr.sensordata[task._ids["foot_linvel"]] for task, env_physics in zip(tasks, physics)
-        ])
+        foot_velocity = reads.sensordata[:, reads.indices.foot_linvel]  # (N, 4, 3)
         return {
             **robot_state_batch(tasks, robot),
             "cart_velocity": np.stack([cart.speed, cart.skid], axis=-1),
@@ -1190,11 +1304,12 @@ class CartPushingTask(RobotTask):
             "heading_error": wrap_angle(heading - cart.yaw),
             "handle_height": cart.handle_height,
             "cart_tilt": cart.tilt,
-            "grasped": CartPushingTask._holds_handle_batch(tasks, physics),
+            "grasped": CartPushingTask._holds_handle_batch(reads),
             "base_height": robot.base_position[:, 2],  # flat floor at z = 0
             "foot_speeds": np.linalg.norm(foot_velocity[..., :2], axis=-1),
             "robot": robot,
             "cart": cart,
+            "reads": reads,
         }
 
     def _jaw_handle_distance(self, physics: mjcf.Physics, max_distance: float) -> float:
@@ -1203,37 +1318,22 @@ class CartPushingTask(RobotTask):
         fingers = self._ids["fingers"]
         return min(mujoco.mj_geomDistance(model, data, int(g), handle, max_distance, None) for g in fingers)
 
-    def _jaw_touches_handle(self, physics: mjcf.Physics) -> bool:
-        """Whether a finger collision geom is within :data:`GRASP_CONTACT_DISTANCE` of the handle bar."""
-        model, data, handle = physics.model.ptr, physics.data.ptr, self._ids["handle"]
-        return any(
-            mujoco.mj_geomDistance(model, data, int(g), handle, GRASP_CONTACT_DISTANCE, None) < GRASP_CONTACT_DISTANCE
-            for g in self._ids["fingers"]
-        )
-
     def _holds_handle(self, physics: mjcf.Physics) -> bool:
         """Whether a jaw touches the handle with the bar between the jaws (a grasp, not a finger resting on it)."""
-        return bool(self._holds_handle_batch([self], [physics])[0])
+        return bool(self._holds_handle_batch(_CartReads.read([self], [physics]))[0])
 
     @staticmethod
-    def _holds_handle_batch(tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray:
-        """:meth:`_holds_handle` of several envs, (N,) bool.
+    def _holds_handle_batch(reads: _CartReads) -> np.ndarray:
+        """:meth:`_holds_handle` of the envs in ``reads``, (N,) bool.
 
         Only one jaw need touch (within :data:`GRASP_CONTACT_DISTANCE`): the two carriages are
         coupled by a soft equality constraint in Menagerie's model, so a clamped bar can sit a few
         millimetres off centre, against one jaw only.
         """
-        count = len(tasks)
-        touching = np.empty(count, dtype=bool)
-        tip, gripper = np.empty((count, 3)), np.empty((count, 9))
-        bar_centre, bar_frame = np.empty((count, 3)), np.empty((count, 9))
-        fingers_q = np.empty((count, 2))
-        for k, (task, env_physics) in enumerate(zip(tasks, physics)):
-            ids, data = task._ids, env_physics.data.ptr
-            touching[k] = task._jaw_touches_handle(env_physics)
-            tip[k], gripper[k] = data.site_xpos[ids["ee_site"]], data.site_xmat[ids["ee_site"]]
-            bar_centre[k], bar_frame[k] = data.site_xpos[ids["handle_site"]], data.site_xmat[ids["handle_site"]]
-            fingers_q[k] = data.qpos[ids["finger_qadr"]]
+        indices = reads.indices
+        tip, gripper = reads.site("ee_site")
+        bar_centre, bar_frame = reads.site("handle_site")
+        count = len(tip)
         gripper = gripper.reshape(count, 3, 3)
         bar_axis = bar_frame.reshape(count, 3, 3)[:, :, 1]
         # The point of the bar axis level with the jaws' centre, in the gripper frame (R^T v as a sum
@@ -1241,10 +1341,20 @@ class CartPushingTask(RobotTask):
         along_bar = np.sum((tip - GRASP_DEPTH * gripper[:, :, 0] - bar_centre) * bar_axis, axis=-1)
         in_gripper = np.sum(gripper * (bar_centre + along_bar[:, None] * bar_axis - tip)[:, :, None], axis=1)
         # The jaws close along the gripper's y axis: the left carriage on +y, the right one on -y.
-        q_left, q_right = fingers_q[:, 0], fingers_q[:, 1]
+        fingers_q = reads.robot.qpos
+        q_left, q_right = fingers_q[:, _FINGER_INDICES[0]], fingers_q[:, _FINGER_INDICES[1]]
         between = (-(JAW_FACE_OFFSET + q_right) <= in_gripper[:, 1]) & (in_gripper[:, 1] <= JAW_FACE_OFFSET + q_left)
         in_jaws = (JAW_REGION[0] <= in_gripper[:, 0]) & (in_gripper[:, 0] <= JAW_REGION[1])
-        return touching & (np.abs(along_bar) <= HANDLE_HALF_LENGTH) & between & in_jaws
+        holds = (np.abs(along_bar) <= HANDLE_HALF_LENGTH) & between & in_jaws
+        # The distance queries, the costliest part, only where the bar lies between the jaws.
+        for k in np.flatnonzero(holds).tolist():
+            views = reads.views[k]
+            holds[k] = any(
+                mujoco.mj_geomDistance(views.model, views.data, finger, indices.handle, GRASP_CONTACT_DISTANCE, None)
+                < GRASP_CONTACT_DISTANCE
+                for finger in indices.fingers
+            )
+        return holds
 
     def _reward_terms(
         self, state: Mapping[str, Any], action: np.ndarray, previous_action: np.ndarray
@@ -1320,9 +1430,11 @@ class CartPushingTask(RobotTask):
 
     @staticmethod
     def _termination_batch(
-        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], state: Mapping[str, Any]
+        tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], state: Mapping[str, Any],
+        reads: _CartReads | None = None,
     ) -> list[str | None]:
-        """:meth:`_termination_reason` of several envs sharing one config (after their grasp timers' update)."""
+        """:meth:`_termination_reason` of several envs sharing one config (after their grasp timers' update;
+        ``reads``: these envs', if read)."""
         first = tasks[0]
         cfg = first._config.termination
         too_low, tilted = pose_terminations(cfg.robot, state["projected_gravity"], state["base_height"])
@@ -1330,7 +1442,8 @@ class CartPushingTask(RobotTask):
         grasp_lost = np.array([task._contact_loss_time for task in tasks]) > cfg.max_contact_loss_time
         height_error = np.abs(state["handle_height"] - first._cart.nominal_handle_height)
         tipped = (height_error > cfg.max_handle_height_deviation) | (state["cart_tilt"] > cfg.max_cart_tilt)
-        datas = [env_physics.data.ptr for env_physics in physics]
+        datas = ([views.data for views in reads.views] if reads is not None
+                 else [env_physics.data.ptr for env_physics in physics])
         questions = [task._ids["trunk_ground_questions"] for task in tasks]
         trunk_on_ground = ContactQuestions.answer_batch(datas, questions)[:, 0]
         reasons: list[str | None] = []
@@ -1399,16 +1512,17 @@ class CartPushingTask(RobotTask):
         first = tasks[0]
         for task in tasks:
             task._steps += 1
-        cart = _CartKinematics.read(tasks, physics)
+        reads = _CartReads.read(tasks, physics)
+        cart = reads.cart
         cls._advance_heading_targets(tasks, cart.yaw)
-        ee_pos, ee_quat = cls._grasp_targets_in_base_batch(tasks, physics)
+        ee_pos, ee_quat = cls._grasp_targets_in_base_batch(reads)
         for task, position, quat in zip(tasks, ee_pos, ee_quat):
             task._ee_target = (position, quat)
         commands = _CartCommandBatch.of(tasks)  # this step's commands
-        state = cls._state_batch(tasks, physics, cart, commands)
+        state = cls._state_batch(tasks, physics, reads, commands)
         for task, grasped in zip(tasks, state["grasped"].tolist()):
             task._update_grasp_timer(grasped)
-        reasons = cls._termination_batch(tasks, physics, state)
+        reasons = cls._termination_batch(tasks, physics, state, reads)
         for task, reason in zip(tasks, reasons):
             task._set_termination(reason)
         terminated = np.array([reason is not None for reason in reasons])
