@@ -27,6 +27,7 @@ from pamp.tasks.cart_pushing import (
     CurriculumConfig,
     CurriculumStage,
     GraspResetConfig,
+    _CartReads,
     clip_cart_command,
 )
 from pamp.tasks.randomization import RandomizationConfig
@@ -414,3 +415,17 @@ def test_a_scripted_trot_pushes_the_cart_and_lowers_the_velocity_error(nominal):
     assert abs(stand_distance) < 0.05
     assert trot_distance > 0.3  # ~0.2 m/s for 3 s
     assert trot_error < stand_error - 0.1
+
+
+def test_batched_reads_refuse_envs_whose_models_lay_the_cart_out_differently(nominal):
+    """A batch of cart reads needs one model layout: another one (here with the render meshes) is refused by env."""
+    task, env = nominal
+    _, physics = _reset(task, env)
+    other = CartPushingTask(NOMINAL, render_meshes=False)
+    other_env = _composer_env(other, seed=0)
+    _, other_physics = _reset(other, other_env)
+    reads = _CartReads.read([task, task], [physics, physics])
+    assert reads.indices is _CartReads.read([task], [physics]).indices
+    np.testing.assert_array_equal(reads.cart.x, [task.cart_pose(physics)[0]] * 2)
+    with pytest.raises(ValueError, match="env 1's model lays out the cart"):
+        _CartReads.read([task, other], [physics, other_physics])
