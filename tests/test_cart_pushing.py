@@ -429,3 +429,13 @@ def test_batched_reads_refuse_envs_whose_models_lay_the_cart_out_differently(nom
     np.testing.assert_array_equal(reads.cart.x, [task.cart_pose(physics)[0]] * 2)
     with pytest.raises(ValueError, match="env 1's model lays out the cart"):
         _CartReads.read([task, other], [physics, other_physics])
+
+
+def test_batched_reads_refuse_mismatched_or_empty_batches(nominal):
+    """One physics per task, at least one env: else a ValueError naming both counts."""
+    task, env = nominal
+    _, physics = _reset(task, env)
+    with pytest.raises(ValueError, match="got 2 tasks and 1 physics"):
+        _CartReads.read([task, task], [physics])
+    with pytest.raises(ValueError, match="got 0 tasks and 0 physics"):
+        _CartReads.read([], [])

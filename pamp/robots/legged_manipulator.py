@@ -386,10 +386,12 @@ class LeggedManipulator(composer.Entity):
         return self._synced(physics).actuator_force[self._indices(physics).actuators]
 
     @staticmethod
-    def read_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]") -> "RobotStateBatch":
+    def read_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]",
+                   sync: bool = True) -> "RobotStateBatch":
         """The raw state of several robots (one per physics) in one pass, stacked over envs.
 
-        Every row holds exactly what the single-env readers above return for that env.
+        Every row holds exactly what the single-env readers above return for that env. ``sync=False`` reads the
+        arrays as they are, without the recompute of a dirty physics (the caller has just computed what it reads).
         """
         count = len(robots)
         spans = robots[0]._views(physics[0]).spans
@@ -402,7 +404,7 @@ class LeggedManipulator(composer.Entity):
         # the batch is put in pamp's order once at the end.
         for k, (robot, env_physics) in enumerate(zip(robots, physics)):
             # The recompute a binding read would trigger, before the views are read.
-            views = robot._views(env_physics, robot._synced(env_physics))
+            views = robot._views(env_physics, robot._synced(env_physics) if sync else env_physics.data.ptr)
             spans.check_same(views.spans, k)
             qpos[k] = views.qpos_block
             qvel[k] = views.qvel_block

@@ -521,6 +521,8 @@ class _CartIndices:
     every env's arrays line up with the first env's.
     """
 
+    nsite: int  # the model's site and sensordata counts: the shapes of the arrays copied whole
+    nsensordata: int
     cart_frame: int  # site ids
     handle_site: int
     ee_site: int
@@ -536,14 +538,16 @@ class _CartIndices:
     @classmethod
     def interned(cls, **ids: Any) -> "_CartIndices":
         """The shared instance for these ids (integers or integer arrays)."""
-        key = tuple((name, np.asarray(value).tobytes(), np.shape(value)) for name, value in sorted(ids.items()))
+        arrays = {name: np.array(ids[name], dtype=np.intp) for name in ("cart_linvel", "cart_angvel", "foot_linvel")}
+        scalars = {name: int(value) for name, value in ids.items() if name not in arrays and name != "fingers"}
+        fingers = tuple(int(geom) for geom in np.ravel(ids["fingers"]))
+        key = (tuple(sorted(scalars.items())), fingers,
+               tuple((name, array.shape, array.tobytes()) for name, array in sorted(arrays.items())))
         shared = cls._interned.get(key)
         if shared is None:
-            arrays = {name: np.array(value, dtype=np.intp) for name, value in ids.items()
-                      if name in ("cart_linvel", "cart_angvel", "foot_linvel")}
             for array in arrays.values():
                 array.setflags(write=False)
-            shared = cls._interned.setdefault(key, cls(**{**ids, **arrays, "fingers": tuple(ids["fingers"])}))
+            shared = cls._interned.setdefault(key, cls(**scalars, **arrays, fingers=fingers))
         return shared
 
 
@@ -577,6 +581,7 @@ class _CartReads:
 
     tasks: Sequence["CartPushingTask"]
     physics: Sequence[mjcf.Physics]
+    synced: bool  # read after the recompute of a dirty physics (``read``'s ``sync``)
     indices: _CartIndices
     views: list[_CartViews]  # per env
     site_xpos: np.ndarray  # (N, nsite, 3)
@@ -590,6 +595,9 @@ class _CartReads:
         """The arrays of every env; ``sync``: after the recompute a binding read would trigger (``mjcf.Physics``
         semantics), else as they are (the caller has just computed the poses)."""
         count = len(tasks)
+        if count == 0 or len(physics) != count:
+            raise ValueError(f"cart reads need one physics per task and at least one env: got {count} tasks and "
+                             f"{len(physics)} physics")
         views = [task._cart_views(env_physics, sync=sync) for task, env_physics in zip(tasks, physics)]
         first = views[0]
         indices = first.indices
@@ -604,7 +612,7 @@ class _CartReads:
             site_xmat[k] = env_views.site_xmat
             sensordata[k] = env_views.sensordata
             base_xquat[k] = env_views.base_xquat
-        return cls(tasks=tasks, physics=physics, indices=indices, views=views, site_xpos=site_xpos,
+        return cls(tasks=tasks, physics=physics, synced=sync, indices=indices, views=views, site_xpos=site_xpos,
                    site_xmat=site_xmat, sensordata=sensordata, base_xquat=base_xquat)
 
     def site(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -614,8 +622,8 @@ class _CartReads:
 
     @functools.cached_property
     def robot(self) -> RobotStateBatch:
-        """The robots' state in every env."""
-        return LeggedManipulator.read_batch([task._robot for task in self.tasks], self.physics)
+        """The robots' state in every env (synced as the rest of the reads)."""
+        return LeggedManipulator.read_batch([task._robot for task in self.tasks], self.physics, sync=self.synced)
 
     @functools.cached_property
     def cart(self) -> "_CartKinematics":
@@ -760,6 +768,7 @@ class CartPushingTask(RobotTask):
         self._stance: _Stance | None = None
         self._ids: dict[str, Any] | None = None
         self._cart_indices: _CartIndices | None = None
+        self._cart_data_views: _CartViews | None = None
         # Placeholders until the first episode (composer evaluates observables at compile time).
         self._command = CartCommand(speed=0.0, yaw_rate=0.0, heading=0.0)
         self._ee_target = (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
@@ -939,30 +948,29 @@ class CartPushingTask(RobotTask):
             return
         bind = physics.bind
         self._ids = {
-            "handle": int(bind(self._cart.handle).element_id),
-            "fingers": np.array(bind(self._robot.finger_geoms).element_id),
             "trunk": np.array(bind(self._robot.trunk_geoms).element_id),
             "ground": np.array(bind(self._arena.ground_geoms).element_id),
-            "ee_site": int(bind(self._robot.ee_site).element_id),
-            "base": int(bind(self._robot.base_body).element_id),
             "arm_qadr": np.array(bind(self._arm_joints).qposadr),
             "arm_dofadr": np.array(bind(self._arm_joints).dofadr),
             "arm_range": np.array(bind(self._arm_joints).range),
             "arm_kp": np.array(
                 [layout.PD_GAINS[layout.ACTUATED_JOINT_NAMES.index(j.name)].kp for j in self._arm_joints]
             ),
-            "cart_frame": int(bind(self._cart.cart_frame).element_id),
-            "handle_site": int(bind(self._cart.handle_site).element_id),
             "foot_geoms": np.array(bind(self._robot.foot_geoms).element_id),
-            "cart_linvel": _sensor_slice(physics, self._cart.sensors["linear_velocity"]),
-            "cart_angvel": _sensor_slice(physics, self._cart.sensors["angular_velocity"]),
-            "foot_linvel": np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
         }
-        ids = self._ids
+        model = physics.model
         self._cart_indices = _CartIndices.interned(
-            cart_frame=ids["cart_frame"], handle_site=ids["handle_site"], ee_site=ids["ee_site"], base=ids["base"],
-            handle=ids["handle"], fingers=ids["fingers"].tolist(), cart_linvel=np.r_[ids["cart_linvel"]],
-            cart_angvel=np.r_[ids["cart_angvel"]], foot_linvel=ids["foot_linvel"])
+            nsite=model.nsite, nsensordata=model.nsensordata,
+            cart_frame=int(bind(self._cart.cart_frame).element_id),
+            handle_site=int(bind(self._cart.handle_site).element_id),
+            ee_site=int(bind(self._robot.ee_site).element_id),
+            base=int(bind(self._robot.base_body).element_id),
+            handle=int(bind(self._cart.handle).element_id),
+            fingers=np.array(bind(self._robot.finger_geoms).element_id),
+            cart_linvel=np.r_[_sensor_slice(physics, self._cart.sensors["linear_velocity"])],
+            cart_angvel=np.r_[_sensor_slice(physics, self._cart.sensors["angular_velocity"])],
+            foot_linvel=np.array([np.r_[_sensor_slice(physics, s)] for s in self._foot_velocimeters]),
+        )
         # A pair table over all geoms, looked up for all envs' contacts at once (as stage 1's ground contacts).
         self._ids["trunk_ground_questions"] = ContactQuestions.of(ContactPairs.between(
             physics.model.ngeom, self._ids["trunk"], self._ids["ground"]))
@@ -982,10 +990,10 @@ class CartPushingTask(RobotTask):
         """
         self._cache_ids(physics)  # observables may run before the first episode
         data = LeggedManipulator._synced(physics) if sync else physics.data.ptr
-        views = self.__dict__.get("_data_views")
+        views = self._cart_data_views
         if views is None or views.data is not data:
             views = _CartViews.of(physics.model.ptr, data, self._cart_indices)
-            self._data_views = views
+            self._cart_data_views = views
         return views
 
     def _restore_nominal_robot(self, physics: mjcf.Physics) -> None:
@@ -1119,7 +1127,8 @@ class CartPushingTask(RobotTask):
         ``kinematics_current``: the caller has just computed the poses (``mj_kinematics``), so the
         recompute that a dirty physics would otherwise get first is skipped.
         """
-        position, quat = self._grasp_targets_world_batch(_CartReads.read([self], [physics], sync=not kinematics_current))
+        reads = _CartReads.read([self], [physics], sync=not kinematics_current)
+        position, quat = self._grasp_targets_world_batch(reads)
         return position[0], quat[0]
 
     @staticmethod
@@ -1161,7 +1170,7 @@ class CartPushingTask(RobotTask):
         """Damped Gauss-Newton on MuJoCo's site Jacobian: the arm joints that put the tip site on the target."""
         model, data = physics.model.ptr, physics.data.ptr
         ids = self._ids
-        qadr, dofadr, site = ids["arm_qadr"], ids["arm_dofadr"], ids["ee_site"]
+        qadr, dofadr, site = ids["arm_qadr"], ids["arm_dofadr"], self._cart_indices.ee_site
         lower, upper = ids["arm_range"][:, 0], ids["arm_range"][:, 1]
         q = np.array(layout.DEFAULT_JOINT_POS[list(layout.ARM_INDICES)])
         jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
@@ -1292,7 +1301,7 @@ class CartPushingTask(RobotTask):
         reads: _CartReads | None = None,
         commands: _CartCommandBatch | None = None,
     ) -> dict[str, Any]:
-        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"``, ``"cart"`` and ``"reads"`` states)."""
+        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` and ``"cart"`` states)."""
         reads = reads if reads is not None else _CartReads.read(tasks, physics)
         robot, cart = reads.robot, reads.cart
         heading = commands.heading if commands is not None else np.array([task._command.heading for task in tasks])
@@ -1309,22 +1318,18 @@ class CartPushingTask(RobotTask):
             "foot_speeds": np.linalg.norm(foot_velocity[..., :2], axis=-1),
             "robot": robot,
             "cart": cart,
-            "reads": reads,
         }
 
     def _jaw_handle_distance(self, physics: mjcf.Physics, max_distance: float) -> float:
         """Smallest signed distance between a finger collision geom and the handle bar (m), at most ``max_distance``."""
-        model, data, handle = physics.model.ptr, physics.data.ptr, self._ids["handle"]
-        fingers = self._ids["fingers"]
-        return min(mujoco.mj_geomDistance(model, data, int(g), handle, max_distance, None) for g in fingers)
-
-    def _holds_handle(self, physics: mjcf.Physics) -> bool:
-        """Whether a jaw touches the handle with the bar between the jaws (a grasp, not a finger resting on it)."""
-        return bool(self._holds_handle_batch(_CartReads.read([self], [physics]))[0])
+        model, data, indices = physics.model.ptr, physics.data.ptr, self._cart_indices
+        return min(mujoco.mj_geomDistance(model, data, finger, indices.handle, max_distance, None)
+                   for finger in indices.fingers)
 
     @staticmethod
     def _holds_handle_batch(reads: _CartReads) -> np.ndarray:
-        """:meth:`_holds_handle` of the envs in ``reads``, (N,) bool.
+        """Whether a jaw touches the handle with the bar between the jaws (a grasp, not a finger resting on it),
+        in each env of ``reads``, (N,) bool.
 
         Only one jaw need touch (within :data:`GRASP_CONTACT_DISTANCE`): the two carriages are
         coupled by a soft equality constraint in Menagerie's model, so a clamped bar can sit a few
