@@ -1466,10 +1466,8 @@ class CartPushingTask(RobotTask):
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
         """Noise-free components of the 83-d observation, by layout name."""
-        parts = self._policy_observation_parts_batch(
-            [self], LeggedManipulator.read_batch([self._robot], [physics]), _CartKinematics.read([self], [physics]),
-            _CartCommandBatch.of([self]),
-        )
+        reads = _CartReads.read([self], [physics])
+        parts = self._policy_observation_parts_batch([self], reads.robot, reads.cart, _CartCommandBatch.of([self]))
         return {name: value[0] for name, value in parts.items()}
 
     @staticmethod
@@ -1496,10 +1494,8 @@ class CartPushingTask(RobotTask):
         }
 
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
-        parts = self._policy_observation_parts_batch(
-            [self], LeggedManipulator.read_batch([self._robot], [physics]), _CartKinematics.read([self], [physics]),
-            _CartCommandBatch.of([self]),
-        )
+        reads = _CartReads.read([self], [physics])
+        parts = self._policy_observation_parts_batch([self], reads.robot, reads.cart, _CartCommandBatch.of([self]))
         return noisy_policy_observations([self], parts)[0]
 
     # -- batched step ---------------------------------------------------------------------------------
