@@ -1244,9 +1244,11 @@ class CartPushingTask(RobotTask):
         self._end_step(physics, random_state, state["qvel"])
 
     # The parts of after_step that stay per env in the batched step too.
-    def _update_grasp_timer(self, grasped: bool) -> None:
-        """How long the handle has been out of the jaws (s)."""
-        self._contact_loss_time = 0.0 if grasped else self._contact_loss_time + self.control_timestep
+    def _update_grasp_timer(self, grasped: bool, control_timestep: float | None = None) -> None:
+        """How long the handle has been out of the jaws (s; ``control_timestep``: this task's, where the caller
+        has read it)."""
+        dt = self.control_timestep if control_timestep is None else control_timestep
+        self._contact_loss_time = 0.0 if grasped else self._contact_loss_time + dt
 
     def _set_termination(self, reason: str | None) -> None:
         """Records this step's failure (or None) and whether the episode is over (failure or time-out)."""
@@ -1263,12 +1265,13 @@ class CartPushingTask(RobotTask):
             self._update_command(physics, random_state)
 
     @staticmethod
-    def _advance_heading_targets(tasks: Sequence["CartPushingTask"], cart_yaw: np.ndarray) -> None:
+    def _advance_heading_targets(tasks: Sequence["CartPushingTask"], cart_yaw: np.ndarray,
+                                 control_timesteps: np.ndarray | None = None) -> None:
         """The heading targets follow the commanded yaw rates, lagging the carts by at most max_heading_lag."""
         commands = [task._command for task in tasks]
         heading = np.array([c.heading for c in commands], dtype=np.float64)
         yaw_rate = np.array([c.yaw_rate for c in commands], dtype=np.float64)
-        dt = control_timesteps_of(tasks)
+        dt = control_timesteps_of(tasks, control_timesteps)
         max_lag = np.array([task._config.commands.max_heading_lag for task in tasks])
         lag = wrap_angle(heading + yaw_rate * dt - cart_yaw)
         for command, value in zip(commands, wrap_angle(cart_yaw + np.clip(lag, -max_lag, max_lag)).tolist()):
@@ -1300,14 +1303,16 @@ class CartPushingTask(RobotTask):
         physics: Sequence[mjcf.Physics],
         reads: _CartReads | None = None,
         commands: _CartCommandBatch | None = None,
+        control_timesteps: np.ndarray | None = None,
     ) -> dict[str, Any]:
-        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` and ``"cart"`` states)."""
+        """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` and ``"cart"`` states;
+        ``control_timesteps``: the tasks', (N,) s, where the caller has read them)."""
         reads = reads if reads is not None else _CartReads.read(tasks, physics)
         robot, cart = reads.robot, reads.cart
         heading = commands.heading if commands is not None else np.array([task._command.heading for task in tasks])
         foot_velocity = reads.sensordata[:, reads.indices.foot_linvel]  # (N, 4, 3)
         return {
-            **robot_state_batch(tasks, robot),
+            **robot_state_batch(tasks, robot, control_timesteps),
             "cart_velocity": np.stack([cart.speed, cart.skid], axis=-1),
             "cart_yaw_rate": cart.yaw_rate,
             "heading_error": wrap_angle(heading - cart.yaw),
@@ -1515,14 +1520,15 @@ class CartPushingTask(RobotTask):
             task._steps += 1
         reads = _CartReads.read(tasks, physics)
         cart = reads.cart
-        cls._advance_heading_targets(tasks, cart.yaw)
+        dt = control_timesteps_of(tasks)  # composer's property, read once per env and step
+        cls._advance_heading_targets(tasks, cart.yaw, dt)
         ee_pos, ee_quat = cls._grasp_targets_in_base_batch(reads)
         for task, position, quat in zip(tasks, ee_pos, ee_quat):
             task._ee_target = (position, quat)
         commands = _CartCommandBatch.of(tasks)  # this step's commands
-        state = cls._state_batch(tasks, physics, reads, commands)
-        for task, grasped in zip(tasks, state["grasped"].tolist()):
-            task._update_grasp_timer(grasped)
+        state = cls._state_batch(tasks, physics, reads, commands, dt)
+        for task, grasped, control_timestep in zip(tasks, state["grasped"].tolist(), dt.tolist()):
+            task._update_grasp_timer(grasped, control_timestep)
         reasons = cls._termination_batch(tasks, physics, state, reads)
         for task, reason in zip(tasks, reasons):
             task._set_termination(reason)
