@@ -118,10 +118,14 @@ def test_batched_env_matches_serial_env(serial_reference, physics_threads):
     env.close()
 
 
-def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor) -> list:
-    """:func:`_rollout`, checking that every step took the task's batched hooks (no silent per-env fallback)."""
-    calls = {"before": 0, "after": 0}
+def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor, *, batched_resets: bool = False) -> list:
+    """:func:`_rollout`, checking that every step took the task's batched hooks (no silent per-env fallback),
+    and with ``batched_resets`` that every reset after the first (which binds the fast path) observed its envs
+    in the task's batched pass."""
+    calls = {"before": 0, "after": 0, "reset": 0}
     before, after = task_class.batched_before_step, task_class.batched_after_step
+    reset = task_class.batched_reset_observations
+    initialized = []
 
     def count(kind, method):
         def wrapped(*args, **kwargs):
@@ -133,15 +137,35 @@ def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor) -> list
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(task_class, "batched_before_step", count("before", before))
         patch.setattr(task_class, "batched_after_step", count("after", after))
+        patch.setattr(task_class, "batched_reset_observations", count("reset", reset))
+        patch.setattr(FastComposerEnvironment, "initialize_fast", _appending(initialized, FastComposerEnvironment))
         records = _rollout(env, actions)
     assert calls["before"] > 0 and calls["after"] == calls["before"]
+    if batched_resets:
+        assert initialized and calls["reset"] > 0, "the fast resets should be observed in batched passes"
     return records
+
+
+def _appending(calls: list, owner: type):
+    """``owner.initialize_fast``, appending each call's env to ``calls``."""
+    method = owner.initialize_fast
+
+    def wrapped(self):
+        calls.append(self)
+        return method(self)
+    return wrapped
 
 
 #: Stage 2 with half-second episodes and commands resampled every 0.1-0.2 s (randomization and
 #: observation noise on): time-outs, failures and resampling within a hundred steps.
 CART_CONFIG = CartPushingConfig(commands=CartCommandConfig(resampling_time=(0.1, 0.2)))
 CART_STAGES = CurriculumConfig(stages=(CurriculumStage("short", episode_length=0.5, max_yaw_rate=0.8),))
+#: Two stages; the shared curriculum moves on at its second finished episode, so envs reset together see
+#: different stages (a batched reset must report each env's stage as of its own reset).
+CART_TWO_STAGES = CurriculumConfig(
+    stages=(CART_STAGES.stages[0], CurriculumStage("straight", episode_length=0.5, max_yaw_rate=0.0)),
+    window=2, min_success_rate=0.0,
+)
 
 
 def _cart_sources(num_envs: int) -> list:
@@ -151,28 +175,47 @@ def _cart_sources(num_envs: int) -> list:
 
 @pytest.mark.parametrize("commands, physics_threads", [("sampled", 1), ("external", 2)])
 def test_batched_cart_env_matches_per_env_composer_steps(commands, physics_threads):
-    """The cart task's batched hooks give the SerialEnv-of-composer rollout bit for bit, resets included."""
+    """The cart task's batched hooks give the SerialEnv-of-composer rollout bit for bit, resets included (with a
+    shared curriculum that moves on while envs reset together)."""
     actions = _actions(100, NUM_ENVS)
     sources = _cart_sources(NUM_ENVS) if commands == "external" else [None] * NUM_ENVS
-    curriculum = CartCurriculum(CART_STAGES)  # shared by the envs, as make_cart_env shares one
+    curriculum = CartCurriculum(CART_TWO_STAGES)  # shared by the envs, as make_cart_env shares one
     reference_env = _serial_env(
         lambda i: CartPushingTask(CART_CONFIG, curriculum=curriculum, command_source=sources[i]), NUM_ENVS,
-        CART_STAGES.max_episode_length,
+        CART_TWO_STAGES.max_episode_length,
     )
     reference = _rollout(reference_env, actions)
     reference_env.close()
     steps = reference[1::2]
     assert torch.stack([r["terminated"] for r in steps]).any(), "the reference rollout should include a failure"
     assert torch.stack([r["truncated"] for r in steps]).any(), "the reference rollout should include a time-out"
+    stages = torch.stack([r["curriculum_stage"] for r in reference[2::2]])  # after each step's resets
+    assert ((stages == 0).any(1) & (stages == 1).any(1)).any(), "some reset should show both stages"
 
-    env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_STAGES), seed=SEED,
+    env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_TWO_STAGES), seed=SEED,
                         physics_threads=physics_threads, command_source=None if commands == "sampled" else sources)
     assert isinstance(env.base_env, BatchedComposerEnv)
-    records = _rollout_batched_hooks(CartPushingTask, env, actions)
+    records = _rollout_batched_hooks(CartPushingTask, env, actions, batched_resets=True)
     _assert_identical(reference, records)
     assert ("reward_terms", "feet_slide") in records[1].keys(True, True)
     if commands == "external":
         assert any(r["commands", "num_clipped"].sum() > 0 for r in steps)
+    env.close()
+
+
+def test_batched_cart_resets_report_each_envs_curriculum_stage():
+    """Envs that time out together reset in one batched pass; the shared curriculum moves on at the second
+    one's reset, so the first still reports stage 0, as env-by-env resets report it."""
+    actions = torch.zeros(40, NUM_ENVS, layout.NUM_ACTIONS)  # the default pose: every episode times out
+    curriculum = CartCurriculum(CART_TWO_STAGES)
+    reference_env = _serial_env(lambda i: CartPushingTask(CART_CONFIG, curriculum=curriculum), NUM_ENVS,
+                                CART_TWO_STAGES.max_episode_length)
+    reference = _rollout(reference_env, actions)
+    reference_env.close()
+    stages = [r["curriculum_stage"].flatten().tolist() for r in reference[2::2]]
+    assert [0.0] + [1.0] * (NUM_ENVS - 1) in stages
+    env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_TWO_STAGES), seed=SEED)
+    _assert_identical(reference, _rollout_batched_hooks(CartPushingTask, env, actions, batched_resets=True))
     env.close()
 
 
@@ -572,7 +615,7 @@ def test_fast_path_reset_falls_back_when_observables_change_and_keeps_reset_forw
     env = make_locomotion_env(2, terrain="flat", render_meshes=False, seed=SEED)
     composer_env = env.base_env.composer_envs[0]
     calls = {"fast": 0, "composer": 0, "reset_context": 0}
-    fast, composer_reset = FastComposerEnvironment._fast_reset, FastComposerEnvironment.reset
+    fast, composer_reset = FastComposerEnvironment.initialize_fast, FastComposerEnvironment.reset
 
     def counting(kind, method, owner=composer_env):
         def wrapped(self, *args):
@@ -581,7 +624,7 @@ def test_fast_path_reset_falls_back_when_observables_change_and_keeps_reset_forw
             return method(self, *args)
         return wrapped
 
-    monkeypatch.setattr(FastComposerEnvironment, "_fast_reset", counting("fast", fast))
+    monkeypatch.setattr(FastComposerEnvironment, "initialize_fast", counting("fast", fast))
     monkeypatch.setattr(FastComposerEnvironment, "reset", counting("composer", composer_reset))
     env.reset()
     env.reset()

@@ -17,7 +17,9 @@ or whose task has per-substep hooks, fall back to ``composer.Environment.step``.
 A task class may also step all its envs at once: ``RobotTask.batched_before_step`` and
 ``RobotTask.batched_after_step`` (implemented by :class:`~pamp.tasks.locomotion.LocomotionTask` and
 :class:`~pamp.tasks.cart_pushing.CartPushingTask`) replace the per-env hooks and observables with
-one vectorized pass over the N envs, again bit-identical; other tasks use the per-env path.
+one vectorized pass over the N envs, again bit-identical; other tasks use the per-env path. The envs reset
+in one call may likewise be observed together (``RobotTask.batched_reset_observations``, implemented by the
+cart task, whose random-action episodes end every ~50 steps).
 
 The physics of a step can run in a thread pool (``physics_threads``): MuJoCo's Python bindings
 release the GIL inside ``mj_step1``/``mj_step2``, so two threads advance two models at once.
@@ -110,6 +112,7 @@ class FastComposerEnvironment(composer.Environment):
         self._observables: list[Callable[[], np.ndarray]] = []
         self._sizing_observables: list[Callable[[], np.ndarray]] = []
         self._observation_names: tuple[str, ...] = ()
+        self._sizing_names: tuple[str, ...] = ()
         self._fast = False
         self._batchable = False
         self._divergent = False
@@ -149,19 +152,27 @@ class FastComposerEnvironment(composer.Environment):
         for such tasks (tests/test_batched_env.py). Unlike composer's ``reset``, the fast path makes
         one attempt (composer retries an ``EpisodeInitializationError`` ``max_reset_attempts`` times).
         """
-        if (self._fast and not (self._recompile_mjcf_every_episode or self._mjcf_never_compiled)
-                and self._observables_signature() == self._bound_signature):
-            self._fast_reset()
-            for output, observe in zip(outputs, self._observables):
-                output[...] = observe()
+        if self.can_fast_reset:
+            self.initialize_fast()
+            self.observe_reset(outputs)
             return
         timestep = self.reset()
         for output, value in zip(outputs, timestep.observation.values()):
             output[...] = value
         self._bind_fast_path()
 
-    def _fast_reset(self) -> None:
-        """``composer.Environment._reset_attempt`` for the fast path (see :meth:`reset_into`)."""
+    @property
+    def can_fast_reset(self) -> bool:
+        """Whether :meth:`reset_into` takes the fast path (bound, no recompile, the observables as bound)."""
+        return (self._fast and not (self._recompile_mjcf_every_episode or self._mjcf_never_compiled)
+                and self._observables_signature() == self._bound_signature)
+
+    def initialize_fast(self) -> None:
+        """The first half of a fast-path reset: the episode's initialization, without the observables.
+
+        The caller then evaluates the observables: :meth:`observe_reset`, or the task's
+        ``batched_reset_observations`` for several envs at once. Only valid where :attr:`can_fast_reset`.
+        """
         if self._fixed_initial_state:
             self._random_state.set_state(self._fixed_random_state)
         physics = self._physics
@@ -174,14 +185,21 @@ class FastComposerEnvironment(composer.Environment):
         else:
             with physics.reset_context():
                 self._hooks.initialize_episode(self._physics_proxy, self._random_state)
-        # composer's Updater.reset evaluates every observable without an array spec once to size its
-        # buffer, then once more for the first observation: the same calls, in the same order, so that
-        # observables with side effects (noise draws) leave the random state as composer does.
-        with physics.suppress_physics_errors():
-            for observe in self._sizing_observables:
-                observe()
         self._updater_current = False
         self._reset_next_step = False
+
+    def observe_reset(self, outputs: Sequence[np.ndarray]) -> None:
+        """The second half of a fast-path reset: the observables as composer's ``Updater.reset`` calls them.
+
+        composer evaluates every observable without an array spec once to size its buffers (results unused),
+        then every observable for the first observation: the same calls, in the same order, so that
+        observables with side effects (noise draws) leave the random state as composer does.
+        """
+        with self._physics.suppress_physics_errors():
+            for observe in self._sizing_observables:
+                observe()
+        for output, observe in zip(outputs, self._observables):
+            output[...] = observe()
 
     def _observables_signature(self) -> tuple:
         """What composer's updater builds its schedule from: each observable, enabled or not, and its settings."""
@@ -223,8 +241,9 @@ class FastComposerEnvironment(composer.Environment):
         enabled = self._observation_updater._enabled_structure
         self._observables = [item.observation_callable for item in enabled.values()]
         self._bound_signature = self._observables_signature()
-        self._sizing_observables = [item.observation_callable for item in enabled.values()
-                                    if item.observable.array_spec is None]
+        sizing = [name for name, item in enabled.items() if item.observable.array_spec is None]
+        self._sizing_observables = [enabled[name].observation_callable for name in sizing]
+        self._sizing_names = _OBSERVATION_NAMES.setdefault(tuple(sizing), tuple(sizing))
         # Interned: envs of one task config share one tuple, so the batched step compares names by identity.
         self._observation_names = _OBSERVATION_NAMES.setdefault(tuple(enabled), tuple(enabled))
         default_schedule = all(
@@ -250,9 +269,10 @@ class FastComposerEnvironment(composer.Environment):
             and physics.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
         )
         # Decided here, with _fast: composer refreshes the entity hooks only when it recompiles (in a reset).
+        # The tasks' batched observations apply no corruptor: an env with one takes the per-env path.
         self._batchable = self._fast and not any(
             hook.entity_hooks or hook.extra_hooks for hook in (hooks._before_step, hooks._after_step)
-        )
+        ) and all(item.observable.corruptor is None for item in enabled.values())
         self._model = physics.model.ptr
         self._data = physics.data.ptr
         self._warnings = physics.data.warning.number
@@ -384,6 +404,11 @@ class FastComposerEnvironment(composer.Environment):
     def observation_names(self) -> tuple[str, ...]:
         """Names of the enabled observables, in observation-spec order."""
         return self._observation_names
+
+    @property
+    def sizing_names(self) -> tuple[str, ...]:
+        """Names of the enabled observables without an array spec (composer's sizing pass), in spec order."""
+        return self._sizing_names
 
     @property
     def divergent(self) -> bool:
@@ -674,8 +699,8 @@ class BatchedComposerEnv(EnvBase):
         else:
             to_reset = np.flatnonzero(mask.reshape(self.batch_size[0], -1).any(-1).cpu().numpy()).tolist()
         start = time.perf_counter()
+        self._reset_envs(to_reset)
         for k in to_reset:
-            self._envs[k].reset_into(self._rows[k])
             self._terminated[k] = self._truncated[k] = False
         output = self._output(with_reward=False)
         if self._phase_timer is not None:
@@ -692,12 +717,11 @@ class BatchedComposerEnv(EnvBase):
         # A copy: tasks keep the action as the next step's previous action.
         actions = np.array(tensordict.get(self.action_key).detach().cpu().numpy(), dtype=np.float64)
         envs = self._envs
-        stepping = []
+        stepping, resetting = [], []
         for k, env in enumerate(envs):
-            if env.needs_reset:
-                self._step_through_reset(k)
-            else:
-                stepping.append(k)
+            (resetting if env.needs_reset else stepping).append(k)
+        if resetting:
+            self._step_through_resets(resetting)
         # Decided once per step: nothing within a step changes an env's batchability (resets, above, and
         # add_extra_hook, between steps, do).
         task_class = self._batch_class([envs[k] for k in stepping]) if stepping else None
@@ -800,11 +824,44 @@ class BatchedComposerEnv(EnvBase):
         self._record_batch(rows, *(np.array(column) for column in zip(*outcomes)))
         return True
 
-    def _step_through_reset(self, k: int) -> None:
-        """What ``composer.Environment.step`` does before the first/after the last step: a reset."""
-        self._envs[k].reset_into(self._rows[k])
-        self._reward[k] = 0.0
-        self._terminated[k] = self._truncated[k] = False
+    def _step_through_resets(self, indices: list[int]) -> None:
+        """What ``composer.Environment.step`` does before the first/after the last step: a reset (of the envs
+        at ``indices``)."""
+        self._reset_envs(indices)
+        for k in indices:
+            self._reward[k] = 0.0
+            self._terminated[k] = self._truncated[k] = False
+
+    def _reset_envs(self, indices: list[int]) -> None:
+        """``reset_into`` of the envs at ``indices``, their first observations into their rows.
+
+        Where the task says it can (``can_batch_reset_observations``), fast-path envs of one batchable task class
+        and one observation layout are initialized one by one and then observed in one
+        ``batched_reset_observations`` pass, bit-identical to ``reset_into`` (each env draws from its own random
+        state, so the order across envs does not matter); the other envs reset through ``reset_into``, in order.
+        """
+        envs = self._envs
+        fast = [k for k in indices if envs[k].batchable and envs[k].can_fast_reset]
+        task_class = self._batch_class([envs[k] for k in fast]) if fast else None
+        if task_class is not None:
+            first = envs[fast[0]]
+            names, sizing = first.observation_names, first.sizing_names
+            # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
+            same_layout = all((envs[k].observation_names is names or envs[k].observation_names == names)
+                              and (envs[k].sizing_names is sizing or envs[k].sizing_names == sizing) for k in fast)
+            tasks = [envs[k].task for k in fast]
+            if same_layout and task_class.can_batch_reset_observations(tasks, names):
+                for k in fast:
+                    envs[k].initialize_fast()
+                observations = task_class.batched_reset_observations(
+                    tasks, [envs[k].hook_physics for k in fast], names, sizing)
+                rows = fast if len(fast) < len(envs) else slice(None)
+                for name, array in zip(names, self._observations):
+                    array[rows] = observations[name]
+                batched = set(fast)
+                indices = [k for k in indices if k not in batched]
+        for k in indices:
+            envs[k].reset_into(self._rows[k])
 
     def _record(self, k: int, reward: float, discount: float, episode_over: bool) -> None:
         record_step_outcome(self._reward, self._terminated, self._truncated, k, reward, discount, episode_over)

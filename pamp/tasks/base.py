@@ -311,6 +311,34 @@ class RobotTask(composer.Task):
         """
         return None
 
+    @classmethod
+    def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:
+        """Whether :meth:`batched_reset_observations` covers these envs (the base task: never).
+
+        Asked before the envs are initialized: where it holds, the batched env initializes all of them and then
+        observes them together, so the task must also make each env's first observation independent of the other
+        envs' initialization (state shared between envs, such as a curriculum, read as of the env's own reset).
+        """
+        return False
+
+    @classmethod
+    def batched_reset_observations(
+        cls,
+        tasks: Sequence["RobotTask"],
+        physics: Sequence[mjcf.Physics],
+        observation_names: Sequence[str],
+        sizing_names: Sequence[str],
+    ) -> dict[str, np.ndarray]:
+        """Optional fast path for batched envs (where :meth:`can_batch_reset_observations` holds): the first
+        observations of N envs whose ``initialize_episode`` has just run, name -> (N, ...), exactly as
+        composer's updater reset gives them env by env.
+
+        composer evaluates the observables in ``sizing_names`` (those without an array spec) once to size its
+        buffers, then every observable in ``observation_names``: an implementation must advance each env's
+        random state as those calls would.
+        """
+        raise NotImplementedError(f"{cls.__name__} does not batch its reset observations")
+
     def _build_task_observables(
         self,
         policy_observation: Callable[[mjcf.Physics], np.ndarray],
@@ -392,17 +420,38 @@ class RobotTask(composer.Task):
     ) -> BatchedStepOutput:
         """The named observations (robot observables, the task's ``observations``, reward terms and
         metrics, each (N, ...)) with reward, discount (0 on ``terminated``) and ``episode_over``."""
+        return BatchedStepOutput(
+            observations=RobotTask._named_observations(tasks, observation_names, robot, observations, terms, metrics),
+            reward=list(reward),
+            discount=[0.0 if value else 1.0 for value in np.asarray(terminated).tolist()],
+            terminate=list(episode_over),
+        )
+
+    @staticmethod
+    def _named_observations(
+        tasks: Sequence["RobotTask"],
+        observation_names: Sequence[str],
+        robot: RobotStateBatch,
+        observations: Mapping[str, np.ndarray],
+        terms: Mapping[str, np.ndarray],
+        metrics: Mapping[str, np.ndarray],
+    ) -> dict[str, np.ndarray]:
+        """The observations named in ``observation_names``, (N, ...) each: the robot observables, the task's
+        ``observations``, and the reward terms and metrics ((N,) each, name -> values)."""
         prefix = tasks[0]._robot_observation_prefix
         values = {prefix + name: value for name, value in robot.observations().items()}
         values.update(observations)
         values.update({f"reward_terms/{name}": value[:, None] for name, value in terms.items()})
         values.update({f"metrics/{name}": value[:, None] for name, value in metrics.items()})
-        return BatchedStepOutput(
-            observations={name: values[name] for name in observation_names},
-            reward=list(reward),
-            discount=[0.0 if value else 1.0 for value in np.asarray(terminated).tolist()],
-            terminate=list(episode_over),
-        )
+        return {name: values[name] for name in observation_names}
+
+    @staticmethod
+    def _recorded_terms_batch(tasks: Sequence["RobotTask"]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The tasks' ``_terms`` and ``_metrics`` (name -> float each) stacked: (reward terms, metrics), (N,) each."""
+        first = tasks[0]
+        terms = {name: np.array([task._terms[name] for task in tasks]) for name in first._terms}
+        metrics = {name: np.array([task._metrics[name] for task in tasks]) for name in first._metrics}
+        return terms, metrics
 
     @property
     def previous_action(self) -> np.ndarray:

@@ -942,6 +942,9 @@ class CartPushingTask(RobotTask):
         # The poses are those of _place_robot_and_cart's last mj_forward (only ctrl was written since).
         self._ee_target = self._grasp_target_in_base(physics, kinematics_current=True)
         self._episode_started = True
+        # What a first observation right after this shows; the curriculum may be shared, so another env's
+        # reset can move it on before a batched reset observes this env (batched_reset_observations).
+        self._stage_index_at_reset = self._curriculum.stage_index
 
     def _cache_ids(self, physics: mjcf.Physics) -> None:
         if self._ids is not None:
@@ -1542,10 +1545,52 @@ class CartPushingTask(RobotTask):
             task._end_step(env_physics, task._random, qvel)
 
         commands = _CartCommandBatch.of(tasks)  # the observables see the next step's commands
-        observations = {
-            "observation": noisy_policy_observations(
-                tasks, cls._policy_observation_parts_batch(tasks, state["robot"], cart, commands)
-            ),
+        parts = cls._policy_observation_parts_batch(tasks, state["robot"], cart, commands)
+        observations = cls._task_observations_batch(tasks, cart, commands, noisy_policy_observations(tasks, parts),
+                                                    [task._curriculum.stage_index for task in tasks])
+        total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
+        return cls._batched_output(tasks, observation_names, state["robot"], observations, terms, metrics, total,
+                                   terminated, [task._episode_done for task in tasks])
+
+    @classmethod
+    def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:
+        """Where the batched step applies (``RobotTask._can_batch_after_step``); the curriculum stage, which the
+        envs share, is reported as of each env's reset."""
+        return cls._can_batch_after_step(tasks, CartPushingTask, observation_names)
+
+    @classmethod
+    def batched_reset_observations(
+        cls,
+        tasks: Sequence["CartPushingTask"],
+        physics: Sequence[mjcf.Physics],
+        observation_names: Sequence[str],
+        sizing_names: Sequence[str],
+    ) -> dict[str, np.ndarray]:
+        """The first observations of N envs just initialized (see ``RobotTask.batched_reset_observations``),
+        from one read of the batch.
+
+        Of the task's observables only the policy observation draws random numbers (its noise), so composer's
+        sizing pass is its noise drawn once more, before the first observation's.
+        """
+        reads = _CartReads.read(tasks, physics)
+        commands = _CartCommandBatch.of(tasks)
+        parts = cls._policy_observation_parts_batch(tasks, reads.robot, reads.cart, commands)
+        if "observation" in sizing_names:
+            noisy_policy_observations(tasks, parts)
+        observations = cls._task_observations_batch(tasks, reads.cart, commands, noisy_policy_observations(tasks, parts),
+                                                    [task._stage_index_at_reset for task in tasks])
+        return cls._named_observations(tasks, observation_names, reads.robot, observations,
+                                       *cls._recorded_terms_batch(tasks))
+
+    @staticmethod
+    def _task_observations_batch(
+        tasks: Sequence["CartPushingTask"], cart: _CartKinematics, commands: _CartCommandBatch,
+        policy_observations: np.ndarray, stage_indices: Sequence[int],
+    ) -> dict[str, np.ndarray]:
+        """The task's observables other than the reward terms and metrics, (N, ...) each, given the (noisy)
+        ``policy_observations``, the commands the observables show and the curriculum stages they report."""
+        return {
+            "observation": policy_observations,
             "commands/lin_vel": commands.lin_vel,
             "commands/yaw_rate": commands.yaw_rate[:, None],
             "commands/heading": commands.heading[:, None],
@@ -1553,11 +1598,8 @@ class CartPushingTask(RobotTask):
             "commands/ee_quat": commands.ee_quat,
             "commands/num_clipped": np.array([[float(task._num_clipped_commands)] for task in tasks]),
             "cart_pose": np.stack([cart.x, cart.y, cart.yaw, cart.speed], axis=-1),
-            "curriculum_stage": np.array([[float(task._curriculum.stage_index)] for task in tasks]),
+            "curriculum_stage": np.array([[float(stage)] for stage in stage_indices]),
         }
-        total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
-        return cls._batched_output(tasks, observation_names, state["robot"], observations, terms, metrics, total,
-                                   terminated, [task._episode_done for task in tasks])
 
 
 #: The robot observables the stage-2 task enables besides the proprioception.
