@@ -101,7 +101,7 @@ def test_batched_env_matches_serial_env_in_float64():
     assert reference[1]["reward_terms", "joint_vel"].dtype == torch.float64
     env = BatchedComposerEnv(make_task, list(range(NUM_ENVS)), CONFIG.episode_length)
     env.set_seed(SEED)
-    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
+    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions, batched_resets=True))
     env.close()
 
 
@@ -112,7 +112,7 @@ def test_batched_env_matches_serial_env(serial_reference, physics_threads):
     assert isinstance(env.base_env, BatchedComposerEnv)
     for name, spec in specs.items():
         assert getattr(env, name) == spec, name
-    records = _rollout_batched_hooks(LocomotionTask, env, actions)
+    records = _rollout_batched_hooks(LocomotionTask, env, actions, batched_resets=True)
     _assert_identical(reference, records)
     assert [type(t) for t in env.tasks] == [LocomotionTask] * NUM_ENVS
     env.close()

@@ -169,14 +169,15 @@ def test_gait_schedule_term_is_the_mismatch_on_real_physics_and_zero_without_a_c
 
 
 def _assert_batched_matches_serial(config: LocomotionConfig, steps: int) -> None:
-    """Two rough-mix envs of ``config`` (1 s episodes) under random actions: the batched hooks give the serial env's bits."""
+    """Two rough-mix envs of ``config`` (1 s episodes) under random actions: the batched hooks, and the batched
+    observations of the resets, give the serial env's bits."""
     from tests.test_batched_env import _actions, _assert_identical, _rollout, _rollout_batched_hooks, _serial_env
 
     config = dataclasses.replace(config, episode_length=1.0)
     actions = _actions(steps, 2)
     reference = _rollout(_serial_env(lambda i: LocomotionTask(config, env_index=i, num_envs=2), 2, 1.0), actions)
     env = make_locomotion_env(2, config=config, seed=5)
-    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions))
+    _assert_identical(reference, _rollout_batched_hooks(LocomotionTask, env, actions, batched_resets=True))
     env.close()
 
 

@@ -87,6 +87,7 @@ from pamp.tasks.locomotion import (
     ProprioHistory,
     control_timesteps_of,
     noisy_policy_observations,
+    reset_policy_observations,
     pose_terminations,
     proprioception_parts,
     robot_state_batch,
@@ -1566,18 +1567,13 @@ class CartPushingTask(RobotTask):
         observation_names: Sequence[str],
         sizing_names: Sequence[str],
     ) -> dict[str, np.ndarray]:
-        """The first observations of N envs just initialized (see ``RobotTask.batched_reset_observations``),
-        from one read of the batch.
-
-        Of the task's observables only the policy observation draws random numbers (its noise), so composer's
-        sizing pass is its noise drawn once more, before the first observation's.
-        """
+        """The first observations of N envs just initialized (``RobotTask.batched_reset_observations``), from one
+        read of the batch."""
         reads = _CartReads.read(tasks, physics)
         commands = _CartCommandBatch.of(tasks)
         parts = cls._policy_observation_parts_batch(tasks, reads.robot, reads.cart, commands)
-        if "observation" in sizing_names:
-            noisy_policy_observations(tasks, parts)
-        observations = cls._task_observations_batch(tasks, reads.cart, commands, noisy_policy_observations(tasks, parts),
+        observations = cls._task_observations_batch(tasks, reads.cart, commands,
+                                                    reset_policy_observations(tasks, parts, sizing_names),
                                                     [task._stage_index_at_reset for task in tasks])
         return cls._named_observations(tasks, observation_names, reads.robot, observations,
                                        *cls._recorded_terms_batch(tasks))

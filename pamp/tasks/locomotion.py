@@ -758,9 +758,7 @@ class LocomotionTask(RobotTask):
         (:meth:`_state_batch` of the same step) and the previous actions (N, 19) if already computed."""
         commands = commands or _CommandBatch.of(tasks)
         if state is None:
-            yaw = yaw_from_rotation(robot.rotation)
-            heading_error = wrap_angle(commands.heading - yaw)
-            yaw_rate_cmd = np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, commands.heading, yaw))
+            _, heading_error, yaw_rate_cmd = LocomotionTask._heading_terms(tasks, robot, commands)
         else:
             heading_error, yaw_rate_cmd = state["heading_error"], state["yaw_rate_cmd"]
         return {
@@ -772,6 +770,15 @@ class LocomotionTask(RobotTask):
             "ee_quat_cmd": commands.ee_quat,
             **LocomotionTask._gait_clock_parts(tasks),
         }
+
+    @staticmethod
+    def _heading_terms(
+        tasks: Sequence["LocomotionTask"], robot: RobotStateBatch, commands: "_CommandBatch"
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(yaw, heading error, yaw-rate command), (N,) each, from the robots' poses and their heading commands."""
+        yaw = yaw_from_rotation(robot.rotation)
+        heading_error = wrap_angle(commands.heading - yaw)
+        return yaw, heading_error, np.atleast_1d(heading_yaw_rate(tasks[0]._config.commands, commands.heading, yaw))
 
     @staticmethod
     def _gait_clock_parts(tasks: Sequence["LocomotionTask"]) -> dict[str, np.ndarray]:
@@ -832,24 +839,63 @@ class LocomotionTask(RobotTask):
         # RobotTask.after_step (above) made this step's action every task's previous action.
         parts = cls._policy_observation_parts_batch(tasks, robot, state=state, commands=commands,
                                                     previous_actions=action)
-        observations = {
-            "observation": noisy_policy_observations(tasks, parts),
-            "commands/lin_vel": commands.lin_vel,
-            "commands/yaw_rate": state["yaw_rate_cmd"][:, None],
-            "commands/ee_pos": commands.ee_pos,
-            "commands/ee_quat": commands.ee_quat,
-            "terrain_level": np.array([[float(task._curriculum.level(task._env_index))] for task in tasks]),
-        }
-        if first._config.height_scan:
-            observations["height_scan"] = height_scans(tasks, robot, yaw=state["yaw"])
-        if first._config.arm_ik_observation:
-            observations["commands/arm_ik_action"] = np.stack(
-                [task._arm_ik_action(env_physics) for task, env_physics in zip(tasks, physics)])
+        observations = cls._task_observations_batch(tasks, physics, robot, commands, noisy_policy_observations(tasks, parts),
+                                                    state["yaw"], state["yaw_rate_cmd"])
         total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
         if first._config.only_positive_rewards:
             total = [max(value, 0.0) for value in total]
         return cls._batched_output(tasks, observation_names, robot, observations, terms, metrics, total,
                                    terminated, terminated.tolist())
+
+
+    @classmethod
+    def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:
+        """Where the batched step applies (``RobotTask._can_batch_after_step``): an env's first observation reads its
+        own state only (of the shared terrain curriculum, its own level, which only its own reset moves)."""
+        return cls._can_batch_after_step(tasks, LocomotionTask, observation_names)
+
+    @classmethod
+    def batched_reset_observations(
+        cls,
+        tasks: Sequence["LocomotionTask"],
+        physics: Sequence[mjcf.Physics],
+        observation_names: Sequence[str],
+        sizing_names: Sequence[str],
+    ) -> dict[str, np.ndarray]:
+        """The first observations of N envs just initialized (``RobotTask.batched_reset_observations``), from one
+        read of the batch."""
+        robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
+        commands = _CommandBatch.of(tasks)
+        yaw, heading_error, yaw_rate_cmd = cls._heading_terms(tasks, robot, commands)
+        parts = cls._policy_observation_parts_batch(
+            tasks, robot, state={"heading_error": heading_error, "yaw_rate_cmd": yaw_rate_cmd}, commands=commands)
+        observations = cls._task_observations_batch(tasks, physics, robot, commands,
+                                                    reset_policy_observations(tasks, parts, sizing_names), yaw,
+                                                    yaw_rate_cmd)
+        return cls._named_observations(tasks, observation_names, robot, observations, *cls._recorded_terms_batch(tasks))
+
+    @staticmethod
+    def _task_observations_batch(
+        tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], robot: RobotStateBatch,
+        commands: "_CommandBatch", policy_observations: np.ndarray, yaw: np.ndarray, yaw_rate_cmd: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """The task's observables other than the reward terms and metrics, (N, ...) each, given the (noisy)
+        ``policy_observations``, the commands, the trunks' yaw and the yaw-rate commands, (N,) each."""
+        observations = {
+            "observation": policy_observations,
+            "commands/lin_vel": commands.lin_vel,
+            "commands/yaw_rate": yaw_rate_cmd[:, None],
+            "commands/ee_pos": commands.ee_pos,
+            "commands/ee_quat": commands.ee_quat,
+            "terrain_level": np.array([[float(task._curriculum.level(task._env_index))] for task in tasks]),
+        }
+        first = tasks[0]
+        if first._config.height_scan:
+            observations["height_scan"] = height_scans(tasks, robot, yaw=yaw)
+        if first._config.arm_ik_observation:
+            observations["commands/arm_ik_action"] = np.stack(
+                [task._arm_ik_action(env_physics) for task, env_physics in zip(tasks, physics)])
+        return observations
 
 
 #: Interned soft joint limits (:meth:`LocomotionTask._soft_joint_limits`), by their bytes.
@@ -1133,6 +1179,20 @@ def noisy_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np
             observation[k, history.columns] = task._history.observe(observation[k, history.sources],
                                                                     task._steps_in_episode)
     return observation
+
+
+def reset_policy_observations(tasks: Sequence[RobotTask], parts: Mapping[str, np.ndarray],
+                              sizing_names: Sequence[str]) -> np.ndarray:
+    """:func:`noisy_policy_observations` of envs just reset, as composer's updater reset evaluates the observable:
+    once more before, the result unused, where ``"observation"`` is in its sizing pass (``sizing_names``).
+
+    Of the tasks' observables only the policy observation draws random numbers (its noise), so this leaves every
+    env's random state, and its history (keyed by the episode's step: filled from the second evaluation), as the
+    env-by-env observables do.
+    """
+    if "observation" in sizing_names:
+        noisy_policy_observations(tasks, parts)
+    return noisy_policy_observations(tasks, parts)
 
 
 class ProprioHistory:
