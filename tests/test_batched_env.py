@@ -10,7 +10,7 @@ import pytest
 import torch
 from dm_control import composer
 from torchrl.envs import DoubleToFloat, SerialEnv, TransformedEnv
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 from pamp.envs import (
     BatchedComposerEnv,
@@ -120,40 +120,31 @@ def test_batched_env_matches_serial_env(serial_reference, physics_threads):
 
 def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor, *, batched_resets: bool = False) -> list:
     """:func:`_rollout`, checking that every step took the task's batched hooks (no silent per-env fallback),
-    and with ``batched_resets`` that every reset after the first (which binds the fast path) observed its envs
-    in the task's batched pass."""
-    calls = {"before": 0, "after": 0, "reset": 0}
+    and with ``batched_resets`` that every fast reset (all but the first, which binds the fast path) was observed
+    in the task's batched pass (none through the per-env observables)."""
+    calls = {"before": 0, "after": 0, "reset": 0, "reset_envs": 0, "per_env_reset": 0}
     before, after = task_class.batched_before_step, task_class.batched_after_step
-    reset = task_class.batched_reset_observations
-    initialized = []
+    reset, per_env_reset = task_class.batched_reset_observations, FastComposerEnvironment._observe_reset
 
-    def count(kind, method):
+    def count(kind, method, size=None):
         def wrapped(*args, **kwargs):
             result = method(*args, **kwargs)
             calls[kind] += result is not False and result is not None
+            if size is not None:
+                calls[size] += len(args[0])
             return result
         return wrapped
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(task_class, "batched_before_step", count("before", before))
         patch.setattr(task_class, "batched_after_step", count("after", after))
-        patch.setattr(task_class, "batched_reset_observations", count("reset", reset))
-        patch.setattr(FastComposerEnvironment, "initialize_fast", _appending(initialized, FastComposerEnvironment))
+        patch.setattr(task_class, "batched_reset_observations", count("reset", reset, size="reset_envs"))
+        patch.setattr(FastComposerEnvironment, "_observe_reset", count("per_env_reset", per_env_reset))
         records = _rollout(env, actions)
     assert calls["before"] > 0 and calls["after"] == calls["before"]
     if batched_resets:
-        assert initialized and calls["reset"] > 0, "the fast resets should be observed in batched passes"
+        assert calls["reset_envs"] > 0 and calls["per_env_reset"] == 0, calls
     return records
-
-
-def _appending(calls: list, owner: type):
-    """``owner.initialize_fast``, appending each call's env to ``calls``."""
-    method = owner.initialize_fast
-
-    def wrapped(self):
-        calls.append(self)
-        return method(self)
-    return wrapped
 
 
 #: Stage 2 with half-second episodes and commands resampled every 0.1-0.2 s (randomization and
@@ -189,8 +180,8 @@ def test_batched_cart_env_matches_per_env_composer_steps(commands, physics_threa
     steps = reference[1::2]
     assert torch.stack([r["terminated"] for r in steps]).any(), "the reference rollout should include a failure"
     assert torch.stack([r["truncated"] for r in steps]).any(), "the reference rollout should include a time-out"
-    stages = torch.stack([r["curriculum_stage"] for r in reference[2::2]])  # after each step's resets
-    assert ((stages == 0).any(1) & (stages == 1).any(1)).any(), "some reset should show both stages"
+    stages = torch.cat([r["curriculum_stage"].flatten() for r in steps])
+    assert {0.0, 1.0} <= set(stages.tolist()), "the curriculum should move on within the rollout"
 
     env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_TWO_STAGES), seed=SEED,
                         physics_threads=physics_threads, command_source=None if commands == "sampled" else sources)
@@ -217,6 +208,48 @@ def test_batched_cart_resets_report_each_envs_curriculum_stage():
     env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_TWO_STAGES), seed=SEED)
     _assert_identical(reference, _rollout_batched_hooks(CartPushingTask, env, actions, batched_resets=True))
     env.close()
+
+
+def test_mixed_batched_and_per_env_resets_start_the_episodes_in_order():
+    """An env with a corruptor (per-env path) among batched ones: the envs that reset together start their episodes
+    in env order, so the shared curriculum moves on at the same env's reset as env by env."""
+    actions = torch.zeros(40, NUM_ENVS, layout.NUM_ACTIONS)  # every episode times out, all together
+    curriculum = CartCurriculum(CART_TWO_STAGES)
+    reference_env = _serial_env(lambda i: CartPushingTask(CART_CONFIG, curriculum=curriculum), NUM_ENVS,
+                                CART_TWO_STAGES.max_episode_length)
+    reference = _rollout(reference_env, actions)
+    reference_env.close()
+    env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_TWO_STAGES), seed=SEED)
+    # On env 0: the curriculum moves on at env 1's reset, which a batched pass run first would move to env 2's.
+    env.tasks[0].observables["commands/lin_vel"].corruptor = lambda value, random_state: value
+    records = _rollout(env, actions)
+    assert [e.batchable for e in env.base_env.composer_envs] == [False] + [True] * (NUM_ENVS - 1)
+    _assert_identical(reference, records)
+    env.close()
+
+
+def test_envs_stepped_after_their_episode_ended_reset_in_the_step_as_composer_does():
+    """``step`` without TorchRL's reset: an env whose episode ended resets inside the next step (composer's
+    step-through reset, reward 0, not done), the batched observations included."""
+    actions = torch.zeros(40, NUM_ENVS, layout.NUM_ACTIONS)
+    curriculum = CartCurriculum(CART_TWO_STAGES)
+    reference_env = _serial_env(lambda i: CartPushingTask(CART_CONFIG, curriculum=curriculum), NUM_ENVS,
+                                CART_TWO_STAGES.max_episode_length)
+    env = make_cart_env(NUM_ENVS, config=CART_CONFIG, curriculum=CartCurriculum(CART_TWO_STAGES), seed=SEED)
+    results = []
+    for each in (reference_env, env):
+        td, records = each.reset(), []
+        for action in actions:
+            stepped = each.step(td.set("action", action.clone()))
+            records.append(stepped["next"].clone())
+            td = step_mdp(stepped, keep_other=False)
+        results.append(records)
+        each.close()
+    done_steps = [t for t, r in enumerate(results[0]) if r["done"].any()]
+    assert done_steps and done_steps[-1] + 1 < len(actions), "some episode should end and be stepped through"
+    through = results[0][done_steps[0] + 1]
+    assert not through["done"].any() and (through["reward"] == 0).all()
+    _assert_identical(results[0], results[1])
 
 
 def test_per_env_path_matches_serial_env():
@@ -615,7 +648,7 @@ def test_fast_path_reset_falls_back_when_observables_change_and_keeps_reset_forw
     env = make_locomotion_env(2, terrain="flat", render_meshes=False, seed=SEED)
     composer_env = env.base_env.composer_envs[0]
     calls = {"fast": 0, "composer": 0, "reset_context": 0}
-    fast, composer_reset = FastComposerEnvironment.initialize_fast, FastComposerEnvironment.reset
+    fast, composer_reset = FastComposerEnvironment._initialize_fast, FastComposerEnvironment.reset
 
     def counting(kind, method, owner=composer_env):
         def wrapped(self, *args):
@@ -624,7 +657,7 @@ def test_fast_path_reset_falls_back_when_observables_change_and_keeps_reset_forw
             return method(self, *args)
         return wrapped
 
-    monkeypatch.setattr(FastComposerEnvironment, "initialize_fast", counting("fast", fast))
+    monkeypatch.setattr(FastComposerEnvironment, "_initialize_fast", counting("fast", fast))
     monkeypatch.setattr(FastComposerEnvironment, "reset", counting("composer", composer_reset))
     env.reset()
     env.reset()

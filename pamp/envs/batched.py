@@ -18,8 +18,7 @@ A task class may also step all its envs at once: ``RobotTask.batched_before_step
 ``RobotTask.batched_after_step`` (implemented by :class:`~pamp.tasks.locomotion.LocomotionTask` and
 :class:`~pamp.tasks.cart_pushing.CartPushingTask`) replace the per-env hooks and observables with
 one vectorized pass over the N envs, again bit-identical; other tasks use the per-env path. The envs reset
-in one call may likewise be observed together (``RobotTask.batched_reset_observations``, implemented by the
-cart task, whose random-action episodes end every ~50 steps).
+in one call are likewise observed together (``RobotTask.batched_reset_observations``, implemented by both).
 
 The physics of a step can run in a thread pool (``physics_threads``): MuJoCo's Python bindings
 release the GIL inside ``mj_step1``/``mj_step2``, so two threads advance two models at once.
@@ -73,7 +72,7 @@ _OBSERVABLE_SETTINGS = operator.attrgetter("enabled", "update_interval", "delay"
                                            "corruptor")
 #: composer hooks the fast path never calls (FastComposerEnvironment._bind_fast_path decides on them).
 _SUBSTEP_HOOKS = ("before_substep", "after_substep")
-#: One tuple per distinct list of enabled observable names (see ``_bind_fast_path``).
+#: One tuple per distinct list of observable names (the enabled ones and the sizing pass's; see ``_bind_fast_path``).
 _OBSERVATION_NAMES: dict[tuple[str, ...], tuple[str, ...]] = {}
 _WARNING_NAMES = tuple(mujoco.mjtWarning.__members__)[: int(mujoco.mjtWarning.mjNWARNING)]
 
@@ -153,8 +152,8 @@ class FastComposerEnvironment(composer.Environment):
         one attempt (composer retries an ``EpisodeInitializationError`` ``max_reset_attempts`` times).
         """
         if self.can_fast_reset:
-            self.initialize_fast()
-            self.observe_reset(outputs)
+            self._initialize_fast()
+            self._observe_reset(outputs)
             return
         timestep = self.reset()
         for output, value in zip(outputs, timestep.observation.values()):
@@ -167,10 +166,10 @@ class FastComposerEnvironment(composer.Environment):
         return (self._fast and not (self._recompile_mjcf_every_episode or self._mjcf_never_compiled)
                 and self._observables_signature() == self._bound_signature)
 
-    def initialize_fast(self) -> None:
+    def _initialize_fast(self) -> None:
         """The first half of a fast-path reset: the episode's initialization, without the observables.
 
-        The caller then evaluates the observables: :meth:`observe_reset`, or the task's
+        The caller then evaluates the observables: :meth:`_observe_reset`, or the task's
         ``batched_reset_observations`` for several envs at once. Only valid where :attr:`can_fast_reset`.
         """
         if self._fixed_initial_state:
@@ -188,7 +187,7 @@ class FastComposerEnvironment(composer.Environment):
         self._updater_current = False
         self._reset_next_step = False
 
-    def observe_reset(self, outputs: Sequence[np.ndarray]) -> None:
+    def _observe_reset(self, outputs: Sequence[np.ndarray]) -> None:
         """The second half of a fast-path reset: the observables as composer's ``Updater.reset`` calls them.
 
         composer evaluates every observable without an array spec once to size its buffers (results unused),
@@ -417,7 +416,8 @@ class FastComposerEnvironment(composer.Environment):
 
     @property
     def batchable(self) -> bool:
-        """Whether the task's step hooks may run batched with other envs' (fast path, task-only hooks)."""
+        """Whether the task's step hooks may run batched with other envs' (fast path, task-only hooks, no
+        observable corruptors)."""
         return self._batchable
 
     def count_step(self) -> None:
@@ -824,7 +824,7 @@ class BatchedComposerEnv(EnvBase):
         self._record_batch(rows, *(np.array(column) for column in zip(*outcomes)))
         return True
 
-    def _step_through_resets(self, indices: list[int]) -> None:
+    def _step_through_resets(self, indices: Sequence[int]) -> None:
         """What ``composer.Environment.step`` does before the first/after the last step: a reset (of the envs
         at ``indices``)."""
         self._reset_envs(indices)
@@ -832,36 +832,40 @@ class BatchedComposerEnv(EnvBase):
             self._reward[k] = 0.0
             self._terminated[k] = self._truncated[k] = False
 
-    def _reset_envs(self, indices: list[int]) -> None:
+    def _reset_envs(self, indices: Sequence[int]) -> None:
         """``reset_into`` of the envs at ``indices``, their first observations into their rows.
 
-        Where the task says it can (``can_batch_reset_observations``), fast-path envs of one batchable task class
-        and one observation layout are initialized one by one and then observed in one
-        ``batched_reset_observations`` pass, bit-identical to ``reset_into`` (each env draws from its own random
-        state, so the order across envs does not matter); the other envs reset through ``reset_into``, in order.
+        Where the task says it can (``can_batch_reset_observations``), the fast-path envs of one batchable task
+        class and one observation layout are observed together: each is initialized in its turn (the other envs
+        reset through ``reset_into`` in theirs, so the episodes start in the same order as env by env), then one
+        ``batched_reset_observations`` pass gives their first observations, bit-identical to ``reset_into``'s
+        (every env draws from its own random state, and the tasks read state shared between envs as of each
+        env's own reset).
         """
         envs = self._envs
-        fast = [k for k in indices if envs[k].batchable and envs[k].can_fast_reset]
-        task_class = self._batch_class([envs[k] for k in fast]) if fast else None
+        batched = [k for k in indices if envs[k].batchable and envs[k].can_fast_reset]
+        task_class = self._batch_class([envs[k] for k in batched]) if batched else None
         if task_class is not None:
-            first = envs[fast[0]]
+            first = envs[batched[0]]
             names, sizing = first.observation_names, first.sizing_names
             # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
             same_layout = all((envs[k].observation_names is names or envs[k].observation_names == names)
-                              and (envs[k].sizing_names is sizing or envs[k].sizing_names == sizing) for k in fast)
-            tasks = [envs[k].task for k in fast]
-            if same_layout and task_class.can_batch_reset_observations(tasks, names):
-                for k in fast:
-                    envs[k].initialize_fast()
-                observations = task_class.batched_reset_observations(
-                    tasks, [envs[k].hook_physics for k in fast], names, sizing)
-                rows = fast if len(fast) < len(envs) else slice(None)
-                for name, array in zip(names, self._observations):
-                    array[rows] = observations[name]
-                batched = set(fast)
-                indices = [k for k in indices if k not in batched]
+                              and (envs[k].sizing_names is sizing or envs[k].sizing_names == sizing) for k in batched)
+            tasks = [envs[k].task for k in batched]
+            if not (same_layout and task_class.can_batch_reset_observations(tasks, names)):
+                batched = []
+        in_batch = set(batched)
         for k in indices:
-            envs[k].reset_into(self._rows[k])
+            if k in in_batch:
+                envs[k]._initialize_fast()
+            else:
+                envs[k].reset_into(self._rows[k])
+        if batched:
+            observations = task_class.batched_reset_observations(
+                tasks, [envs[k].hook_physics for k in batched], names, sizing)
+            rows = batched if len(batched) < len(envs) else slice(None)
+            for name, array in zip(names, self._observations):
+                array[rows] = observations[name]
 
     def _record(self, k: int, reward: float, discount: float, episode_over: bool) -> None:
         record_step_outcome(self._reward, self._terminated, self._truncated, k, reward, discount, episode_over)

@@ -379,13 +379,14 @@ class RobotTask(composer.Task):
     ) -> bool:
         """Whether ``task_class.batched_after_step`` covers these envs: every task a plain ``task_class``
         (not a subclass, which may change the hooks) of one shared ``_config``, every observation named
-        one of the task's observables or a robot observable of :data:`BATCHED_ROBOT_OBSERVABLES`."""
+        one of the task's observables or a robot observable of :data:`BATCHED_ROBOT_OBSERVABLES`, the policy
+        observation among them (the batched passes always draw its noise)."""
         first = tasks[0]
         if not all(type(task) is task_class and task._config is first._config for task in tasks):
             return False
         prefix = first._robot_observation_prefix
         covered = set(first.task_observables) | {prefix + name for name in BATCHED_ROBOT_OBSERVABLES}
-        return set(observation_names) <= covered
+        return "observation" in observation_names and set(observation_names) <= covered
 
     @property
     def _robot_observation_prefix(self) -> str:

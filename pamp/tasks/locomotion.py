@@ -839,19 +839,19 @@ class LocomotionTask(RobotTask):
         # RobotTask.after_step (above) made this step's action every task's previous action.
         parts = cls._policy_observation_parts_batch(tasks, robot, state=state, commands=commands,
                                                     previous_actions=action)
-        observations = cls._task_observations_batch(tasks, physics, robot, commands, noisy_policy_observations(tasks, parts),
-                                                    state["yaw"], state["yaw_rate_cmd"])
+        observations = cls._task_observations_batch(tasks, physics, robot, commands,
+                                                    noisy_policy_observations(tasks, parts), state["yaw"],
+                                                    state["yaw_rate_cmd"])
         total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
         if first._config.only_positive_rewards:
             total = [max(value, 0.0) for value in total]
         return cls._batched_output(tasks, observation_names, robot, observations, terms, metrics, total,
                                    terminated, terminated.tolist())
 
-
     @classmethod
     def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:
         """Where the batched step applies (``RobotTask._can_batch_after_step``): an env's first observation reads its
-        own state only (of the shared terrain curriculum, its own level, which only its own reset moves)."""
+        own state only (its terrain level from its own curriculum)."""
         return cls._can_batch_after_step(tasks, LocomotionTask, observation_names)
 
     @classmethod
@@ -869,10 +869,11 @@ class LocomotionTask(RobotTask):
         yaw, heading_error, yaw_rate_cmd = cls._heading_terms(tasks, robot, commands)
         parts = cls._policy_observation_parts_batch(
             tasks, robot, state={"heading_error": heading_error, "yaw_rate_cmd": yaw_rate_cmd}, commands=commands)
-        observations = cls._task_observations_batch(tasks, physics, robot, commands,
-                                                    reset_policy_observations(tasks, parts, sizing_names), yaw,
+        policy_observations = reset_policy_observations(tasks, parts, sizing_names)
+        observations = cls._task_observations_batch(tasks, physics, robot, commands, policy_observations, yaw,
                                                     yaw_rate_cmd)
-        return cls._named_observations(tasks, observation_names, robot, observations, *cls._recorded_terms_batch(tasks))
+        return cls._named_observations(tasks, observation_names, robot, observations,
+                                       *cls._recorded_terms_batch(tasks))
 
     @staticmethod
     def _task_observations_batch(
