@@ -110,6 +110,26 @@ def test_reset_holds_the_handle_for_three_seconds_standing_still(randomized):
         assert abs(task.cart.handle_height(physics) - task.cart.nominal_handle_height) < NOMINAL.cart_height_tolerance
 
 
+def test_the_first_episode_lasts_as_long_as_the_next():
+    """The nominal stance settled at an env's first reset is not episode time: the first episode times out after
+    its stage's length, as later ones do (it used to end after one step of a 0.5 s stage)."""
+    stages = CurriculumConfig(stages=(CurriculumStage("short", episode_length=0.5, max_yaw_rate=0.0),))
+    env = make_cart_env(2, curriculum=CartCurriculum(stages), seed=0)
+    td = env.reset()
+    assert [e.physics.time() for e in env.base_env.composer_envs] == [0.0, 0.0]
+    lengths, steps = [], 0
+    while len(lengths) < 2:
+        td["action"] = torch.as_tensor(np.stack([task.holding_action for task in env.tasks]), dtype=torch.float32)
+        stepped, td = env.step_and_maybe_reset(td)
+        steps += 1
+        if stepped["next", "done"].any():
+            assert stepped["next", "truncated"].all(), [task.termination_reason for task in env.tasks]
+            lengths.append(steps)
+            steps = 0
+    assert lengths == [round(0.5 / env.tasks[0].control_timestep)] * 2
+    env.close()
+
+
 def test_reset_pose_follows_the_sampled_relative_pose(nominal):
     task, env = nominal
     ts, physics = _reset(task, env)

@@ -87,9 +87,9 @@ from pamp.tasks.locomotion import (
     ProprioHistory,
     control_timesteps_of,
     noisy_policy_observations,
-    reset_policy_observations,
     pose_terminations,
     proprioception_parts,
+    reset_policy_observations,
     robot_state_batch,
     shared_regularization_terms,
     tracking_metrics,
@@ -1014,8 +1014,11 @@ class CartPushingTask(RobotTask):
         self.reset_robot(physics, position=np.zeros(3), yaw=0.0)
         self._set_trunk_pose(physics, np.array([0.0, 0.0, SPAWN_HEIGHT]), np.array([1.0, 0.0, 0.0, 0.0]))
         physics.forward()  # dm_control's step() assumes mj_step1 already ran for the current state
+        start_time = physics.data.time
         for _ in range(int(round(_STANCE_SETTLE_TIME / self.physics_timestep))):
             physics.step()
+        # The settling is not part of the episode: composer's time limit counts the physics time from the reset.
+        physics.data.time = start_time
         quat = np.array(physics.bind(self._robot.base_body).xquat)
         yaw = math.atan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]), 1 - 2 * (quat[2] ** 2 + quat[3] ** 2))
         tilt = quat_multiply(quat_from_euler(0.0, 0.0, -yaw), quat)
