@@ -143,7 +143,9 @@ def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor, *, batc
         records = _rollout(env, actions)
     assert calls["before"] > 0 and calls["after"] == calls["before"]
     if batched_resets:
-        assert calls["reset_envs"] > 0 and calls["per_env_reset"] == 0, calls
+        assert calls["per_env_reset"] == 0, calls
+        if any(record["done"].any() for record in records[1::2]):  # some episode ended: its env reset
+            assert calls["reset_envs"] > 0, calls
     return records
 
 
