@@ -315,9 +315,9 @@ class RobotTask(composer.Task):
     def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:
         """Whether :meth:`batched_reset_observations` covers these envs (the base task: never).
 
-        Asked before the envs are initialized: where it holds, the batched env initializes all of them and then
-        observes them together, so the task must also make each env's first observation independent of the other
-        envs' initialization (state shared between envs, such as a curriculum, read as of the env's own reset).
+        Asked before the envs are initialized: where it holds, the batched env initializes each in its turn and
+        observes them together afterwards, so the task must make each env's first observation independent of the
+        later envs' initialization (state shared between envs, such as a curriculum, read as of the env's own reset).
         """
         return False
 
