@@ -843,7 +843,7 @@ class BatchedComposerEnv(EnvBase):
         env's own reset).
         """
         envs = self._envs
-        batched = [k for k in indices if envs[k].batchable and envs[k].can_fast_reset]
+        batched = [k for k in indices if envs[k].batchable]
         task_class = self._batch_class([envs[k] for k in batched]) if batched else None
         if task_class is not None:
             first = envs[batched[0]]
@@ -851,8 +851,11 @@ class BatchedComposerEnv(EnvBase):
             # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
             same_layout = all((envs[k].observation_names is names or envs[k].observation_names == names)
                               and (envs[k].sizing_names is sizing or envs[k].sizing_names == sizing) for k in batched)
-            tasks = [envs[k].task for k in batched]
-            if not (same_layout and task_class.can_batch_reset_observations(tasks, names)):
+            if same_layout and task_class.can_batch_reset_observations([envs[k].task for k in batched], names):
+                # Asked last: it compares every observable's settings, which reset_into would do again.
+                batched = [k for k in batched if envs[k].can_fast_reset]
+                tasks = [envs[k].task for k in batched]
+            else:
                 batched = []
         in_batch = set(batched)
         for k in indices:

@@ -1478,9 +1478,12 @@ class CartPushingTask(RobotTask):
     # -- policy observation -------------------------------------------------------------------------
     def policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
         """Noise-free components of the 83-d observation, by layout name."""
+        return {name: value[0] for name, value in self._own_policy_observation_parts(physics).items()}
+
+    def _own_policy_observation_parts(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
+        """:meth:`_policy_observation_parts_batch` of this env alone (a batch of one)."""
         reads = _CartReads.read([self], [physics])
-        parts = self._policy_observation_parts_batch([self], reads.robot, reads.cart, _CartCommandBatch.of([self]))
-        return {name: value[0] for name, value in parts.items()}
+        return self._policy_observation_parts_batch([self], reads.robot, reads.cart, _CartCommandBatch.of([self]))
 
     @staticmethod
     def _policy_observation_parts_batch(
@@ -1506,9 +1509,7 @@ class CartPushingTask(RobotTask):
         }
 
     def _policy_observation(self, physics: mjcf.Physics) -> np.ndarray:
-        reads = _CartReads.read([self], [physics])
-        parts = self._policy_observation_parts_batch([self], reads.robot, reads.cart, _CartCommandBatch.of([self]))
-        return noisy_policy_observations([self], parts)[0]
+        return noisy_policy_observations([self], self._own_policy_observation_parts(physics))[0]
 
     # -- batched step ---------------------------------------------------------------------------------
     @classmethod
