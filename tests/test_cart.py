@@ -9,7 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
-from dm_control import mjcf
+from dm_control import composer, mjcf
 from dm_control.locomotion.arenas import floors
 
 from pamp.physics import CART_BIT, GROUND_BIT, ROBOT_BIT, SIM_TIMESTEP
@@ -199,6 +199,9 @@ def test_casters_trail_into_the_direction_of_travel():
 def test_wheel_damping_slows_rolling():
     _, cart, physics = make_scene(wheel_damping=0.0123)
     np.testing.assert_array_equal(physics.bind(cart.wheel_joints).damping, 0.0123)
+    cart.set_wheel_damping(physics, 0.02)  # in the compiled model, the other joints untouched
+    np.testing.assert_array_equal(physics.bind(cart.wheel_joints).damping, 0.02)
+    assert np.count_nonzero(physics.model.dof_damping == 0.02) == len(cart.wheel_joints)
     distances = [forward_displacement(damping) for damping in (0.0, 0.005, 0.02)]
     assert distances[0] > distances[1] > distances[2] > 0.0
     assert distances[0] > 1.5 * distances[2]
@@ -221,6 +224,61 @@ def test_set_mass_scale_rescales_compiled_masses_in_place():
         assert physics.bind(cart.bodies).mass.sum() == pytest.approx(scale * cart.mass, rel=1e-12)
     # And it matters dynamically: a heavier cart rolls less under the same push.
     assert forward_displacement(mass_scale=1.5) < forward_displacement(mass_scale=0.5)
+
+
+@pytest.mark.parametrize("bodies_before", [0, 2])
+def test_pose_and_velocity_writes_match_composers_entity_methods(bodies_before):
+    """The cached free-joint writes give composer.Entity's qpos, qvel and dirty flag, wherever the joint sits."""
+    scenes = []
+    for _ in range(2):
+        arena = floors.Floor(size=(6, 6))
+        for k in range(bodies_before):  # free bodies ahead of the cart move its joint's addresses
+            arena.mjcf_model.worldbody.add("body", name=f"box{k}").add("freejoint")
+            arena.mjcf_model.find("body", f"box{k}").add("geom", type="box", size=[0.1, 0.1, 0.1])
+        cart = ShoppingCart()
+        arena.add_free_entity(cart)
+        scenes.append((cart, mjcf.Physics.from_mjcf_model(arena.mjcf_model)))
+    (cart, physics), (reference_cart, reference) = scenes
+    quaternion = np.array([0.9, 0.1, -0.2, 0.3])  # not unit: both normalize it
+    for target, entity, own in ((physics, cart, True), (reference, reference_cart, False)):
+        target.forward()
+        assert not target.is_dirty
+        set_pose = ShoppingCart.set_pose if own else composer.Entity.set_pose
+        set_velocity = ShoppingCart.set_velocity if own else composer.Entity.set_velocity
+        set_pose(entity, target, position=np.array([0.4, -0.3, 0.05]), quaternion=quaternion)
+        assert target.is_dirty
+        target.forward()
+        set_velocity(entity, target, velocity=np.array([0.2, 0.1, 0.0]), angular_velocity=np.array([0.0, 0.0, 0.7]))
+        assert target.is_dirty
+        set_pose(entity, target, quaternion=quaternion[::-1])  # orientation only: the position stays
+    np.testing.assert_array_equal(physics.data.qpos, reference.data.qpos)
+    np.testing.assert_array_equal(physics.data.qvel, reference.data.qvel)
+    np.testing.assert_array_equal(np.asarray(cart.get_pose(physics)[0]), [0.4, -0.3, 0.05])
+
+
+def test_pose_writes_follow_a_recompiled_model():
+    """The addresses are looked up again for a new model: a body inserted ahead of the cart moves its joint."""
+    arena, cart, physics = make_scene()
+    cart.set_pose(physics, position=np.array([0.5, 0.0, 0.0]))
+    box = arena.mjcf_model.worldbody.insert("body", 0, name="box")
+    box.add("freejoint")
+    box.add("geom", type="box", size=[0.1, 0.1, 0.1])
+    recompiled = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    cart.set_pose(recompiled, position=np.array([-0.5, 1.0, 0.0]))
+    np.testing.assert_array_equal(recompiled.bind(mjcf.get_frame_freejoint(cart.mjcf_model)).qpos[:3], [-0.5, 1.0, 0.0])
+    np.testing.assert_array_equal(recompiled.bind(box.freejoint).qpos[:3], [0.0, 0.0, 0.0])
+
+
+def test_pose_of_an_entity_without_a_free_joint_moves_its_attachment_frame():
+    arena = floors.Floor(size=(6, 6))
+    cart = ShoppingCart()
+    arena.attach(cart)  # welded to the world: no free joint
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    cart.set_pose(physics, position=np.array([1.0, 2.0, 0.0]), quaternion=np.array([0.0, 0.0, 0.0, 2.0]))
+    frame = physics.bind(mjcf.get_attachment_frame(cart.mjcf_model))
+    np.testing.assert_array_equal(frame.pos, [1.0, 2.0, 0.0])
+    np.testing.assert_array_equal(frame.quat, [0.0, 0.0, 0.0, 1.0])
+    assert physics.model.nq == len(cart.wheel_joints) + len(cart.swivel_joints)
 
 
 def test_bad_values_raise_naming_the_field():

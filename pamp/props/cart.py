@@ -22,6 +22,7 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
+from pamp.entity_pose import CachedFreeJointPose
 from pamp.physics import CART_BIT, GROUND_BIT, ROBOT_BIT
 
 # --- Dimensions -----------------------------------------------------------------------------
@@ -133,7 +134,7 @@ def _geom_volume(geom_type: str, size: Sequence[float], fromto: Sequence[float] 
     raise ValueError(f"geom type {geom_type!r} has no volume rule here")
 
 
-class ShoppingCart(composer.Entity):
+class ShoppingCart(CachedFreeJointPose):
     """A kid-sized shopping cart: chassis, thin-walled basket, handle bar, two fixed rear wheels
     and two swivelling front casters, all passive."""
 
@@ -410,14 +411,29 @@ class ShoppingCart(composer.Entity):
         scale = _check_finite("mass_scale", scale)
         if scale <= 0.0:
             raise ValueError(f"mass_scale must be positive, got {scale!r}")
-        bound = physics.bind(self._bodies)
-        bound.mass = self._nominal_body_mass * scale
-        bound.inertia = self._nominal_body_inertia * scale
+        bodies, _ = self._model_ids(physics)
+        model = physics.model.ptr
+        model.body_mass[bodies] = self._nominal_body_mass * scale
+        model.body_inertia[bodies] = self._nominal_body_inertia * scale
+        physics.mark_as_dirty()  # what a binding write of the model's masses does
 
     def set_wheel_damping(self, physics: mjcf.Physics, damping: float) -> None:
         """Sets the damping of the four rolling joints (N m s/rad) in the compiled model."""
         damping = _check_non_negative("wheel_damping", damping)
-        physics.bind(self._wheel_joints).damping = damping
+        _, wheel_dofs = self._model_ids(physics)
+        physics.model.ptr.dof_damping[wheel_dofs] = damping
+        physics.mark_as_dirty()
+
+    def _model_ids(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
+        """The cart bodies' ids and the rolling joints' dof addresses in ``physics``' model (looked up once per model:
+        the per-episode writes above skip ``physics.bind``)."""
+        model = physics.model.ptr
+        cached = self.__dict__.get("_model_id_cache")
+        if cached is None or cached[0] is not model:
+            cached = (model, np.array(physics.bind(self._bodies).element_id),
+                      np.array(physics.bind(self._wheel_joints).dofadr))
+            self._model_id_cache = cached
+        return cached[1], cached[2]
 
     # --- Planar state -------------------------------------------------------------------------
     def _yaw(self, physics: mjcf.Physics) -> float:

@@ -22,6 +22,7 @@ from dm_control.composer.observation import observable
 
 from pamp import physics as pamp_physics
 from pamp.assets import GO2, WXAI, menagerie_xml
+from pamp.entity_pose import CachedFreeJointPose
 from pamp.robots import layout
 
 #: Arm mount pose on the trunk (base frame), see the module docstring.
@@ -48,7 +49,7 @@ def _strip_for_attachment(model: mjcf.RootElement) -> None:
         setattr(model.option, attribute, None)
 
 
-class LeggedManipulator(composer.Entity):
+class LeggedManipulator(CachedFreeJointPose):
     """Unitree Go2 with a Trossen WidowX AI arm, joint-space PD position control (19 actions)."""
 
     def _build(
@@ -306,8 +307,7 @@ class LeggedManipulator(composer.Entity):
         targets = layout.action_to_joint_targets(np.clip(action, -1.0, 1.0))
         if target_offsets is not None:
             targets = targets + _checked_offsets(target_offsets, (layout.NUM_ACTIONS,))
-        physics.data.ptr.ctrl[self._indices(physics).actuators] = targets
-        physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
+        self.set_joint_targets(physics, targets)
 
     @staticmethod
     def check_action_batch(actions: np.ndarray, num_envs: int) -> None:
@@ -339,8 +339,19 @@ class LeggedManipulator(composer.Entity):
 
     def set_joint_positions(self, physics: mjcf.Physics, qpos: np.ndarray, qvel: np.ndarray | None = None) -> None:
         """Writes the 20 observed joint positions (and velocities) directly."""
-        physics.bind(self._joints).qpos = qpos
-        physics.bind(self._joints).qvel = 0.0 if qvel is None else qvel
+        indices, data = self._indices(physics), physics.data.ptr
+        data.qpos[indices.joint_qpos] = qpos
+        data.qvel[indices.joint_dof] = 0.0 if qvel is None else qvel
+        physics.mark_as_dirty()  # what a binding write of qpos does
+
+    def set_joint_targets(self, physics: mjcf.Physics, targets: np.ndarray) -> None:
+        """Writes the 19 PD targets (rad, m; ``layout.ACTUATED_JOINT_NAMES`` order) into ``ctrl`` as they are."""
+        physics.data.ptr.ctrl[self._indices(physics).actuators] = targets
+        physics.mark_as_dirty()  # what a ``physics.bind(...).ctrl`` write does
+
+    def base_body_offset(self, physics: mjcf.Physics) -> np.ndarray:
+        """The trunk body's position in the entity's root frame (3,), as compiled."""
+        return physics.model.ptr.body_pos[self._indices(physics).base].copy()
 
     def joint_positions(self, physics: mjcf.Physics) -> np.ndarray:
         """Absolute joint positions (20,)."""

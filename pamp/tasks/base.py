@@ -252,7 +252,7 @@ class RobotTask(composer.Task):
             angular_velocity=np.zeros(3),
         )
         self._previous_action = layout.default_action()
-        physics.bind(self._robot.actuators).ctrl = layout.action_to_joint_targets(self._previous_action)
+        self._robot.set_joint_targets(physics, layout.action_to_joint_targets(self._previous_action))
 
     def before_step(self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState) -> None:
         """Validates the action and sets the PD targets."""

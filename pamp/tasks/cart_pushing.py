@@ -930,7 +930,7 @@ class CartPushingTask(RobotTask):
         self._contact_loss_time = 0.0
         self._lin_vel_error_sum = 0.0
         self._num_clipped_commands = 0
-        self._previous_qvel = np.array(physics.bind(self._robot.joints).qvel)
+        self._previous_qvel = self._robot.joint_velocities(physics)
         self._terms = {name: 0.0 for name in CART_REWARD_WEIGHTS}
         self._metrics = {name: 0.0 for name in CART_METRICS}
         _, _, cart_yaw, _ = self.cart_pose(physics)
@@ -961,6 +961,7 @@ class CartPushingTask(RobotTask):
                 [layout.PD_GAINS[layout.ACTUATED_JOINT_NAMES.index(j.name)].kp for j in self._arm_joints]
             ),
             "foot_geoms": np.array(bind(self._robot.foot_geoms).element_id),
+            "finger_qadr": np.array(bind(self._finger_joints).qposadr),
         }
         model = physics.model
         self._cart_indices = _CartIndices.interned(
@@ -1032,7 +1033,7 @@ class CartPushingTask(RobotTask):
         """Places the trunk body itself (Menagerie's Go2 trunk sits 0.445 m above the entity's root frame)."""
         rotation = np.zeros(9)
         mujoco.mju_quat2Mat(rotation, quat)
-        offset = np.array(physics.bind(self._robot.base_body).pos)
+        offset = self._robot.base_body_offset(physics)
         self._robot.set_pose(physics, position=position - rotation.reshape(3, 3) @ offset, quaternion=quat)
 
     def _apply_cart_parameters(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> EpisodeCartDraw:
@@ -1123,7 +1124,7 @@ class CartPushingTask(RobotTask):
         action[-1] = -1.0  # gripper closed: squeezes the bar
         self._holding_action = np.clip(action, -1.0, 1.0)
         self._previous_action = self._holding_action.copy()
-        physics.bind(self._robot.actuators).ctrl = layout.action_to_joint_targets(self._holding_action)
+        self._robot.set_joint_targets(physics, layout.action_to_joint_targets(self._holding_action))
 
     # -- grasp geometry -------------------------------------------------------------------------------
     def _grasp_target_world(
@@ -1210,14 +1211,15 @@ class CartPushingTask(RobotTask):
     def _close_jaws_on_handle(self, physics: mjcf.Physics) -> None:
         """Closes both carriages until their pads touch the bar (no interpenetration)."""
         model, data = physics.model.ptr, physics.data.ptr
-        joints = physics.bind(self._finger_joints)
+        finger_qpos = self._ids["finger_qadr"]
         q = float(layout.GRIPPER_STROKE)
         for _ in range(3):  # the pads are slightly tilted: iterate the gap measurement
-            joints.qpos = q
+            data.qpos[finger_qpos] = q
             mujoco.mj_kinematics(model, data)
             gap = self._jaw_handle_distance(physics, max_distance=layout.GRIPPER_STROKE)
             q = float(np.clip(q - gap, 0.0, layout.GRIPPER_STROKE))
-        joints.qpos = q
+        data.qpos[finger_qpos] = q
+        physics.mark_as_dirty()  # what a binding write of qpos does
 
     # -- stepping -------------------------------------------------------------------------------------
     def _update_command(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:

@@ -386,7 +386,7 @@ class LocomotionTask(RobotTask):
         self._command = sample_command(self._config.commands, yaw, random_state)
         self._next_resample = random_state.uniform(*self._config.commands.resampling_time)
         self._commanded_distance = 0.0
-        self._previous_qvel = np.array(physics.bind(self._robot.joints).qvel)
+        self._previous_qvel = self._robot.joint_velocities(physics)
         self._terms = {name: 0.0 for name in LOCOMOTION_REWARD_WEIGHTS}
         self._metrics = {name: 0.0 for name in TRACKING_METRICS}
         self._terminated = False

@@ -116,6 +116,14 @@ class DomainRandomizer:
             self._nominal_gains = (np.array(actuators.gainprm[:, 0]), np.array(-actuators.biasprm[:, 2]))
             self._nominal_inertia = np.array(physics.bind(self._bodies).inertia)
             self._nominal_mass = np.array(physics.bind(self._bodies).mass)
+        model = physics.model.ptr
+        if self.__dict__.get("_ids_model") is not model:
+            # Ids looked up once per compiled model: the per-episode writes below skip ``physics.bind``.
+            self._ids_model = model
+            self._contact_geom_ids = np.array(physics.bind(self._contact_geoms).element_id)
+            self._body_ids = np.array(physics.bind(self._bodies).element_id)
+            self._actuator_ids = np.array(physics.bind(self._robot.actuators).element_id)
+            self._base_id = int(physics.bind(self._robot.base_body).element_id)
 
     def apply(self, physics, random_state: np.random.RandomState) -> EpisodeRandomization:
         """Draws one episode's parameters and writes them into ``physics`` in place."""
@@ -151,19 +159,22 @@ class DomainRandomizer:
             joint_position_offset=random_state.uniform(-1, 1, size=n_joints) * cfg.joint_position_offset,
             joint_velocity_offset=random_state.uniform(-1, 1, size=n_joints) * cfg.joint_velocity_offset,
         )
-        geoms = physics.bind(self._contact_geoms)
-        geoms.friction[:, 0] = draw.friction
-        geoms.solref[:, 1] = restitution_to_dampratio(draw.restitution)
+        model = physics.model.ptr
+        geoms = self._contact_geom_ids
+        model.geom_friction[geoms, 0] = draw.friction
+        model.geom_solref[geoms, 1] = restitution_to_dampratio(draw.restitution)
+        physics.mark_as_dirty()  # as the binding writes of these fields would, before the variator runs
         self._mass_variator.apply_variations(physics, random_state)
         # Inertia follows each body's mass factor, so the bodies stay physically consistent.
-        mass = np.array(physics.bind(self._bodies).mass)
+        mass = model.body_mass[self._body_ids]
         ratio = np.divide(mass, self._nominal_mass, out=np.ones_like(mass), where=self._nominal_mass > 0)
-        physics.bind(self._bodies).inertia = self._nominal_inertia * ratio[:, None]
+        model.body_inertia[self._body_ids] = self._nominal_inertia * ratio[:, None]
         kp0, kd0 = self._nominal_gains
-        actuators = physics.bind(self._robot.actuators)
-        actuators.gainprm[:, 0] = kp0 * draw.kp_scale
-        actuators.biasprm[:, 1] = -kp0 * draw.kp_scale
-        actuators.biasprm[:, 2] = -kd0 * draw.kd_scale
-        physics.bind(self._robot.base_body).xfrc_applied = np.concatenate([draw.base_force, draw.base_torque])
+        actuators = self._actuator_ids
+        model.actuator_gainprm[actuators, 0] = kp0 * draw.kp_scale
+        model.actuator_biasprm[actuators, 1] = -kp0 * draw.kp_scale
+        model.actuator_biasprm[actuators, 2] = -kd0 * draw.kd_scale
+        physics.data.ptr.xfrc_applied[self._base_id] = np.concatenate([draw.base_force, draw.base_torque])
+        physics.mark_as_dirty()
         self.last = draw
         return draw
