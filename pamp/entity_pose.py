@@ -8,8 +8,14 @@ looks the addresses up once per compiled model.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 from dm_control import composer, mjcf
+
+from pamp.physics import cached_for_model
+
+_Vector = np.ndarray | Sequence[float] | None
 
 
 class CachedFreeJointPose(composer.Entity):
@@ -20,19 +26,16 @@ class CachedFreeJointPose(composer.Entity):
 
     def _free_joint_addresses(self, physics: mjcf.Physics) -> tuple[int, int] | None:
         """(qpos address, dof address) of the entity's free joint in ``physics``' model, or None (no free joint)."""
-        model = physics.model.ptr
-        cached = self.__dict__.get("_free_joint_cache")
-        if cached is None or cached[0] is not model:
+        def look_up() -> tuple[int, int] | None:
             joint = mjcf.get_frame_freejoint(self.mjcf_model)
-            addresses = None
-            if joint is not None:
-                bound = physics.bind(joint)
-                addresses = (int(bound.qposadr), int(bound.dofadr))
-            cached = (model, addresses)
-            self._free_joint_cache = cached
-        return cached[1]
+            if joint is None:
+                return None
+            bound = physics.bind(joint)
+            return int(bound.qposadr), int(bound.dofadr)
 
-    def set_pose(self, physics: mjcf.Physics, position=None, quaternion=None) -> None:
+        return cached_for_model(self, "_free_joint_cache", physics, look_up)
+
+    def set_pose(self, physics: mjcf.Physics, position: _Vector = None, quaternion: _Vector = None) -> None:
         """``composer.Entity.set_pose``: the free joint's position and (normalized) quaternion."""
         addresses = self._free_joint_addresses(physics)
         if addresses is None:
@@ -46,7 +49,7 @@ class CachedFreeJointPose(composer.Entity):
             qpos[address + 3:address + 7] = quaternion / np.linalg.norm(quaternion)
             physics.mark_as_dirty()
 
-    def set_velocity(self, physics: mjcf.Physics, velocity=None, angular_velocity=None) -> None:
+    def set_velocity(self, physics: mjcf.Physics, velocity: _Vector = None, angular_velocity: _Vector = None) -> None:
         """``composer.Entity.set_velocity``: the free joint's linear and angular velocity."""
         addresses = self._free_joint_addresses(physics)
         if addresses is None:

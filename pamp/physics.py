@@ -8,7 +8,7 @@ so a policy trained in one runs unchanged in the other.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, TypeVar
 
 import numpy as np
 
@@ -111,3 +111,21 @@ def sensordata_indices(model: Any, sensor_ids: Iterable[int]) -> np.ndarray:
     """The ``sensordata`` entries of the given sensors, in order (``model``: an ``MjModel`` or its dm_control wrapper)."""
     ranges = [np.arange(int(model.sensor_adr[i]), int(model.sensor_adr[i]) + int(model.sensor_dim[i])) for i in sensor_ids]
     return np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.intp)
+
+
+_Cached = TypeVar("_Cached")
+
+
+def cached_for_model(owner: object, name: str, physics: Any, build: Callable[[], _Cached]) -> _Cached:
+    """``build()``, computed once per compiled model of ``physics`` and kept on ``owner`` as ``name``.
+
+    For ids and addresses looked up through ``physics.bind`` (several microseconds a call) and then used to index the
+    raw ``MjModel`` / ``MjData`` arrays: a recompile brings a new ``MjModel``, so they are looked up again for it. The
+    cache entry is replaced only once ``build`` returned, so a failed lookup leaves no partial entry behind.
+    """
+    model = physics.model.ptr
+    cached = owner.__dict__.get(name)
+    if cached is None or cached[0] is not model:
+        cached = (model, build())
+        setattr(owner, name, cached)
+    return cached[1]

@@ -240,17 +240,17 @@ def test_pose_and_velocity_writes_match_composers_entity_methods(bodies_before):
         scenes.append((cart, mjcf.Physics.from_mjcf_model(arena.mjcf_model)))
     (cart, physics), (reference_cart, reference) = scenes
     quaternion = np.array([0.9, 0.1, -0.2, 0.3])  # not unit: both normalize it
+    writes = (("set_pose", {"position": np.array([0.4, -0.3, 0.05]), "quaternion": quaternion}),
+              ("set_pose", {"quaternion": quaternion[::-1]}),  # orientation only: the position stays
+              ("set_pose", {"position": [0.4, -0.3, 0.05]}),
+              ("set_velocity", {"velocity": np.array([0.2, 0.1, 0.0])}),
+              ("set_velocity", {"angular_velocity": np.array([0.0, 0.0, 0.7])}),
+              ("set_pose", {}), ("set_velocity", {}))  # nothing to write: composer leaves the physics clean
     for target, entity, own in ((physics, cart, True), (reference, reference_cart, False)):
-        target.forward()
-        assert not target.is_dirty
-        set_pose = ShoppingCart.set_pose if own else composer.Entity.set_pose
-        set_velocity = ShoppingCart.set_velocity if own else composer.Entity.set_velocity
-        set_pose(entity, target, position=np.array([0.4, -0.3, 0.05]), quaternion=quaternion)
-        assert target.is_dirty
-        target.forward()
-        set_velocity(entity, target, velocity=np.array([0.2, 0.1, 0.0]), angular_velocity=np.array([0.0, 0.0, 0.7]))
-        assert target.is_dirty
-        set_pose(entity, target, quaternion=quaternion[::-1])  # orientation only: the position stays
+        for method, arguments in writes:
+            target.forward()
+            getattr(ShoppingCart if own else composer.Entity, method)(entity, target, **arguments)
+            assert target.is_dirty == bool(arguments), (own, method, arguments)
     np.testing.assert_array_equal(physics.data.qpos, reference.data.qpos)
     np.testing.assert_array_equal(physics.data.qvel, reference.data.qvel)
     np.testing.assert_array_equal(np.asarray(cart.get_pose(physics)[0]), [0.4, -0.3, 0.05])
@@ -267,6 +267,29 @@ def test_pose_writes_follow_a_recompiled_model():
     cart.set_pose(recompiled, position=np.array([-0.5, 1.0, 0.0]))
     np.testing.assert_array_equal(recompiled.bind(mjcf.get_frame_freejoint(cart.mjcf_model)).qpos[:3], [-0.5, 1.0, 0.0])
     np.testing.assert_array_equal(recompiled.bind(box.freejoint).qpos[:3], [0.0, 0.0, 0.0])
+
+
+def test_mass_and_damping_writes_follow_a_recompiled_model():
+    """The body ids and dof addresses are looked up again for a new model (a body inserted ahead of the cart)."""
+    arena, cart, physics = make_scene()
+    cart.set_mass_scale(physics, 1.2)
+    cart.set_wheel_damping(physics, 0.03)
+    box = arena.mjcf_model.worldbody.insert("body", 0, name="box")
+    box.add("freejoint")
+    box.add("geom", type="box", size=[0.1, 0.1, 0.1], mass=1.0)
+    recompiled = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    box_inertia = np.array(recompiled.bind(box).inertia)
+    recompiled.forward()
+    cart.set_mass_scale(recompiled, 2.0)
+    assert recompiled.is_dirty
+    recompiled.forward()
+    cart.set_wheel_damping(recompiled, 0.05)
+    assert recompiled.is_dirty
+    assert recompiled.bind(cart.bodies).mass.sum() == pytest.approx(2.0 * cart.mass, rel=1e-12)
+    np.testing.assert_array_equal(recompiled.bind(box).inertia, box_inertia)
+    assert float(recompiled.bind(box).mass) == 1.0
+    np.testing.assert_array_equal(recompiled.bind(cart.wheel_joints).damping, 0.05)
+    assert np.count_nonzero(recompiled.model.dof_damping == 0.05) == len(cart.wheel_joints)
 
 
 def test_pose_of_an_entity_without_a_free_joint_moves_its_attachment_frame():

@@ -357,6 +357,48 @@ def test_randomization_changes_model_within_ranges_every_reset():
     assert len({d[0] for d in draws}) == 3 and len({d[1] for d in draws}) == 3 and len({d[2] for d in draws}) == 3
 
 
+def test_randomizer_writes_exactly_its_draw_through_the_bindings_view():
+    """What apply writes, read back through physics.bind (the path it replaced); every other model array untouched."""
+    env = _env(_config(), seed=4)
+    task: LocomotionTask = env.task
+    physics = env.physics
+    randomizer = task._randomizer
+    randomizer.apply(physics, np.random.RandomState(0))  # records the nominal values
+    before = {name: np.array(getattr(physics.model.ptr, name)) for name in dir(physics.model.ptr)
+              if isinstance(getattr(physics.model.ptr, name, None), np.ndarray)}
+    xfrc_before = np.array(physics.data.xfrc_applied)
+    physics.forward()
+    draw = randomizer.apply(physics, np.random.RandomState(7))
+    assert physics.is_dirty
+    geoms = physics.bind(list(task.robot.foot_geoms) + list(task._terrain.ground_geoms))
+    np.testing.assert_array_equal(geoms.friction[:, 0], draw.friction)
+    np.testing.assert_array_equal(geoms.solref[:, 1], restitution_to_dampratio(draw.restitution))
+    kp0, kd0 = randomizer._nominal_gains
+    actuators = physics.bind(task.robot.actuators)
+    np.testing.assert_array_equal(actuators.gainprm[:, 0], kp0 * draw.kp_scale)
+    np.testing.assert_array_equal(actuators.biasprm[:, 1], -kp0 * draw.kp_scale)
+    np.testing.assert_array_equal(actuators.biasprm[:, 2], -kd0 * draw.kd_scale)
+    bodies = physics.bind(randomizer._bodies)
+    ratio = np.divide(bodies.mass, randomizer._nominal_mass, out=np.ones(len(bodies.mass)),
+                      where=randomizer._nominal_mass > 0)
+    np.testing.assert_array_equal(bodies.inertia, randomizer._nominal_inertia * ratio[:, None])
+    assert not np.array_equal(bodies.inertia, before["body_inertia"][bodies.element_id])
+    base = int(physics.bind(task.robot.base_body).element_id)
+    np.testing.assert_array_equal(physics.data.xfrc_applied[base], np.r_[draw.base_force, draw.base_torque])
+    others = np.arange(len(xfrc_before)) != base
+    np.testing.assert_array_equal(physics.data.xfrc_applied[others], xfrc_before[others])
+    written = {"geom_friction": geoms.element_id, "geom_solref": geoms.element_id, "body_mass": bodies.element_id,
+               "body_inertia": bodies.element_id, "actuator_gainprm": actuators.element_id,
+               "actuator_biasprm": actuators.element_id}
+    for name, array in before.items():
+        now = np.array(getattr(physics.model.ptr, name))
+        if name in written:  # nothing outside the written rows moved
+            rows = np.ones(len(now), bool)
+            rows[written[name]] = False
+            now, array = now[rows], array[rows]
+        np.testing.assert_array_equal(now, array, err_msg=name)
+
+
 def test_one_mass_binding_draws_what_one_binding_per_body_draws():
     """The randomizer binds every body's mass at once; dm_control's per-body bindings give the same masses."""
     from dm_control.composer import variation

@@ -18,12 +18,13 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
+import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
 from pamp.entity_pose import CachedFreeJointPose
-from pamp.physics import CART_BIT, GROUND_BIT, ROBOT_BIT
+from pamp.physics import CART_BIT, GROUND_BIT, ROBOT_BIT, cached_for_model
 
 # --- Dimensions -----------------------------------------------------------------------------
 # The paper's cart is the Melissa & Doug toy shopping cart (paper bib key melissadoug_shoppingcart);
@@ -415,25 +416,26 @@ class ShoppingCart(CachedFreeJointPose):
         model = physics.model.ptr
         model.body_mass[bodies] = self._nominal_body_mass * scale
         model.body_inertia[bodies] = self._nominal_body_inertia * scale
-        physics.mark_as_dirty()  # what a binding write of the model's masses does
+        physics.mark_as_dirty()  # what a binding write of the model's masses does (a later read recomputes)
 
     def set_wheel_damping(self, physics: mjcf.Physics, damping: float) -> None:
         """Sets the damping of the four rolling joints (N m s/rad) in the compiled model."""
         damping = _check_non_negative("wheel_damping", damping)
         _, wheel_dofs = self._model_ids(physics)
         physics.model.ptr.dof_damping[wheel_dofs] = damping
-        physics.mark_as_dirty()
+        physics.mark_as_dirty()  # as a binding write of the damping does
 
     def _model_ids(self, physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
         """The cart bodies' ids and the rolling joints' dof addresses in ``physics``' model (looked up once per model:
         the per-episode writes above skip ``physics.bind``)."""
-        model = physics.model.ptr
-        cached = self.__dict__.get("_model_id_cache")
-        if cached is None or cached[0] is not model:
-            cached = (model, np.array(physics.bind(self._bodies).element_id),
-                      np.array(physics.bind(self._wheel_joints).dofadr))
-            self._model_id_cache = cached
-        return cached[1], cached[2]
+        def look_up() -> tuple[np.ndarray, np.ndarray]:
+            wheels = physics.bind(self._wheel_joints)
+            # One dof per joint, so a joint's dof address is its only entry in the dof arrays.
+            if not np.all(np.isin(wheels.type, (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)))):
+                raise ValueError(f"the cart's rolling joints must be hinges, got joint types {wheels.type.tolist()}")
+            return np.array(physics.bind(self._bodies).element_id), np.array(wheels.dofadr)
+
+        return cached_for_model(self, "_model_id_cache", physics, look_up)
 
     # --- Planar state -------------------------------------------------------------------------
     def _yaw(self, physics: mjcf.Physics) -> float:

@@ -269,11 +269,12 @@ class LeggedManipulator(CachedFreeJointPose):
     # ctrl, ... marked the physics dirty; reads of qpos/qvel never do. ``_synced`` does the same.
     def _indices(self, physics: mjcf.Physics) -> "_ModelIndices":
         """Ids of this robot's joints, actuators, trunk and sensors in ``physics``' compiled model."""
-        indices = self.__dict__.get("_model_indices")
-        if indices is None or indices.model is not physics.model.ptr:
-            indices = _ModelIndices.from_physics(self, physics)
-            self._model_indices = indices
-        return indices
+        return pamp_physics.cached_for_model(self, "_model_indices", physics,
+                                             lambda: _ModelIndices.from_physics(self, physics))
+
+    def joint_qpos_addresses(self, physics: mjcf.Physics) -> np.ndarray:
+        """Where the 20 observed joints' positions lie in ``physics.data.qpos`` (``layout.JOINT_NAMES`` order)."""
+        return self._indices(physics).joint_qpos
 
     def _views(self, physics: mjcf.Physics, data: "mujoco.MjData | None" = None) -> "_DataViews":
         """Views of ``physics.data``'s arrays that the batched readers index, cached while the MjData lives
@@ -489,7 +490,6 @@ class _ModelIndices:
     Sensor entries are index arrays (not slices) so that every read returns a fresh copy.
     """
 
-    model: object  # the ``mujoco.MjModel`` these ids belong to
     joint_qpos: np.ndarray
     joint_dof: np.ndarray
     actuators: np.ndarray
@@ -518,7 +518,6 @@ class _ModelIndices:
             "ee_quat": sensor(robot._ee_quat_sensor),
         }
         return cls(
-            model=model.ptr,
             joint_qpos=np.array(physics.bind(robot._joints).qposadr),
             joint_dof=np.array(physics.bind(robot._joints).dofadr),
             actuators=np.array(physics.bind(robot._actuators).element_id),

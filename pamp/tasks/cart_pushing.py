@@ -961,7 +961,6 @@ class CartPushingTask(RobotTask):
                 [layout.PD_GAINS[layout.ACTUATED_JOINT_NAMES.index(j.name)].kp for j in self._arm_joints]
             ),
             "foot_geoms": np.array(bind(self._robot.foot_geoms).element_id),
-            "finger_qadr": np.array(bind(self._finger_joints).qposadr),
         }
         model = physics.model
         self._cart_indices = _CartIndices.interned(
@@ -1211,7 +1210,7 @@ class CartPushingTask(RobotTask):
     def _close_jaws_on_handle(self, physics: mjcf.Physics) -> None:
         """Closes both carriages until their pads touch the bar (no interpenetration)."""
         model, data = physics.model.ptr, physics.data.ptr
-        finger_qpos = self._ids["finger_qadr"]
+        finger_qpos = self._robot.joint_qpos_addresses(physics)[list(_FINGER_INDICES)]
         q = float(layout.GRIPPER_STROKE)
         for _ in range(3):  # the pads are slightly tilted: iterate the gap measurement
             data.qpos[finger_qpos] = q

@@ -27,6 +27,7 @@ import numpy as np
 from dm_control.composer import variation
 from dm_control.composer.variation import distributions, noises
 
+from pamp.physics import cached_for_model
 from pamp.robots import LeggedManipulator
 from pamp.tasks.validation import check_interval
 
@@ -88,6 +89,16 @@ class EpisodeRandomization:
     joint_velocity_offset: np.ndarray
 
 
+@dataclass(frozen=True)
+class _RandomizedIds:
+    """Where :class:`DomainRandomizer` writes, in one compiled model."""
+
+    contact_geoms: np.ndarray  # the feet and the ground
+    bodies: np.ndarray  # every robot body
+    actuators: np.ndarray
+    base: int  # the trunk, which the disturbance wrench pushes
+
+
 class DomainRandomizer:
     """Applies :class:`RandomizationConfig` to a robot (and the ground geoms it walks on)."""
 
@@ -116,14 +127,6 @@ class DomainRandomizer:
             self._nominal_gains = (np.array(actuators.gainprm[:, 0]), np.array(-actuators.biasprm[:, 2]))
             self._nominal_inertia = np.array(physics.bind(self._bodies).inertia)
             self._nominal_mass = np.array(physics.bind(self._bodies).mass)
-        model = physics.model.ptr
-        if self.__dict__.get("_ids_model") is not model:
-            # Ids looked up once per compiled model: the per-episode writes below skip ``physics.bind``.
-            self._ids_model = model
-            self._contact_geom_ids = np.array(physics.bind(self._contact_geoms).element_id)
-            self._body_ids = np.array(physics.bind(self._bodies).element_id)
-            self._actuator_ids = np.array(physics.bind(self._robot.actuators).element_id)
-            self._base_id = int(physics.bind(self._robot.base_body).element_id)
 
     def apply(self, physics, random_state: np.random.RandomState) -> EpisodeRandomization:
         """Draws one episode's parameters and writes them into ``physics`` in place."""
@@ -160,21 +163,28 @@ class DomainRandomizer:
             joint_velocity_offset=random_state.uniform(-1, 1, size=n_joints) * cfg.joint_velocity_offset,
         )
         model = physics.model.ptr
-        geoms = self._contact_geom_ids
+        # Ids looked up once per compiled model: the per-episode writes below skip ``physics.bind``.
+        ids = cached_for_model(self, "_model_ids", physics, lambda: _RandomizedIds(
+            contact_geoms=np.array(physics.bind(self._contact_geoms).element_id),
+            bodies=np.array(physics.bind(self._bodies).element_id),
+            actuators=np.array(physics.bind(self._robot.actuators).element_id),
+            base=int(physics.bind(self._robot.base_body).element_id),
+        ))
+        geoms = ids.contact_geoms
         model.geom_friction[geoms, 0] = draw.friction
         model.geom_solref[geoms, 1] = restitution_to_dampratio(draw.restitution)
         physics.mark_as_dirty()  # as the binding writes of these fields would, before the variator runs
         self._mass_variator.apply_variations(physics, random_state)
         # Inertia follows each body's mass factor, so the bodies stay physically consistent.
-        mass = model.body_mass[self._body_ids]
+        mass = model.body_mass[ids.bodies]
         ratio = np.divide(mass, self._nominal_mass, out=np.ones_like(mass), where=self._nominal_mass > 0)
-        model.body_inertia[self._body_ids] = self._nominal_inertia * ratio[:, None]
+        model.body_inertia[ids.bodies] = self._nominal_inertia * ratio[:, None]
         kp0, kd0 = self._nominal_gains
-        actuators = self._actuator_ids
+        actuators = ids.actuators
         model.actuator_gainprm[actuators, 0] = kp0 * draw.kp_scale
         model.actuator_biasprm[actuators, 1] = -kp0 * draw.kp_scale
         model.actuator_biasprm[actuators, 2] = -kd0 * draw.kd_scale
-        physics.data.ptr.xfrc_applied[self._base_id] = np.concatenate([draw.base_force, draw.base_torque])
+        physics.data.ptr.xfrc_applied[ids.base] = np.concatenate([draw.base_force, draw.base_torque])
         physics.mark_as_dirty()
         self.last = draw
         return draw
