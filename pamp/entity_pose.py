@@ -1,9 +1,9 @@
 """composer ``Entity`` pose and velocity writes through the free joint's cached addresses.
 
 ``composer.Entity.set_pose`` / ``set_velocity`` look the entity's free joint up (an MJCF traversal) and bind it on
-every call: tens of microseconds each, several times per episode reset. :class:`CachedFreeJointPose` keeps their semantics (the
-quaternion normalized by its norm, the physics marked dirty as a binding write of ``qpos`` / ``qvel`` marks it) and
-looks the addresses up once per compiled model.
+every call: tens of microseconds each, several times per episode reset. :class:`CachedFreeJointPose` keeps their
+semantics (the quaternion normalized by its norm, the physics marked dirty as a binding write of ``qpos`` / ``qvel``
+marks it) and looks the addresses up once per compiled model.
 """
 
 from __future__ import annotations

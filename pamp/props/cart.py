@@ -432,7 +432,8 @@ class ShoppingCart(CachedFreeJointPose):
             wheels = physics.bind(self._wheel_joints)
             # One dof per joint, so a joint's dof address is its only entry in the dof arrays.
             if not np.all(np.isin(wheels.type, (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)))):
-                raise ValueError(f"the cart's rolling joints must be one-dof (hinge or slide) joints, got joint types {wheels.type.tolist()}")
+                raise ValueError("the cart's rolling joints must be one-dof (hinge or slide) joints, "
+                                 f"got joint types {wheels.type.tolist()}")
             return np.array(physics.bind(self._bodies).element_id), np.array(wheels.dofadr)
 
         return cached_for_model(self, "_model_id_cache", physics, look_up)
