@@ -753,7 +753,6 @@ class CartPushingTask(RobotTask):
         self._friction_geoms = tuple(self._robot.foot_geoms) + tuple(self._arena.ground_geoms)
         self._arm_joints = tuple(self._robot.joints[i] for i in layout.ARM_INDICES)
         self._leg_joints = tuple(self._robot.joints[i] for i in layout.LEG_INDICES)
-        self._finger_joints = tuple(self._robot.joints[i] for i in _FINGER_INDICES)
         self._foot_velocimeters = tuple(
             self._arena.mjcf_model.sensor.add(
                 "framelinvel", name=f"{geom.name}_foot_linvel", objtype="geom", objname=geom
