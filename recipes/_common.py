@@ -105,6 +105,7 @@ __all__ = [
     "load_curriculum_states",
     "load_policy",
     "policy_from_checkpoint",
+    "drop_csv_rows_after",
     "make_logger",
     "make_ppo_models",
     "velocity_estimator",
@@ -1123,13 +1124,48 @@ def amp_state_layout() -> AMPStateLayout:
 LOGGER_BACKENDS = ("csv", "tensorboard")
 
 
-def make_logger(backend: str, log_dir: str | Path, exp_name: str) -> Logger:
-    """A TorchRL ``CSVLogger`` (appends on resume) or ``TensorboardLogger`` writing under ``log_dir/exp_name``."""
+def make_logger(backend: str, log_dir: str | Path, exp_name: str, *, resume_step: int | None = None) -> Logger:
+    """A TorchRL ``CSVLogger`` (appends on resume) or ``TensorboardLogger`` writing under ``log_dir/exp_name``.
+
+    ``resume_step``: the env steps of the checkpoint a run resumes from. CSV rows logged after it (by the run's
+    continuation past that checkpoint, which the resume replaces) are dropped first, so that every step appears
+    once; TensorBoard keeps such points (its event files are append-only).
+    """
     if backend == "csv":
+        if resume_step is not None:
+            drop_csv_rows_after(Path(log_dir) / exp_name / "scalars", resume_step)
         return CSVLogger(exp_name=exp_name, log_dir=str(log_dir))
     if backend == "tensorboard":
         return TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
     raise ValueError(f"logger backend {backend!r}; valid: {list(LOGGER_BACKENDS)}")
+
+
+def drop_csv_rows_after(scalars_dir: Path, step: int) -> int:
+    """Removes the rows logged after ``step`` from every ``CSVLogger`` file under ``scalars_dir``; returns how many.
+
+    The files hold ``step,value`` lines (TorchRL's CSV format); a line whose step is not an integer is an error
+    naming the file, not a row to guess about.
+    """
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise ValueError(f"step must be a non-negative int, got {step!r}")
+    dropped = 0
+    for path in sorted(Path(scalars_dir).rglob("*.csv")):
+        lines = path.read_text().splitlines(keepends=True)
+        kept = []
+        for number, line in enumerate(lines, 1):
+            field = line.split(",", 1)[0]
+            try:
+                logged_step = int(field)
+            except ValueError:
+                raise ValueError(f"{path}:{number}: step {field!r} is not an integer (not a CSVLogger file?)") from None
+            if logged_step <= step:
+                kept.append(line)
+        if len(kept) < len(lines):
+            dropped += len(lines) - len(kept)
+            path.write_text("".join(kept))
+    if dropped:
+        print(f"resume at env step {step}: dropped {dropped} CSV log row(s) logged after it under {scalars_dir}")
+    return dropped
 
 
 class GracefulShutdown:

@@ -1128,7 +1128,8 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
                            else torch.Generator().manual_seed(learner_seed(config.seed)).get_state())
         output_dir.mkdir(parents=True, exist_ok=True)
         (output_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
-        logger = make_logger(config.logger.backend, output_dir / "logs", config.logger.exp_name)
+        logger = make_logger(config.logger.backend, output_dir / "logs", config.logger.exp_name,
+                             resume_step=counters.env_steps if resume is not None else None)
         # Last, so that nothing above can fail with the learner process running.
         if config.collector.overlap_update:
             learner = LearnerProcess(config, PPOModels(actor, critic, normalizer), optimizer, collector,

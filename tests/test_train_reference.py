@@ -10,6 +10,7 @@ import json
 import math
 import multiprocessing
 import os
+import shutil
 import signal
 import sys
 import warnings
@@ -137,6 +138,34 @@ def test_interrupted_run_resumes_exactly(smoke_run, tmp_path, monkeypatch):
     assert resumed.counters.iterations == 3 and not resumed.interrupted
     assert_same_training_state(load_checkpoint(resumed.checkpoint),
                                load_checkpoint(run_dir / "checkpoints" / "iteration_000003.pt"))
+
+
+def test_resume_in_the_runs_directory_replaces_the_rows_logged_after_its_checkpoint(smoke_run, tmp_path):
+    """Resuming iteration 2 where iteration 3 was logged: every step once, the resumed rows equal to the originals."""
+    run_dir, _ = smoke_run
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)
+    train_reference.main(["--resume", str(copy / "checkpoints" / "iteration_000002.pt"), "--output-dir", str(copy)])
+    assert [s for s, _ in read_scalar(copy, "train/reward")] == [32, 64, 96]
+    assert read_scalar(copy, "train/reward") == read_scalar(run_dir, "train/reward")  # an exact resume
+    for path in (copy / "logs" / "reference" / "scalars").rglob("*.csv"):
+        steps = [int(line.split(",")[0]) for line in path.read_text().splitlines()]
+        assert steps == sorted(set(steps)), path
+
+
+def test_drop_csv_rows_after_keeps_rows_up_to_the_step_and_refuses_other_files(tmp_path):
+    scalars = tmp_path / "scalars"
+    (scalars / "train").mkdir(parents=True)
+    (scalars / "train" / "reward.csv").write_text("32,1.0\n64,2.0\n96,3.0\n64,2.5\n")
+    (scalars / "lr.csv").write_text("32,0.1\n")
+    assert _common.drop_csv_rows_after(scalars, 64) == 1  # the 96 row; both 64 rows stay
+    assert (scalars / "train" / "reward.csv").read_text() == "32,1.0\n64,2.0\n64,2.5\n"
+    assert (scalars / "lr.csv").read_text() == "32,0.1\n"
+    (scalars / "notes.csv").write_text("step,value\n")
+    with pytest.raises(ValueError, match=r"notes\.csv:1: step 'step' is not an integer"):
+        _common.drop_csv_rows_after(scalars, 64)
+    with pytest.raises(ValueError, match="step must be a non-negative int, got -1"):
+        _common.drop_csv_rows_after(scalars, -1)
 
 
 def test_two_worker_processes_train_exactly_like_one_process(smoke_run, tmp_path):
