@@ -1381,6 +1381,12 @@ def test_overlapped_update_is_deterministic_and_resumes_exactly(smoke_run, tmp_p
     resumed_state = load_checkpoint(resumed.checkpoint)
     assert_same_training_state(resumed_state, final)
     assert torch.equal(resumed_state["learner_rng"], final["learner_rng"])
+    # Resumed in the run's own directory, its rows replace those logged after iteration 2: each step once, same values.
+    copy = tmp_path / "overlap_copy"
+    shutil.copytree(tmp_path / "overlap", copy)
+    train_reference.main(["--resume", str(copy / "checkpoints" / "iteration_000002.pt"), "--output-dir", str(copy)])
+    for name in ("loss/loss_objective", "train/reward"):
+        assert read_scalar(copy, name) == read_scalar(tmp_path / "overlap", name), name
     # The mode is part of the algorithm: a checkpoint of one does not resume in the other.
     with pytest.raises(ValueError, match="collector.overlap_update"):
         train_reference.train(smoke_config(tmp_path / "sync"), resume=checkpoints / "iteration_000002.pt",
