@@ -148,8 +148,9 @@ def test_resume_in_the_runs_directory_replaces_the_rows_logged_after_its_checkpo
     train_reference.main(["--resume", str(copy / "checkpoints" / "iteration_000002.pt"), "--output-dir", str(copy)])
     assert [s for s, _ in read_scalar(copy, "train/reward")] == [32, 64, 96]
     assert read_scalar(copy, "train/reward") == read_scalar(run_dir, "train/reward")  # an exact resume
-    for path in (copy / "logs" / "reference" / "scalars").rglob("*.csv"):
-        steps = [int(line.split(",")[0]) for line in path.read_text().splitlines()]
+    scalars = copy / "logs" / "reference" / "scalars"
+    for path in scalars.rglob("*.csv"):
+        steps = [s for s, _ in read_scalar(copy, path.relative_to(scalars).with_suffix("").as_posix())]
         assert steps == sorted(set(steps)), path
 
 
