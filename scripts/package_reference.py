@@ -1,6 +1,6 @@
 """Packages a stage-1 training checkpoint as the shipped reference policy (``checkpoints/reference/``).
 
-Copies an interval checkpoint (one that resumes exactly) to ``policy.pt``, the run's CSV logs to
+Copies an interval checkpoint (one that resumes exactly) to ``policy.pt``, the run's CSV logs up to it to
 ``logs/``, plots ``training_curves.png``, merges the evaluation reports of
 ``recipes/evaluate_reference.py`` (e.g. one per terrain, run side by side) into ``evaluation.json``
 and writes ``policy.json``: config, git commit, env steps, wall time and the evaluation figures.
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from plot_training import plot_training_curves  # noqa: E402  (scripts/ is on sys.path when run)
 
-from recipes._common import load_checkpoint  # noqa: E402
+from recipes._common import drop_csv_rows_after, load_checkpoint  # noqa: E402
 from recipes.evaluate_reference import with_setting_defaults  # noqa: E402
 
 
@@ -104,7 +104,9 @@ def package(
         if shipped_logs.exists():
             shutil.rmtree(shipped_logs)
         shutil.copytree(log_dir / "scalars", shipped_logs / "scalars")
-    plot_training_curves(log_dir, out / "training_curves.png")
+    # The shipped logs end at the shipped checkpoint, even where the run went on past it.
+    drop_csv_rows_after(shipped_logs / "scalars", meta["env_steps"])
+    plot_training_curves(shipped_logs, out / "training_curves.png")
     card = {
         "description": description,
         "config": meta["config"],

@@ -839,6 +839,10 @@ def test_package_reference_ships_an_interval_checkpoint_with_its_card(smoke_run,
     assert "--episodes 2" in card["evaluation"]["commands"][0]
     assert card["evaluation"]["results_mean_ci95"]["flat"]["episodes"] == 2
     assert_same_training_state(torch.load(out / "policy.pt", weights_only=False), torch.load(interval, weights_only=False))
+    # The run went on to iteration 3; the shipped logs end at the shipped iteration 2.
+    assert [s for s, _ in read_scalar(run_dir, "train/reward")] == [32, 64, 96]
+    shipped_rows = (out / "logs" / "scalars" / "train" / "reward.csv").read_text().splitlines()
+    assert [int(row.split(",")[0]) for row in shipped_rows] == [32, 64]
     # A corrected warm-start record on the card (here a made-up one of the same source) survives re-packaging.
     card["init_from"] = {"path": "moved/policy.pt", "git_commit": "abc", "iterations": 7, "env_steps": 70}
     (out / "policy.json").write_text(json.dumps(card))
