@@ -877,7 +877,7 @@ def batch_statistics(data: TensorDictBase) -> dict[str, float]:
 
 def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, config_source: str = "config",
           init_from: str | Path | None = None, appended_input_scale: float = 0.0,
-          continue_schedules: bool = False) -> TrainSummary:
+          continue_schedules: bool = False, keep_terrain_curriculum: bool = False) -> TrainSummary:
     """Runs (or resumes) PPO training; see the module docstring.
 
     ``init_from`` starts a new run from another run's actor, critic and normalizer (see
@@ -889,6 +889,8 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
     mixing's beta, the arm imitation weight) go on from the source's schedule iteration (its offset plus its
     iterations: the iteration it would have run next) instead of from 0; the
     run's own iteration and step counters, its terrain curriculum and its segment seeds still start at 0.
+    With ``keep_terrain_curriculum`` the envs start at the source's terrain levels instead (its curriculum state,
+    RNG included; same env count, terrain and tile mix), so that a warm start need not climb the curriculum again.
     """
     if init_from is not None and resume is not None:
         raise ValueError(f"init_from={str(init_from)!r} and resume={str(resume)!r}: a resumed run already "
@@ -896,6 +898,9 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
     if continue_schedules and init_from is None:
         raise ValueError("continue_schedules=True applies to a warm start only (give init_from; a resumed run "
                          "continues its schedules anyway)")
+    if keep_terrain_curriculum and init_from is None:
+        raise ValueError("keep_terrain_curriculum=True applies to a warm start only (give init_from; a resumed run "
+                         "keeps its terrain curriculum anyway)")
     if not (isinstance(appended_input_scale, (int, float)) and 0 <= appended_input_scale < math.inf):
         raise ValueError(f"appended_input_scale={appended_input_scale!r} must be a finite number >= 0")
     if appended_input_scale and init_from is None:
@@ -907,7 +912,8 @@ def train(config: ReferenceTrainConfig, *, resume: str | Path | None = None, con
         saved_config = with_legacy_defaults(checkpoint["meta"]["config"])
         check_resume_config(saved_config, config_to_dict(config), checkpoint=resume, source=config_source)
     # Checked before any env exists: a bad file fails fast and leaves no worker processes behind.
-    initial = (load_initial_weights(init_from, config, appended_input_scale, continue_schedules=continue_schedules)
+    initial = (load_initial_weights(init_from, config, appended_input_scale, continue_schedules=continue_schedules,
+                                    keep_terrain_curriculum=keep_terrain_curriculum)
                if init_from is not None else None)
     previous_threads = torch.get_num_threads()
     if config.torch_num_threads:
@@ -932,6 +938,7 @@ class InitialWeights:
     adds_privileged_inputs: bool = False  # the new run's critic reads privileged inputs after the source's (if any)
     adds_velocity_estimator: bool = False  # the new run's actor has a velocity estimator, the source's none
     schedule_offset: int = 0  # the new run's Counters.schedule_offset: the source's schedule iteration, or 0
+    terrain_curriculum: list[dict[str, Any]] | None = None  # the source's curriculum states, to start from; or None
 
 
 #: ``[model]`` settings a warm start may change: they set only the actor's initial exploration std,
@@ -946,8 +953,14 @@ PRIVILEGED_INPUTS_SETTING = "model.critic_privileged_inputs"
 VELOCITY_ESTIMATOR_SETTING = "model.velocity_estimator_hidden_sizes"
 
 
+#: The settings that decide what a terrain curriculum state means: equal in source and new run for
+#: ``keep_terrain_curriculum`` (the env count and the grid are checked again when the state is loaded).
+TERRAIN_CURRICULUM_SETTINGS: tuple[str, ...] = ("env.num_envs", "env.terrain", "task.terrain_proportions",
+                                                "task.curriculum_falls_demote")
+
+
 def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appended_input_scale: float = 0.0,
-                         continue_schedules: bool = False) -> InitialWeights:
+                         continue_schedules: bool = False, keep_terrain_curriculum: bool = False) -> InitialWeights:
     """The actor, critic and normalizer of a train_reference checkpoint, for a new run under ``config``.
 
     The checkpoint must come from this recipe, with the same ``[model]`` settings, and lie outside
@@ -957,7 +970,9 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     initial value, every joint, instead of the source's learned one), :data:`PRIVILEGED_INPUTS_SETTING`
     may grow at its end (then the critic's input layer widens) and :data:`VELOCITY_ESTIMATOR_SETTING` may switch on
     (then the actor gets an estimator and reads its estimate). With ``continue_schedules`` the new run's
-    schedules start at the source's schedule iteration (its own offset plus its iterations).
+    schedules start at the source's schedule iteration (its own offset plus its iterations). With
+    ``keep_terrain_curriculum`` the source's terrain curriculum comes along, if its
+    :data:`TERRAIN_CURRICULUM_SETTINGS` equal this config's (else ValueError naming them).
     """
     path = Path(path)
     checkpoint = load_checkpoint(path)  # checks the format and the observation and action sizes
@@ -1008,10 +1023,27 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
     schedule_iteration = Counters(**checkpoint["counters"]).schedule_iteration()
     if continue_schedules:
         provenance["schedules_continued_from"] = schedule_iteration
+    terrain_curriculum = None
+    if keep_terrain_curriculum:
+        saved, requested = with_legacy_defaults(meta["config"]), config_to_dict(config)
+        changed = [f"{name}: checkpoint {_setting(saved, name)!r} vs {_setting(requested, name)!r}"
+                   for name in TERRAIN_CURRICULUM_SETTINGS if _setting(saved, name) != _setting(requested, name)]
+        if changed:
+            raise ValueError(f"init_from {path}: its terrain curriculum was trained under other settings ("
+                             + "; ".join(changed) + "); keep_terrain_curriculum needs them equal")
+        terrain_curriculum = [dict(state) for state in checkpoint["curriculum"]]
+        provenance["terrain_curriculum_from"] = meta["iterations"]
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
                           source_layout, float(appended_input_scale), adds_privileged, adds_estimator,
-                          schedule_offset=schedule_iteration if continue_schedules else 0)
+                          schedule_offset=schedule_iteration if continue_schedules else 0,
+                          terrain_curriculum=terrain_curriculum)
+
+
+def _setting(config: Mapping[str, Any], dotted: str) -> Any:
+    """``config["a"]["b"]`` for ``"a.b"``."""
+    section, key = dotted.split(".")
+    return config[section][key]
 
 
 def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path | None, config_source: str,
@@ -1094,6 +1126,9 @@ def _train(config: ReferenceTrainConfig, checkpoint: dict | None, resume: Path |
             load_curriculum_states(env, curriculum, source=str(resume))
             restore_rng_states(checkpoint["rng"])
             collector.update_policy_weights_()
+        elif initial is not None and initial.terrain_curriculum is not None:
+            curriculum = initial.terrain_curriculum
+            load_curriculum_states(env, curriculum, source=f"init_from {initial.provenance['path']}")
         else:
             curriculum = curriculum_states(env)
         applied_commands: CommandConfig | None = None
@@ -1798,7 +1833,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--init-from", type=Path, default=None,
                         help="start a new run from this checkpoint's actor, critic and normalizer (same [model] "
                              "settings but the initial std, which then resets the actor's std; fresh optimizer, "
-                             "counters and terrain curriculum; the schedules restart unless --continue-schedules)")
+                             "counters and terrain curriculum (unless --keep-terrain-curriculum); the schedules "
+                             "restart unless --continue-schedules)")
     parser.add_argument("--appended-input-scale", type=float, default=0.0,
                         help="with --init-from onto a layout with more inputs (gait clock, history): the actor's initial "
                              "weights on them, as a multiple of PyTorch's default init (default 0: the source's "
@@ -1807,6 +1843,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="with --init-from: the config's iteration-indexed schedules (command curriculum, swing "
                              "lift, arm IK share, advantage-mixing beta, arm imitation weight) go on from the source "
                              "checkpoint's iteration instead of restarting at 0")
+    parser.add_argument("--keep-terrain-curriculum", action="store_true",
+                        help="with --init-from: the envs start at the source checkpoint's terrain curriculum levels "
+                             "(same env count, terrain and tile mix) instead of climbing it again from level 0")
     parser.add_argument("--total-frames", type=lambda s: int(float(s)), default=None, help="override collector.total_frames")
     parser.add_argument("--num-envs", type=int, default=None, help="override env.num_envs")
     parser.add_argument("--num-workers", type=int, default=None,
@@ -1835,7 +1874,8 @@ def main(argv: Sequence[str] | None = None) -> TrainSummary:
     args = parse_args(argv)
     config, source = config_from_args(args)
     summary = train(config, resume=args.resume, config_source=source, init_from=args.init_from,
-                    appended_input_scale=args.appended_input_scale, continue_schedules=args.continue_schedules)
+                    appended_input_scale=args.appended_input_scale, continue_schedules=args.continue_schedules,
+                    keep_terrain_curriculum=args.keep_terrain_curriculum)
     status = "interrupted" if summary.interrupted else "done"
     print(f"{status}: {summary.counters.iterations} iterations, {summary.counters.env_steps} env steps, "
           f"{summary.seconds_per_iteration:.2f} s/iteration, {summary.env_steps_per_second:.0f} env steps/s "

@@ -10,6 +10,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import shutil
 import signal
 import sys
@@ -1132,6 +1133,39 @@ def test_continue_schedules_starts_a_warm_run_where_the_sources_schedules_stood(
     assert [value for _, value in read_scalar(restarted, "loss/advantage_mixing_beta")] == [0.0]
     with pytest.raises(ValueError, match=r"continue_schedules=True applies to a warm start only"):
         train_reference.train(config, continue_schedules=True)
+
+
+def test_keep_terrain_curriculum_starts_a_warm_run_at_the_sources_terrain_levels(smoke_run, tmp_path):
+    """``--init-from --keep-terrain-curriculum``: the warm run's envs start at the source's terrain levels (and its
+    curriculum RNG) instead of level 0; settings under which the levels mean something else are refused by name."""
+    run_dir, _ = smoke_run
+    source = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    levels = [3, 7]  # what no fresh smoke run starts at (max_initial_level 0)
+    source["curriculum"] = [{**state, "levels": [level] * len(state["levels"])}
+                            for state, level in zip(source["curriculum"], levels)]
+    source_file = tmp_path / "source.pt"
+    torch.save(source, source_file)
+    # One iteration of 16 steps: no 30-step episode ends, so the curriculum is still the one it started from.
+    one_iteration = {"collector.total_frames": 32}
+    warm = train_reference.main(["--config", str(SMOKE_CONFIG), "--init-from", str(source_file),
+                                 "--keep-terrain-curriculum", "--total-frames", "32",
+                                 "--output-dir", str(tmp_path / "warm")])
+    checkpoint = load_checkpoint(warm.checkpoint)
+    assert checkpoint["curriculum"] == source["curriculum"]
+    assert checkpoint["meta"]["init_from"]["terrain_curriculum_from"] == source["meta"]["iterations"] == 3
+    assert [value for _, value in read_scalar(tmp_path / "warm", "train/terrain_level")] == [pytest.approx(5.0)]
+    fresh = train_reference.train(smoke_config(tmp_path / "fresh", **one_iteration), init_from=source_file)
+    fresh_checkpoint = load_checkpoint(fresh.checkpoint)
+    assert all(set(state["levels"]) == {0} for state in fresh_checkpoint["curriculum"])
+    assert "terrain_curriculum_from" not in fresh_checkpoint["meta"]["init_from"]
+    # Another env count or tile mix: the saved levels would belong to other envs or other terrain.
+    for setting, value in (("env.num_envs", 3), ("task.terrain_proportions", {"flat": 0.5, "rough": 0.5})):
+        with pytest.raises(ValueError, match=rf"source.pt: its terrain curriculum was trained under other settings "
+                                             rf"\({re.escape(setting)}: checkpoint"):
+            train_reference.train(smoke_config(tmp_path / "other", **one_iteration, **{setting: value}),
+                                  init_from=source_file, keep_terrain_curriculum=True)
+    with pytest.raises(ValueError, match=r"keep_terrain_curriculum=True applies to a warm start only"):
+        train_reference.train(smoke_config(tmp_path / "plain"), keep_terrain_curriculum=True)
 
 
 def warm_start_without_updates(smoke_run, monkeypatch, output_dir: Path, **overrides) -> tuple[dict, dict]:
