@@ -1031,7 +1031,7 @@ def load_initial_weights(path: str | Path, config: ReferenceTrainConfig, appende
         if changed:
             raise ValueError(f"init_from {path}: its terrain curriculum was trained under other settings ("
                              + "; ".join(changed) + "); keep_terrain_curriculum needs them equal")
-        terrain_curriculum = [dict(state) for state in checkpoint["curriculum"]]
+        terrain_curriculum = checkpoint["curriculum"]  # load_curriculum_states copies the states it loads
         provenance["terrain_curriculum_from"] = meta["iterations"]
     return InitialWeights({key: checkpoint[key] for key in ("actor", "critic", "normalizer")},
                           list(meta["action_low"]), list(meta["action_high"]), provenance, bool(std_changes),
