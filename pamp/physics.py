@@ -7,8 +7,9 @@ so a policy trained in one runs unchanged in the other.
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Iterable, TypeVar
+from typing import Any, Callable, Iterable, Sequence, TypeVar
 
 import numpy as np
 
@@ -129,3 +130,60 @@ def cached_for_model(owner: object, name: str, physics: Any, build: Callable[[],
         cached = (model, build())
         setattr(owner, name, cached)
     return cached[1]
+
+
+class ArrayGather:
+    """Float64 values at fixed places in many ``MjData``, read in one numpy index (for the batched steps).
+
+    A batched step that copies each env's arrays in a Python loop after every env has stepped finds each env's
+    objects evicted from the CPU caches by the other envs' physics, and pays several times the cost of the copies.
+    This gather holds the byte address of every value to read (``blocks[k][j]``: env ``k``'s addresses for block
+    ``j``, any shape, the same for every env; :func:`element_addresses` gives a view's) and reads (or writes) them
+    all through one flat view of the address range that spans them. It keeps ``owners`` (the ``MjData``) alive, so the
+    addresses stay valid while it lives (an ``MjData`` never moves its arrays); a replaced ``MjData`` (a recompile)
+    is not seen: its owner builds a new gather then.
+    """
+
+    def __init__(self, blocks: Sequence[Sequence[np.ndarray]], owners: Sequence[object]) -> None:
+        if len(blocks) == 0:
+            raise ValueError("a gather needs at least one env")
+        shapes = [tuple(np.shape(block)) for block in blocks[0]]
+        for k, env_blocks in enumerate(blocks):
+            if [tuple(np.shape(block)) for block in env_blocks] != shapes:
+                raise ValueError(f"env {k}'s blocks have shapes {[np.shape(b) for b in env_blocks]}, env 0's {shapes}")
+        self.owners = list(owners)
+        self._shapes = shapes
+        sizes = [int(np.prod(shape, dtype=np.int64)) for shape in shapes]
+        self._bounds = np.cumsum([0, *sizes]).tolist()
+        addresses = np.stack([np.concatenate([np.ravel(block) for block in env_blocks]).astype(np.int64)
+                              for env_blocks in blocks])
+        base = int(addresses.min())
+        offsets, misaligned = np.divmod(addresses - base, 8)
+        if misaligned.any():
+            raise ValueError("the gathered float64 values are not 8-byte aligned to one another: "
+                             "no flat view spans them")
+        self._offsets = offsets  # (N, values) float64 offsets from the lowest address
+        self._memory = np.ctypeslib.as_array((ctypes.c_double * (int(offsets.max()) + 1)).from_address(base))
+
+    def write(self, values: np.ndarray) -> None:
+        """Writes ``values`` (N, values of all blocks, flat in block order) to every env's places."""
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape != self._offsets.shape:
+            raise ValueError(f"values of shape {values.shape} for a gather of shape {self._offsets.shape}")
+        # An index assignment, not ndarray.put: put copies whatever it finds overlapping, and the view spans the heap.
+        self._memory[self._offsets] = values
+
+    def read(self) -> list[np.ndarray]:
+        """Every block of every env now: one C-ordered (N, *shape) array per block."""
+        values = self._memory[self._offsets]
+        count = len(values)
+        return [np.ascontiguousarray(values[:, start:stop]).reshape(count, *shape)
+                for start, stop, shape in zip(self._bounds[:-1], self._bounds[1:], self._shapes)]
+
+
+def element_addresses(view: np.ndarray) -> np.ndarray:
+    """The byte address of every element of a (strided) float64 array, shaped as the array."""
+    if view.dtype != np.float64:
+        raise TypeError(f"a gathered array must hold float64 values, not {view.dtype}")
+    index = np.indices(view.shape, dtype=np.int64)
+    return view.ctypes.data + np.tensordot(np.array(view.strides, dtype=np.int64), index, axes=1)

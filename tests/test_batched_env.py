@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from dm_control import composer
+from tensordict import TensorDict
 from torchrl.envs import DoubleToFloat, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
@@ -20,9 +21,9 @@ from pamp.envs import (
     wrap_composer_task,
 )
 from pamp.envs.batched import FastComposerEnvironment, is_time_out
-from pamp.physics import sensordata_indices
+from pamp.physics import ArrayGather, element_addresses, sensordata_indices
 from pamp.robots import LeggedManipulator, layout
-from pamp.robots.legged_manipulator import _BlockOrders, force_magnitudes
+from pamp.robots.legged_manipulator import RobotStateGather, _BlockOrders, force_magnitudes
 from pamp.tasks.base import RobotTask, stack_rows
 from pamp.tasks.cart_pushing import (
     CartCommandConfig,
@@ -32,7 +33,7 @@ from pamp.tasks.cart_pushing import (
     CurriculumConfig,
     CurriculumStage,
 )
-from pamp.tasks.locomotion import LocomotionConfig, LocomotionTask
+from pamp.tasks.locomotion import LocomotionConfig, LocomotionStepReader, LocomotionTask
 
 NUM_ENVS = 3
 SEED = 5
@@ -86,6 +87,8 @@ def serial_reference():
     env.close()
     done = torch.stack([r["done"] for r in records[1::2]])
     assert done.any(0).all(), "every env should finish an episode in the reference rollout"
+    truncated = torch.stack([r["truncated"] for r in records[1::2]])
+    assert truncated.any() and (done & ~truncated).any(), "the reference rollout should hold time-outs and failures"
     return actions, records, specs
 
 
@@ -119,10 +122,11 @@ def test_batched_env_matches_serial_env(serial_reference, physics_threads):
 
 
 def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor, *, batched_resets: bool = False) -> list:
-    """:func:`_rollout`, checking that every step took the task's batched hooks (no silent per-env fallback),
-    and with ``batched_resets`` that every fast reset (all but the first, which binds the fast path) was observed
-    in the task's batched pass (none through the per-env observables)."""
-    calls = {"before": 0, "after": 0, "reset": 0, "reset_envs": 0, "per_env_reset": 0}
+    """:func:`_rollout`, checking that every step took the task's batched hooks (no silent per-env fallback) and
+    its step reader where every env stepped (the steps after a step_and_maybe_reset), and with ``batched_resets``
+    that every fast reset (all but the first, which binds the fast path) was observed in the task's batched pass
+    (none through the per-env observables)."""
+    calls = {"before": 0, "after": 0, "reset": 0, "reset_envs": 0, "per_env_reset": 0, "read": 0}
     before, after = task_class.batched_before_step, task_class.batched_after_step
     reset, per_env_reset = task_class.batched_reset_observations, FastComposerEnvironment._observe_reset
 
@@ -130,6 +134,7 @@ def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor, *, batc
         def wrapped(*args, **kwargs):
             result = method(*args, **kwargs)
             calls[kind] += result is not False and result is not None
+            calls["read"] += kind == "after" and kwargs.get("reader") is not None
             if size is not None:
                 calls[size] += len(args[0])
             return result
@@ -141,7 +146,7 @@ def _rollout_batched_hooks(task_class: type, env, actions: torch.Tensor, *, batc
         patch.setattr(task_class, "batched_reset_observations", count("reset", reset, size="reset_envs"))
         patch.setattr(FastComposerEnvironment, "_observe_reset", count("per_env_reset", per_env_reset))
         records = _rollout(env, actions)
-    assert calls["before"] > 0 and calls["after"] == calls["before"]
+    assert calls["before"] > 0 and calls["after"] == calls["before"] == calls["read"], calls
     if batched_resets:
         assert calls["per_env_reset"] == 0, calls
         if any(record["done"].any() for record in records[1::2]):  # some episode ended: its env reset
@@ -367,6 +372,86 @@ def test_robot_batch_reader_rows_are_each_envs_own_read_across_stages():
         env_physics.data.ctrl[:] = 0.0
         robot.apply_action(env_physics, action)
         np.testing.assert_array_equal(env_physics.data.ctrl, ctrl)
+
+
+def test_robot_state_gather_reads_what_read_batch_reads_as_the_physics_move():
+    """One gather over a stage-1 and a stage-2 env (different ids in their models), built once, reads what read_batch
+    reads (C-ordered arrays) at every later step (it reads the live arrays), and writes the PD targets that
+    apply_action writes."""
+    envs = [make_composer_environment(LocomotionTask(CONFIG), CONFIG.episode_length),
+            make_composer_environment(CartPushingTask(CART_CONFIG, curriculum=CartCurriculum(CART_STAGES)),
+                                      CART_STAGES.max_episode_length)]
+    rng = np.random.default_rng(1)
+    for env in envs:
+        env.reset()
+    robots, physics = [env.task.robot for env in envs], [env.physics for env in envs]
+    gather = RobotStateGather(robots, physics)
+    for _ in range(3):
+        for env in envs:
+            env.step(rng.uniform(-1.0, 1.0, layout.NUM_ACTIONS))
+        expected, read = LeggedManipulator.read_batch(robots, physics), gather.read()
+        assert np.abs(expected.qvel).max() > 0  # the robots move between reads
+        for field in dataclasses.fields(expected):
+            value = getattr(read, field.name)
+            assert value.flags.c_contiguous, field.name
+            np.testing.assert_array_equal(value, getattr(expected, field.name), err_msg=field.name)
+    actions = rng.uniform(-1.0, 1.0, (2, layout.NUM_ACTIONS))
+    LeggedManipulator.apply_action_batch(robots, physics, actions, ctrl=gather.ctrl)  # the one-pass write
+    assert all(env_physics.is_dirty for env_physics in physics)
+    written = [env_physics.data.ctrl.copy() for env_physics in physics]
+    for robot, env_physics, action, ctrl in zip(robots, physics, actions, written):
+        env_physics.data.ctrl[:] = 0.0
+        robot.apply_action(env_physics, action)
+        np.testing.assert_array_equal(env_physics.data.ctrl, ctrl)
+    with pytest.raises(ValueError, match="one physics per robot"):
+        RobotStateGather(robots, physics[:1])
+
+
+def test_array_gather_reads_strided_blocks_of_several_arrays_live():
+    values, more = np.arange(12.0).reshape(3, 4), np.arange(100.0, 106.0)
+    gather = ArrayGather([[element_addresses(values[:, 1]), element_addresses(more[::2])],
+                          [element_addresses(values[0, :3]), element_addresses(more[3:])]], owners=[values, more])
+    first, second = gather.read()
+    np.testing.assert_array_equal(first, [[1.0, 5.0, 9.0], [0.0, 1.0, 2.0]])
+    np.testing.assert_array_equal(second, [[100.0, 102.0, 104.0], [103.0, 104.0, 105.0]])
+    values[0, 1] = -1.0  # the gather reads the arrays as they are now
+    np.testing.assert_array_equal(gather.read()[0], [[-1.0, 5.0, 9.0], [0.0, -1.0, 2.0]])
+    with pytest.raises(ValueError, match="env 1's blocks have shapes"):
+        ArrayGather([[element_addresses(values[:, 1])], [element_addresses(values[0])]], owners=[values])
+    with pytest.raises(TypeError, match="float64 values, not float32"):
+        element_addresses(values.astype(np.float32))
+
+
+def test_batched_env_keeps_its_step_reader_until_a_reset_recompiles():
+    """The stage-1 step reader (in the env's step context) is built once and kept across steps and resets; a reset
+    that recompiles an env's model (a new MjData) makes the env build a new one, which reads the new MjData."""
+    env = BatchedComposerEnv(lambda i: LocomotionTask(CONFIG), [0, 1], CONFIG.episode_length)
+    env.set_seed(SEED)
+    td = env.reset()
+    zeros = torch.zeros(2, layout.NUM_ACTIONS, dtype=torch.float64)
+    for _ in range(2):
+        td["action"] = zeros
+        _, td = env.step_and_maybe_reset(td)
+    reader = env._context.reader
+    assert isinstance(reader, LocomotionStepReader)
+    env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))  # no recompile
+    td["action"] = zeros
+    env.step(td)
+    assert env._context.reader is reader
+    recompiling = env._envs[1]
+    old_data = recompiling.hook_physics.data.ptr
+    recompiling._recompile_mjcf_every_episode = True
+    env.reset(TensorDict({"_reset": torch.tensor([[False], [True]])}, batch_size=[2]))
+    assert recompiling.hook_physics.data.ptr is not old_data and env._context is None
+    td["action"] = zeros
+    stepped = env.step(td)["next"]
+    assert env._context.reader is not reader
+    env.set_seed(SEED)  # new random states: the context, which holds them, is dropped
+    assert env._context is None
+    robot = recompiling.task.robot
+    expected = robot.joint_positions(recompiling.hook_physics) - layout.DEFAULT_JOINT_POS
+    np.testing.assert_array_equal(stepped[robot.mjcf_model.model, "joint_pos"][1].numpy(), expected)
+    env.close()
 
 
 def test_robot_batch_reader_refuses_robots_whose_models_order_them_differently(monkeypatch):

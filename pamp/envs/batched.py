@@ -390,8 +390,17 @@ class FastComposerEnvironment(composer.Environment):
         else:
             terminating = task_terminates or self._physics.time() >= self._time_limit
         if terminating:
-            self._reset_next_step = True
+            self.end_episode()
         return reward, discount, terminating
+
+    def end_episode(self) -> None:
+        """Marks the episode over: the next step resets (what ``complete_step`` does on a termination or time-out)."""
+        self._reset_next_step = True
+
+    @property
+    def time_limit(self) -> float:
+        """The episode's time limit (s), as composer checks it against the physics time."""
+        return self._time_limit
 
     # -- batching -------------------------------------------------------------------------------------
     @property
@@ -426,6 +435,18 @@ class FastComposerEnvironment(composer.Environment):
         hooks._episode_step_count += 1
         if hooks._episode_step_count % composer_environment._STEPS_LOGGING_INTERVAL == 0:
             _LOG.info("The current episode has been running for %d steps.", hooks._episode_step_count)
+
+
+def complete_steps(envs: Sequence["FastComposerEnvironment"], datas: Sequence[mujoco.MjData], time_limits: np.ndarray,
+                   task_terminates: Sequence[bool]) -> np.ndarray:
+    """:meth:`FastComposerEnvironment.complete_step` of envs that all stepped without a divergence (``datas``: their
+    MjData, ``time_limits`` (N,) s), in one pass: (N,) bool, whether each episode is over (reward and discount pass
+    through unchanged)."""
+    times = np.array([data.time for data in datas], dtype=np.float64)
+    over = np.asarray(task_terminates, dtype=bool) | (times >= time_limits)
+    for k in np.flatnonzero(over).tolist():
+        envs[k].end_episode()
+    return over
 
 
 def _nested_tensordict(group: dict, batch_size: torch.Size) -> TensorDict:
@@ -557,6 +578,41 @@ def _warning_message(warnings: np.ndarray, before: np.ndarray) -> str:
     return f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
 
 
+@dataclasses.dataclass
+class _StepContext:
+    """What the batched step of all envs reuses from step to step: per-env handles looked up once (read after every
+    env has stepped, each would come from main memory) and the task's step reader. Built at the first such step,
+    dropped when a reset recompiles an env (a new MjData), rebinds it to other observables, or on reseeding."""
+
+    task_class: type
+    tasks: list
+    physics: list  # the hook physics (composer's proxies)
+    datas: list  # their MjData
+    random_states: list
+    observation_names: tuple[str, ...] | None  # every env's, None where they differ (built apart)
+    time_limits: np.ndarray  # (N,) s
+    reader: object | None  # task_class.step_reader of all envs
+
+    @classmethod
+    def of(cls, task_class: type, envs: Sequence["FastComposerEnvironment"]) -> "_StepContext":
+        """The context of ``envs`` (every env, all batchable of ``task_class``, one observation layout)."""
+        tasks, physics = [env.task for env in envs], [env.hook_physics for env in envs]
+        names = envs[0].observation_names
+        # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
+        same_layout = all(env.observation_names is names or env.observation_names == names for env in envs)
+        return cls(task_class=task_class, tasks=tasks, physics=physics,
+                   datas=[env_physics.data.ptr for env_physics in physics],
+                   random_states=[env.random_state for env in envs],
+                   observation_names=names if same_layout else None,
+                   time_limits=np.array([env.time_limit for env in envs], dtype=np.float64),
+                   reader=task_class.step_reader(tasks, physics))
+
+    def holds(self, env: "FastComposerEnvironment", k: int) -> bool:
+        """Whether env ``k`` (just reset) still has the MjData and the observation layout this context has."""
+        return env.hook_physics.data.ptr is self.datas[k] and (self.observation_names is None
+                                                                or env.observation_names is self.observation_names)
+
+
 class BatchedComposerEnv(EnvBase):
     """``len(env_indices)`` composer tasks ``make_task(i)`` as one TorchRL env of batch size ``[N]``.
 
@@ -623,6 +679,7 @@ class BatchedComposerEnv(EnvBase):
         self.physics_threads = physics_threads
         self.acc_refresh = acc_refresh
         self._phase_timer: dict[str, float] | None = None
+        self._context: _StepContext | None = None  # of the steps where every env steps batched
         self.is_closed = False  # EnvBase starts "closed" unless a subclass says otherwise
 
     # -- accessors ----------------------------------------------------------------------------------
@@ -679,6 +736,7 @@ class BatchedComposerEnv(EnvBase):
     # -- EnvBase -------------------------------------------------------------------------------------
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         """Seeds env ``k`` with the ``k``-th seed of TorchRL's chain from ``seed``; returns the next."""
+        self._context = None  # it holds the random states
         for env in self._envs:
             if seed is not None:
                 # composer hands this RandomState to every hook, as ComposerWrapper._set_seed does.
@@ -725,7 +783,8 @@ class BatchedComposerEnv(EnvBase):
         # Decided once per step: nothing within a step changes an env's batchability (resets, above, and
         # add_extra_hook, between steps, do).
         task_class = self._batch_class([envs[k] for k in stepping]) if stepping else None
-        if stepping and not self._begin_batched(task_class, stepping, actions):
+        context = self._context_of(task_class) if len(stepping) == len(envs) and task_class is not None else None
+        if stepping and not self._begin_batched(task_class, stepping, actions, context):
             for k in stepping:
                 envs[k].begin_step(actions[k])
         t1 = clock()
@@ -747,7 +806,7 @@ class BatchedComposerEnv(EnvBase):
         batched, single = [], []
         for k in stepping:
             (single if envs[k].divergent else batched).append(k)
-        if batched and not self._finish_batched(task_class, batched):
+        if batched and not self._finish_batched(task_class, batched, context if len(batched) == len(envs) else None):
             single = stepping
         for k in single:
             self._record(k, *envs[k].finish_step(self._rows[k]))
@@ -785,44 +844,69 @@ class BatchedComposerEnv(EnvBase):
             return task_class
         return None
 
-    def _begin_batched(self, task_class: type | None, stepping: list[int], actions: np.ndarray) -> bool:
-        """The task's batched ``before_step`` for the stepped envs (of ``task_class``, :meth:`_batch_class`'s);
-        False if it cannot batch them."""
+    def _begin_batched(self, task_class: type | None, stepping: list[int], actions: np.ndarray,
+                       context: _StepContext | None = None) -> bool:
+        """The task's batched ``before_step`` for the stepped envs (of ``task_class``, :meth:`_batch_class`'s;
+        ``context``: every env's, where they all step); False if it cannot batch them."""
         if task_class is None:
             return False
         envs = [self._envs[k] for k in stepping]
-        batched = task_class.batched_before_step(
-            [env.task for env in envs], [env.hook_physics for env in envs], actions[stepping],
-            [env.random_state for env in envs],
-        )
+        if context is not None:
+            args = (context.tasks, context.physics, actions, context.random_states)
+            batched = (task_class.batched_before_step(*args) if context.reader is None
+                       else task_class.batched_before_step(*args, reader=context.reader))
+        else:
+            batched = task_class.batched_before_step(
+                [env.task for env in envs], [env.hook_physics for env in envs], actions[stepping],
+                [env.random_state for env in envs],
+            )
         if batched:
             for env in envs:
                 env.count_step()
         return batched
 
-    def _finish_batched(self, task_class: type | None, stepping: list[int]) -> bool:
+    def _finish_batched(self, task_class: type | None, stepping: list[int],
+                        context: _StepContext | None = None) -> bool:
         """The task's batched ``after_step`` for the stepped envs (of ``task_class``, :meth:`_batch_class`'s, which
-        holds for any subset of the envs it was decided for); False if it cannot batch them."""
+        holds for any subset of the envs it was decided for; ``context``: every env's, where they all stepped
+        through the fast path's substeps, none diverged); False if it cannot batch them."""
         if task_class is None:
             return False
         envs = [self._envs[k] for k in stepping]
-        first = envs[0]
-        names = first.observation_names
-        # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
-        if not all(env.observation_names is names or env.observation_names == names for env in envs):
-            return False
-        output = task_class.batched_after_step(
-            [env.task for env in envs], [env.hook_physics for env in envs], first.observation_names
-        )
+        if context is not None and context.observation_names is not None:
+            names = context.observation_names  # every env's (the context is dropped when a reset rebinds one)
+            output = (task_class.batched_after_step(context.tasks, context.physics, names) if context.reader is None
+                      else task_class.batched_after_step(context.tasks, context.physics, names,
+                                                         reader=context.reader))
+        else:
+            names = envs[0].observation_names
+            # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
+            if not all(env.observation_names is names or env.observation_names == names for env in envs):
+                return False
+            output = task_class.batched_after_step([env.task for env in envs], [env.hook_physics for env in envs],
+                                                   names)
         if output is None:
             return False
         rows = stepping if len(stepping) < len(self._envs) else slice(None)
-        for name, array in zip(first.observation_names, self._observations):
+        for name, array in zip(names, self._observations):
             array[rows] = output.observations[name]
+        if context is not None and context.observation_names is not None:
+            over = complete_steps(envs, context.datas, context.time_limits, output.terminate)
+            self._record_batch(rows, np.array(output.reward, dtype=np.float64),
+                               np.array(output.discount, dtype=np.float64), over)
+            return True
         outcomes = [env.complete_step(reward, discount, terminate)
                     for env, reward, discount, terminate in zip(envs, output.reward, output.discount, output.terminate)]
         self._record_batch(rows, *(np.array(column) for column in zip(*outcomes)))
         return True
+
+    def _context_of(self, task_class: type) -> _StepContext:
+        """The step context of all envs (of ``task_class``), built once and kept until :meth:`_reset_envs` or
+        :meth:`set_seed` drops it."""
+        context = self._context
+        if context is None or context.task_class is not task_class:
+            context = self._context = _StepContext.of(task_class, self._envs)
+        return context
 
     def _step_through_resets(self, indices: Sequence[int]) -> None:
         """What ``composer.Environment.step`` does before the first/after the last step: a reset (of the envs
@@ -863,6 +947,9 @@ class BatchedComposerEnv(EnvBase):
                 envs[k]._initialize_fast()
             else:
                 envs[k].reset_into(self._rows[k])
+        context = self._context
+        if context is not None and not all(context.holds(envs[k], k) for k in indices):
+            self._context = None  # a recompile (the reader holds the old MjData) or other observables
         if batched:
             observations = task_class.batched_reset_observations(
                 tasks, [envs[k].hook_physics for k in batched], names, sizing)

@@ -13,7 +13,7 @@ placement slightly ahead of the trunk's centre so the arm's weight sits over the
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -324,12 +324,19 @@ class LeggedManipulator(CachedFreeJointPose):
 
     @staticmethod
     def apply_action_batch(robots: "list[LeggedManipulator]", physics: "list[mjcf.Physics]", actions: np.ndarray,
-                           target_offsets: np.ndarray | None = None) -> None:
-        """:meth:`apply_action` for several robots; ``actions`` (and ``target_offsets``) are (N, 19) float64, row k for robot k."""
+                           target_offsets: np.ndarray | None = None,
+                           ctrl: "pamp_physics.ArrayGather | None" = None) -> None:
+        """:meth:`apply_action` for several robots; ``actions`` (and ``target_offsets``) are (N, 19) float64, row k
+        for robot k; ``ctrl``: these robots' :attr:`RobotStateGather.ctrl`, to write every target in one pass."""
         LeggedManipulator.check_action_batch(actions, len(robots))
         targets = layout.action_to_joint_targets(np.clip(actions, -1.0, 1.0))
         if target_offsets is not None:
             targets = targets + _checked_offsets(target_offsets, actions.shape)
+        if ctrl is not None:
+            ctrl.write(targets)
+            for env_physics in physics:
+                env_physics.mark_as_dirty()
+            return
         views = [robot._views(env_physics) for robot, env_physics in zip(robots, physics)]
         spans = views[0].spans
         for k, env_views in enumerate(views):  # before any write
@@ -428,6 +435,53 @@ class LeggedManipulator(CachedFreeJointPose):
         qpos, qvel = spans.reorder(qpos, "joint_qpos"), spans.reorder(qvel, "joint_dof")
         sensors, torque = spans.reorder(sensors, "sensors"), spans.reorder(torque, "actuators")
         foot_pos = spans.reorder(foot_pos, "feet")
+        columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
+        foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
+        return RobotStateBatch(
+            qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque,
+            foot_force=foot_force, foot_position=foot_pos, **columns
+        )
+
+
+class RobotStateGather:
+    """:meth:`LeggedManipulator.read_batch` of a fixed set of robots as one :class:`~pamp.physics.ArrayGather`, for a
+    batched step: read after every env has stepped, ``read_batch``'s per-env Python (views, arrays, seven copies)
+    finds each env's objects evicted from the CPU caches by the other envs' physics.
+
+    It reads the arrays as they are (``read_batch``'s ``sync=False``), and a replaced ``MjData`` (a recompile) no
+    more: its owner builds a new gather then (``BatchedComposerEnv`` does, at the resets that recompile).
+    """
+
+    def __init__(self, robots: "Sequence[LeggedManipulator]", physics: "Sequence[mjcf.Physics]") -> None:
+        if len(robots) == 0 or len(physics) != len(robots):
+            raise ValueError(f"robot reads need one physics per robot and at least one robot: got {len(robots)} "
+                             f"robots and {len(physics)} physics")
+        self.datas = [env_physics.data.ptr for env_physics in physics]
+        views = [robot._views(env_physics, data) for robot, env_physics, data in zip(robots, physics, self.datas)]
+        spans = views[0].spans
+        blocks = []
+        for k, env_views in enumerate(views):
+            spans.check_same(env_views.spans, k)
+
+            def ordered(block: np.ndarray, name: str) -> np.ndarray:
+                # The addresses in pamp's ordering (read_batch reorders the values it copies).
+                return spans.reorder(pamp_physics.element_addresses(block)[None], name)[0]
+
+            blocks.append([ordered(env_views.qpos_block, "joint_qpos"), ordered(env_views.qvel_block, "joint_dof"),
+                           pamp_physics.element_addresses(env_views.base_xmat),
+                           pamp_physics.element_addresses(env_views.base_xpos),
+                           ordered(env_views.sensor_block, "sensors"),
+                           ordered(env_views.actuator_force_block, "actuators"), ordered(env_views.feet_block, "feet")])
+        self._gather = pamp_physics.ArrayGather(blocks, owners=self.datas)
+        #: The robots' PD targets (``data.ctrl``), in pamp's actuator order: where ``apply_action_batch`` writes.
+        self.ctrl = pamp_physics.ArrayGather(
+            [[spans.reorder(pamp_physics.element_addresses(env_views.ctrl_block)[None], "actuators")[0]]
+             for env_views in views], owners=self.datas)
+
+    def read(self) -> "RobotStateBatch":
+        """The raw state of every robot now, as ``read_batch(..., sync=False)`` gives it."""
+        qpos, qvel, xmat, xpos, sensors, torque, foot_pos = self._gather.read()
+        count = len(qpos)
         columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
         foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
         return RobotStateBatch(

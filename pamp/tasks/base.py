@@ -273,21 +273,26 @@ class RobotTask(composer.Task):
         physics: Sequence[mjcf.Physics],
         actions: np.ndarray,
         random_states: Sequence[np.random.RandomState],
+        reader: object | None = None,
     ) -> bool:
         """Optional fast path for batched envs: ``before_step`` of every task (``actions`` (N, 19)
         float64, row k for task k), exactly as env-by-env calls would do it; False (and nothing done)
         when the task cannot batch. This one batches tasks of one class that keeps the base
-        ``before_step`` (the PD targets only); a task that extends ``before_step`` overrides it."""
+        ``before_step`` (the PD targets only); a task that extends ``before_step`` overrides it.
+        ``reader``: :meth:`step_reader`'s of these envs (its ``robot.ctrl`` writes the PD targets), if it gave one."""
         if not all(type(task) is cls for task in tasks) or cls.before_step is not RobotTask.before_step:
             return False
-        cls._apply_actions_batch(tasks, physics, actions)
+        cls._apply_actions_batch(tasks, physics, actions, reader)
         return True
 
     @staticmethod
-    def _apply_actions_batch(tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], actions: np.ndarray) -> None:
-        """The PD-target part of :meth:`before_step` for several tasks (of one type)."""
+    def _apply_actions_batch(tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], actions: np.ndarray,
+                             reader: object | None = None) -> None:
+        """The PD-target part of :meth:`before_step` for several tasks (of one type; ``reader``: their step reader,
+        whose ``robot.ctrl`` writes the targets of all envs in one pass)."""
         LeggedManipulator.apply_action_batch([task._robot for task in tasks], physics, actions,
-                                             target_offsets=tasks[0]._target_offsets(tasks, physics, actions))
+                                             target_offsets=tasks[0]._target_offsets(tasks, physics, actions),
+                                             ctrl=None if reader is None else reader.robot.ctrl)
         for task, action in zip(tasks, actions):
             task._last_action = action
 
@@ -301,14 +306,24 @@ class RobotTask(composer.Task):
 
     @classmethod
     def batched_after_step(
-        cls, tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], observation_names: Sequence[str]
+        cls, tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics], observation_names: Sequence[str],
+        reader: object | None = None,
     ) -> BatchedStepOutput | None:
         """Optional fast path for batched envs: ``after_step`` of every task, then the named observations
         and each env's reward, discount and termination, exactly as env-by-env calls would give them.
 
-        Returns None (and does nothing) when the task cannot batch these envs; the env then calls the
-        hooks and observables one env at a time. The base task never batches.
+        ``reader`` (passed only where :meth:`step_reader` gave one, for exactly these envs) reads the physics as
+        they are: the env passes it right after every env's substeps, none dirty. Returns None (and does nothing)
+        when the task cannot batch these envs; the env then calls the hooks and observables one env at a time.
+        The base task never batches.
         """
+        return None
+
+    @classmethod
+    def step_reader(cls, tasks: Sequence["RobotTask"], physics: Sequence[mjcf.Physics]) -> object | None:
+        """Optional, for batched envs: what :meth:`batched_after_step` reads of these envs' physics, set up once and
+        passed to it at every step while no env's ``MjData`` is replaced (the env builds a new one after a recompile);
+        None (the base task): the batched step reads through the physics."""
         return None
 
     @classmethod

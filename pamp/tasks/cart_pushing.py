@@ -74,7 +74,7 @@ from pamp import physics as pamp_physics
 from pamp.control.config import V_CMD_MAX, V_CMD_MIN, YAW_RATE_CMD_MAX, YAW_RATE_CMD_MIN, CartPose
 from pamp.props.cart import DEFAULT_WHEEL_DAMPING, FRAME_HALF_WIDTH, HANDLE_X, REAR_AXLE_X, ShoppingCart
 from pamp.robots import LeggedManipulator, layout
-from pamp.robots.legged_manipulator import RobotStateBatch
+from pamp.robots.legged_manipulator import RobotStateBatch, RobotStateGather
 from pamp.tasks import rewards
 from pamp.tasks.validation import check_interval
 from pamp.tasks.base import (SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, ContactQuestions, RobotTask, make_floor,
@@ -630,6 +630,39 @@ class _CartReads:
     def cart(self) -> "_CartKinematics":
         """The cart's planar state in every env."""
         return _CartKinematics.of(self)
+
+
+class CartStepReader:
+    """What a stage-2 step reads of the physics of a fixed set of N envs, set up once for many steps
+    (``RobotTask.step_reader``): the arrays :class:`_CartReads` copies and the robots' state, each in one
+    :class:`~pamp.physics.ArrayGather`, read as they are. Its owner replaces it when an env's ``MjData`` is
+    replaced (a recompile)."""
+
+    def __init__(self, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics]) -> None:
+        if len(tasks) == 0 or len(physics) != len(tasks):
+            raise ValueError(f"cart reads need one physics per task and at least one env: got {len(tasks)} tasks and "
+                             f"{len(physics)} physics")
+        self._tasks, self._physics = list(tasks), list(physics)
+        self._views = [task._cart_views(env_physics, sync=False) for task, env_physics in zip(tasks, physics)]
+        self._indices = self._views[0].indices
+        for k, env_views in enumerate(self._views):
+            if env_views.indices is not self._indices:
+                raise ValueError(f"env {k}'s model lays out the cart, the gripper or the sensors unlike env 0's "
+                                 f"({env_views.indices} against {self._indices}): one cart model per batch")
+        blocks = [[pamp_physics.element_addresses(array) for array in
+                   (env_views.site_xpos, env_views.site_xmat, env_views.sensordata, env_views.base_xquat)]
+                  for env_views in self._views]
+        self._gather = pamp_physics.ArrayGather(blocks, owners=[env_views.data for env_views in self._views])
+        self.robot = RobotStateGather([task._robot for task in tasks], physics)
+
+    def read(self) -> _CartReads:
+        """The envs' reads now, as ``_CartReads.read(..., sync=False)`` gives them (the robots' state included)."""
+        site_xpos, site_xmat, sensordata, base_xquat = self._gather.read()
+        reads = _CartReads(tasks=self._tasks, physics=self._physics, synced=False, indices=self._indices,
+                           views=self._views, site_xpos=site_xpos, site_xmat=site_xmat, sensordata=sensordata,
+                           base_xquat=base_xquat)
+        reads.__dict__["robot"] = self.robot.read()  # the cached property, filled from the gather
+        return reads
 
 
 @dataclass(frozen=True)
@@ -1514,10 +1547,12 @@ class CartPushingTask(RobotTask):
     # -- batched step ---------------------------------------------------------------------------------
     @classmethod
     def batched_after_step(
-        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], observation_names: Sequence[str]
+        cls, tasks: Sequence["CartPushingTask"], physics: Sequence[mjcf.Physics], observation_names: Sequence[str],
+        reader: "CartStepReader | None" = None,
     ) -> BatchedStepOutput | None:
-        """The stage-2 step of N envs in one pass (see ``RobotTask.batched_after_step``), bit-identical to
-        env-by-env hooks and observables; None unless ``RobotTask._can_batch_after_step`` holds.
+        """The stage-2 step of N envs in one pass (see ``RobotTask.batched_after_step``; ``reader``:
+        :meth:`step_reader`'s of these envs, whose physics have just stepped), bit-identical to env-by-env hooks and
+        observables; None unless ``RobotTask._can_batch_after_step`` holds.
 
         The next commands (sampled, or from each env's command source) are still drawn env by env.
         """
@@ -1526,7 +1561,7 @@ class CartPushingTask(RobotTask):
         first = tasks[0]
         for task in tasks:
             task._steps += 1
-        reads = _CartReads.read(tasks, physics)
+        reads = reader.read() if reader is not None else _CartReads.read(tasks, physics)
         cart = reads.cart
         dt = control_timesteps_of(tasks)  # composer's property, read once per env and step
         cls._advance_heading_targets(tasks, cart.yaw, dt)
@@ -1556,6 +1591,13 @@ class CartPushingTask(RobotTask):
         total = rewards.weighted_sum(terms, first._config.reward_weights, first.control_timestep).tolist()
         return cls._batched_output(tasks, observation_names, state["robot"], observations, terms, metrics, total,
                                    terminated, [task._episode_done for task in tasks])
+
+    @classmethod
+    def step_reader(cls, tasks: Sequence["CartPushingTask"],
+                    physics: Sequence[mjcf.Physics]) -> "CartStepReader | None":
+        """What :meth:`batched_after_step` reads of these envs' physics, set up once for many steps
+        (``RobotTask.step_reader``); for plain ``CartPushingTask``s, as the batched step."""
+        return CartStepReader(tasks, physics) if cls is CartPushingTask else None
 
     @classmethod
     def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:

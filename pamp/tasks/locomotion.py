@@ -19,7 +19,7 @@ from dm_control import mjcf
 from pamp import physics as pamp_physics
 from pamp.arenas import FLAT, TerrainArena, TerrainConfig, TerrainCurriculum
 from pamp.robots import LeggedManipulator, layout
-from pamp.robots.legged_manipulator import RobotStateBatch
+from pamp.robots.legged_manipulator import RobotStateBatch, RobotStateGather
 from pamp.tasks import rewards
 from pamp.tasks.base import (SPAWN_HEIGHT, BatchedStepOutput, ContactPairs, ContactQuestions, RobotTask,
                              set_ground_collision, stack_rows)
@@ -412,13 +412,14 @@ class LocomotionTask(RobotTask):
         physics: Sequence[mjcf.Physics],
         actions: np.ndarray,
         random_states: Sequence[np.random.RandomState],
+        reader: "LocomotionStepReader | None" = None,
     ) -> bool:
         """:meth:`before_step` of several plain ``LocomotionTask``s (see ``RobotTask.batched_before_step``)."""
         if not all(type(task) is LocomotionTask for task in tasks):
             return False
         for task, env_physics, random_state in zip(tasks, physics, random_states):
             task._resample_command_if_due(env_physics, random_state)
-        cls._apply_actions_batch(tasks, physics, actions)
+        cls._apply_actions_batch(tasks, physics, actions, reader)
         return True
 
     @staticmethod
@@ -548,18 +549,22 @@ class LocomotionTask(RobotTask):
     @staticmethod
     def _state_batch(
         tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics], commands: "_CommandBatch | None" = None,
-        control_timesteps: np.ndarray | None = None,
+        control_timesteps: np.ndarray | None = None, reader: "LocomotionStepReader | None" = None,
     ) -> dict[str, np.ndarray]:
         """:meth:`_state` of several envs, stacked (plus the raw ``"robot"`` state batch); ``control_timesteps``: (N,)
-        s, read from the tasks when not given."""
-        robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
+        s, read from the tasks when not given; ``reader``: :meth:`step_reader`'s of these envs, their physics just
+        stepped (it reads them as they are), else the robots and contacts are read through the physics."""
+        if reader is not None:
+            robot, contacts = reader.read()
+        else:
+            robot = LeggedManipulator.read_batch([task._robot for task in tasks], physics)
+            contacts = ground_contacts_batch(tasks, physics)
         headings = (commands or _CommandBatch.of(tasks)).heading
         yaw = yaw_from_rotation(robot.rotation)
         # The ground under the trunk and under each foot in one query (height_at works point by point).
         base, feet = robot.base_position, robot.foot_position
         ground = _ground_heights(tasks, np.column_stack([base[:, 0], feet[:, :, 0]]),
                                  np.column_stack([base[:, 1], feet[:, :, 1]]))
-        contacts = ground_contacts_batch(tasks, physics)
         return {
             **robot_state_batch(tasks, robot, control_timesteps),
             "yaw": yaw,
@@ -802,8 +807,10 @@ class LocomotionTask(RobotTask):
         tasks: Sequence["LocomotionTask"],
         physics: Sequence[mjcf.Physics],
         observation_names: Sequence[str],
+        reader: "LocomotionStepReader | None" = None,
     ) -> BatchedStepOutput | None:
-        """``after_step``, every observable, reward, discount and termination of N envs at once.
+        """``after_step``, every observable, reward, discount and termination of N envs at once (``reader``:
+        :meth:`step_reader`'s of these envs, whose physics have just stepped).
 
         Bit-identical to calling them env by env; None (nothing done) unless every task is a plain
         ``LocomotionTask`` of one shared config and every name in ``observation_names`` is covered.
@@ -817,7 +824,7 @@ class LocomotionTask(RobotTask):
             task._time += dt
             task._commanded_distance += speed * dt
         dt = np.array(timesteps)
-        state = cls._state_batch(tasks, physics, commands, control_timesteps=dt)
+        state = cls._state_batch(tasks, physics, commands, control_timesteps=dt, reader=reader)
         state.update(cls._advance_gait_clocks(tasks, state["foot_forces"], commands.speed, state["yaw_rate_cmd"],
                                               state["foot_heights"], control_timesteps=dt))
         terminated = cls._termination_batch(tasks, state)
@@ -847,6 +854,13 @@ class LocomotionTask(RobotTask):
             total = [max(value, 0.0) for value in total]
         return cls._batched_output(tasks, observation_names, robot, observations, terms, metrics, total,
                                    terminated, terminated.tolist())
+
+    @classmethod
+    def step_reader(cls, tasks: Sequence["LocomotionTask"],
+                    physics: Sequence[mjcf.Physics]) -> "LocomotionStepReader | None":
+        """What :meth:`batched_after_step` reads of these envs' physics, set up once for many steps
+        (``RobotTask.step_reader``); for plain ``LocomotionTask``s, as the batched step (a subclass may change it)."""
+        return LocomotionStepReader(tasks, physics) if cls is LocomotionTask else None
 
     @classmethod
     def can_batch_reset_observations(cls, tasks: Sequence["RobotTask"], observation_names: Sequence[str]) -> bool:
@@ -939,6 +953,22 @@ def height_scans(tasks: Sequence["LocomotionTask"], robot: RobotStateBatch, yaw:
     x = base[:, 0:1] + cos * forward - sin * left
     y = base[:, 1:2] + sin * forward + cos * left
     return base[:, 2:3] - _ground_heights(tasks, x, y)
+
+
+class LocomotionStepReader:
+    """What a stage-1 step reads of the physics of a fixed set of N envs (the robots' state, the ground contacts),
+    set up once for many steps (``RobotTask.step_reader``): the robots in one gather, the contact questions looked up
+    once. Its owner replaces it when an env's ``MjData`` is replaced (a recompile)."""
+
+    def __init__(self, tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics]) -> None:
+        self.robot = RobotStateGather([task._robot for task in tasks], physics)
+        self._datas = self.robot.datas
+        self._questions = [task._contact_questions(env_physics, data)
+                           for task, env_physics, data in zip(tasks, physics, self._datas)]
+
+    def read(self) -> tuple[RobotStateBatch, np.ndarray]:
+        """(the robots' state, (N, 2) bool trunk-ground and leg-ground contacts) now, as the physics are."""
+        return self.robot.read(), ContactQuestions.answer_batch(self._datas, self._questions)
 
 
 def ground_contacts_batch(tasks: Sequence["LocomotionTask"], physics: Sequence[mjcf.Physics]) -> np.ndarray:
