@@ -449,6 +449,13 @@ def complete_steps(envs: Sequence["FastComposerEnvironment"], datas: Sequence[mu
     return over
 
 
+def shared_observation_names(envs: Sequence["FastComposerEnvironment"]) -> tuple[str, ...] | None:
+    """The observation names every env of ``envs`` has, None where their layouts differ."""
+    names = envs[0].observation_names
+    # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
+    return names if all(env.observation_names is names or env.observation_names == names for env in envs) else None
+
+
 def _nested_tensordict(group: dict, batch_size: torch.Size) -> TensorDict:
     """A TensorDict of a nested dict of tensors (built without validation)."""
     return TensorDict._new_unsafe(
@@ -597,15 +604,17 @@ class _StepContext:
     def of(cls, task_class: type, envs: Sequence["FastComposerEnvironment"]) -> "_StepContext":
         """The context of ``envs`` (every env, all batchable of ``task_class``, one observation layout)."""
         tasks, physics = [env.task for env in envs], [env.hook_physics for env in envs]
-        names = envs[0].observation_names
-        # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
-        same_layout = all(env.observation_names is names or env.observation_names == names for env in envs)
         return cls(task_class=task_class, tasks=tasks, physics=physics,
                    datas=[env_physics.data.ptr for env_physics in physics],
                    random_states=[env.random_state for env in envs],
-                   observation_names=names if same_layout else None,
+                   observation_names=shared_observation_names(envs),
                    time_limits=np.array([env.time_limit for env in envs], dtype=np.float64),
                    reader=task_class.step_reader(tasks, physics))
+
+    def reader_argument(self) -> dict[str, object]:
+        """The batched hooks' ``reader`` keyword, passed only where the task gave a reader (a task class's own hooks
+        may predate the keyword)."""
+        return {} if self.reader is None else {"reader": self.reader}
 
     def holds(self, env: "FastComposerEnvironment", k: int) -> bool:
         """Whether env ``k`` (just reset) still has the MjData and the observation layout this context has."""
@@ -851,10 +860,9 @@ class BatchedComposerEnv(EnvBase):
         if task_class is None:
             return False
         envs = [self._envs[k] for k in stepping]
-        if context is not None:
-            args = (context.tasks, context.physics, actions, context.random_states)
-            batched = (task_class.batched_before_step(*args) if context.reader is None
-                       else task_class.batched_before_step(*args, reader=context.reader))
+        if context is not None:  # every env steps: rows of actions in env order
+            batched = task_class.batched_before_step(context.tasks, context.physics, actions, context.random_states,
+                                                     **context.reader_argument())
         else:
             batched = task_class.batched_before_step(
                 [env.task for env in envs], [env.hook_physics for env in envs], actions[stepping],
@@ -875,13 +883,10 @@ class BatchedComposerEnv(EnvBase):
         envs = [self._envs[k] for k in stepping]
         if context is not None and context.observation_names is not None:
             names = context.observation_names  # every env's (the context is dropped when a reset rebinds one)
-            output = (task_class.batched_after_step(context.tasks, context.physics, names) if context.reader is None
-                      else task_class.batched_after_step(context.tasks, context.physics, names,
-                                                         reader=context.reader))
+            output = task_class.batched_after_step(context.tasks, context.physics, names, **context.reader_argument())
         else:
-            names = envs[0].observation_names
-            # Interned tuples (_bind_fast_path): identity first, a comparison only for envs built apart.
-            if not all(env.observation_names is names or env.observation_names == names for env in envs):
+            names = shared_observation_names(envs)
+            if names is None:
                 return False
             output = task_class.batched_after_step([env.task for env in envs], [env.hook_physics for env in envs],
                                                    names)
@@ -891,13 +896,13 @@ class BatchedComposerEnv(EnvBase):
         for name, array in zip(names, self._observations):
             array[rows] = output.observations[name]
         if context is not None and context.observation_names is not None:
-            over = complete_steps(envs, context.datas, context.time_limits, output.terminate)
-            self._record_batch(rows, np.array(output.reward, dtype=np.float64),
-                               np.array(output.discount, dtype=np.float64), over)
-            return True
-        outcomes = [env.complete_step(reward, discount, terminate)
-                    for env, reward, discount, terminate in zip(envs, output.reward, output.discount, output.terminate)]
-        self._record_batch(rows, *(np.array(column) for column in zip(*outcomes)))
+            datas, time_limits = context.datas, context.time_limits
+        else:
+            datas = [env.hook_physics.data.ptr for env in envs]
+            time_limits = np.array([env.time_limit for env in envs], dtype=np.float64)
+        over = complete_steps(envs, datas, time_limits, output.terminate)
+        self._record_batch(rows, np.array(output.reward, dtype=np.float64), np.array(output.discount, dtype=np.float64),
+                           over)
         return True
 
     def _context_of(self, task_class: type) -> _StepContext:

@@ -435,12 +435,7 @@ class LeggedManipulator(CachedFreeJointPose):
         qpos, qvel = spans.reorder(qpos, "joint_qpos"), spans.reorder(qvel, "joint_dof")
         sensors, torque = spans.reorder(sensors, "sensors"), spans.reorder(torque, "actuators")
         foot_pos = spans.reorder(foot_pos, "feet")
-        columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
-        foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
-        return RobotStateBatch(
-            qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque,
-            foot_force=foot_force, foot_position=foot_pos, **columns
-        )
+        return RobotStateBatch.of_blocks(qpos, qvel, xmat, xpos, sensors, torque, foot_pos)
 
 
 class RobotStateGather:
@@ -459,14 +454,14 @@ class RobotStateGather:
         self.datas = [env_physics.data.ptr for env_physics in physics]
         views = [robot._views(env_physics, data) for robot, env_physics, data in zip(robots, physics, self.datas)]
         spans = views[0].spans
+
+        def ordered(block: np.ndarray, name: str) -> np.ndarray:
+            # The addresses in pamp's ordering (read_batch reorders the values it copies).
+            return spans.reorder(pamp_physics.element_addresses(block)[None], name)[0]
+
         blocks = []
         for k, env_views in enumerate(views):
             spans.check_same(env_views.spans, k)
-
-            def ordered(block: np.ndarray, name: str) -> np.ndarray:
-                # The addresses in pamp's ordering (read_batch reorders the values it copies).
-                return spans.reorder(pamp_physics.element_addresses(block)[None], name)[0]
-
             blocks.append([ordered(env_views.qpos_block, "joint_qpos"), ordered(env_views.qvel_block, "joint_dof"),
                            pamp_physics.element_addresses(env_views.base_xmat),
                            pamp_physics.element_addresses(env_views.base_xpos),
@@ -474,20 +469,12 @@ class RobotStateGather:
                            ordered(env_views.actuator_force_block, "actuators"), ordered(env_views.feet_block, "feet")])
         self._gather = pamp_physics.ArrayGather(blocks, owners=self.datas)
         #: The robots' PD targets (``data.ctrl``), in pamp's actuator order: where ``apply_action_batch`` writes.
-        self.ctrl = pamp_physics.ArrayGather(
-            [[spans.reorder(pamp_physics.element_addresses(env_views.ctrl_block)[None], "actuators")[0]]
-             for env_views in views], owners=self.datas)
+        self.ctrl = pamp_physics.ArrayGather([[ordered(env_views.ctrl_block, "actuators")] for env_views in views],
+                                             owners=self.datas)
 
     def read(self) -> "RobotStateBatch":
         """The raw state of every robot now, as ``read_batch(..., sync=False)`` gives it."""
-        qpos, qvel, xmat, xpos, sensors, torque, foot_pos = self._gather.read()
-        count = len(qpos)
-        columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
-        foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
-        return RobotStateBatch(
-            qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque,
-            foot_force=foot_force, foot_position=foot_pos, **columns
-        )
+        return RobotStateBatch.of_blocks(*self._gather.read())
 
 
 def force_magnitudes(vectors: np.ndarray) -> np.ndarray:
@@ -521,6 +508,17 @@ class RobotStateBatch:
     ee_quat: np.ndarray  # (N, 4) gripper tip orientation (trunk frame)
     torque: np.ndarray  # (N, 19) actuator forces
     foot_position: np.ndarray  # (N, 4, 3) centres of the foot spheres FL, FR, RL, RR (world)
+
+    @classmethod
+    def of_blocks(cls, qpos: np.ndarray, qvel: np.ndarray, xmat: np.ndarray, xpos: np.ndarray, sensors: np.ndarray,
+                  torque: np.ndarray, foot_pos: np.ndarray) -> "RobotStateBatch":
+        """The batch from the robots' raw blocks in pamp's order, (N, ...) each: joint qpos and dofs, trunk xmat (9)
+        and xpos, the sensor block, actuator forces, foot sphere centres."""
+        count = len(qpos)
+        columns = {name: np.ascontiguousarray(sensors[:, cols]) for name, cols in _SENSOR_LAYOUT.items()}
+        foot_force = force_magnitudes(columns.pop("foot_force").reshape(count, len(layout.FOOT_NAMES), 3))
+        return cls(qpos=qpos, qvel=qvel, rotation=xmat.reshape(count, 3, 3), base_position=xpos, torque=torque,
+                   foot_force=foot_force, foot_position=foot_pos, **columns)
 
     def observations(self) -> dict[str, np.ndarray]:
         """Every :class:`LeggedManipulatorObservables` value, by observable name, stacked over envs."""
