@@ -79,6 +79,13 @@ def test_penalty_terms_hand_computed():
 
     assert rewards.stand_still([0.1, -0.2], rewards.STILL_COMMAND_SPEED) == 0.0  # the threshold itself is walking
 
+    # Overshoot along the command only: 0.6 m/s along a 0.5 m/s command, sideways speed ignored; undershoot is 0.
+    assert rewards.lin_vel_overshoot([0.3, 0.4], [0.36 + 0.8, 0.48 - 0.6]) == pytest.approx(0.1)
+    np.testing.assert_allclose(
+        rewards.lin_vel_overshoot(np.array([[0.5, 0.0], [0.5, 0.0], [0.05, 0.0], [0.0, 0.0]]),
+                                  np.array([[0.3, 0.2], [0.7, -0.3], [0.5, 0.0], [0.4, 0.0]])),
+        [0.0, 0.2, 0.0, 0.0])  # a stand command (below STILL_COMMAND_SPEED, or zero) pays no overshoot
+
 
 def test_gait_terms_hand_computed():
     # Feet FL, FR, RL, RR; FL lands after 0.4 s in the air, RR after 0.1 s.
@@ -204,6 +211,7 @@ def test_task_reward_terms_on_constructed_state(env):
     assert set(terms) == set(LOCOMOTION_REWARD_WEIGHTS)
     assert terms["leg_ground_contact"] == 1.0
     assert terms["track_lin_vel"] == pytest.approx(np.exp(-16 * 0.05))
+    assert terms["lin_vel_overshoot"] == 0.0  # 0.3 m/s along a 0.5 m/s command
     assert terms["track_yaw_rate"] == pytest.approx(np.exp(-4 * (0.1 - 0.05) ** 2))  # 0.5 * 0.2 heading error
     assert terms["track_heading"] == pytest.approx(np.exp(-16 * 0.04))
     assert terms["track_ee_pos"] == pytest.approx(np.exp(-3 * 0.25))

@@ -72,6 +72,9 @@ LOCOMOTION_REWARD_WEIGHTS: dict[str, float] = {
     # A hip, thigh or calf on the ground (not in the paper): off by default; config_reference_leg_contact.toml
     # weights it.
     "leg_ground_contact": 0.0,
+    # Forward speed above the command (not in the paper): off by default;
+    # config_reference_rough_lenient_speed_512envs_96steps_k16_estimator_overshoot.toml weights it.
+    "lin_vel_overshoot": 0.0,
 }
 
 #: Names of the per-step evaluation metrics (the paper's Table of baseline comparisons).
@@ -606,8 +609,10 @@ class LocomotionTask(RobotTask):
             lower, upper = limits[0]
         else:
             lower, upper = stack_rows([low for low, _ in limits]), stack_rows([high for _, high in limits])
+        tracking = LocomotionTask._tracking_batch(state, commands)
         return {
-            **tracking_terms(LocomotionTask._tracking_batch(state, commands), LocomotionTask._tracking_sharpness(tasks)),
+            **tracking_terms(tracking, LocomotionTask._tracking_sharpness(tasks)),
+            "lin_vel_overshoot": rewards.lin_vel_overshoot(tracking.lin_vel_cmd, tracking.lin_vel),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
             "thigh_posture": rewards.posture_deadband(qpos.take(_THIGH, axis=1), *cfg.thigh_posture),
