@@ -234,6 +234,9 @@ def test_task_reward_terms_on_constructed_state(env):
     assert terms["diagonal_contact_mismatch"] == 1.0
     assert terms["trot_stance"] == 0.0  # three feet down
     assert terms["swing_height_shortfall"] == pytest.approx(1.0 - 0.06 / 0.12)  # RR's 0.2 m clears the 0.12 target
+    faster = task._reward_terms({**state, "base_lin_vel": np.array([0.7, 0.1, 0.0])}, action=np.zeros(19),
+                                previous_action=np.full(19, 0.5), dt=1 / 60)
+    assert faster["lin_vel_overshoot"] == pytest.approx(0.2)  # 0.7 m/s along the 0.5 m/s command
 
 
 def test_tracking_sharpness_is_configurable():
