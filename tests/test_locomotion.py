@@ -80,10 +80,11 @@ def test_penalty_terms_hand_computed():
     assert rewards.stand_still([0.1, -0.2], rewards.STILL_COMMAND_SPEED) == 0.0  # the threshold itself is walking
 
     # Overshoot along the command only: 0.6 m/s along a 0.5 m/s command, sideways speed ignored; undershoot is 0.
-    assert rewards.lin_vel_overshoot([0.3, 0.4], [0.36 + 0.8, 0.48 - 0.6]) == pytest.approx(0.1)
+    assert rewards.lin_vel_overshoot([0.3, 0.4], [0.36 + 0.8, 0.48 - 0.6], 0.5) == pytest.approx(0.1)
     np.testing.assert_allclose(
         rewards.lin_vel_overshoot(np.array([[0.5, 0.0], [0.5, 0.0], [0.05, 0.0], [0.0, 0.0]]),
-                                  np.array([[0.3, 0.2], [0.7, -0.3], [0.5, 0.0], [0.4, 0.0]])),
+                                  np.array([[0.3, 0.2], [0.7, -0.3], [0.5, 0.0], [0.4, 0.0]]),
+                                  np.array([0.5, 0.5, 0.05, 0.0])),
         [0.0, 0.2, 0.0, 0.0])  # a stand command (below STILL_COMMAND_SPEED, or zero) pays no overshoot
 
 

@@ -612,7 +612,7 @@ class LocomotionTask(RobotTask):
         tracking = LocomotionTask._tracking_batch(state, commands)
         return {
             **tracking_terms(tracking, LocomotionTask._tracking_sharpness(tasks)),
-            "lin_vel_overshoot": rewards.lin_vel_overshoot(tracking.lin_vel_cmd, tracking.lin_vel),
+            "lin_vel_overshoot": rewards.lin_vel_overshoot(tracking.lin_vel_cmd, tracking.lin_vel, commands.speed),
             **shared_regularization_terms(state, action, previous_action, lower, upper, commands.speed, terminated),
             "base_height": rewards.base_height(state["base_height"], layout.NOMINAL_BASE_HEIGHT),
             "thigh_posture": rewards.posture_deadband(qpos.take(_THIGH, axis=1), *cfg.thigh_posture),

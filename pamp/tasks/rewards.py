@@ -122,22 +122,23 @@ def stand_still(leg_offsets: np.ndarray, command_speed: np.ndarray, threshold: f
     return np.sum(np.abs(leg_offsets), axis=-1) * active
 
 
-def lin_vel_overshoot(command_xy: np.ndarray, velocity_xy: np.ndarray, threshold: float = STILL_COMMAND_SPEED) -> np.ndarray:
-    """max(v . c_hat - |c|, 0) (m/s): walking faster than commanded along the command; 0 for a stand command.
-
-    Not in the paper. The symmetric kernel ``track_lin_vel`` prices an overshoot like an undershoot; this term
-    prices only the overshoot, linearly, so that its gradient does not vanish near the command.
-    """
-    command_xy = np.asarray(command_xy)
-    speed = np.sqrt(np.sum(command_xy * command_xy, axis=-1))
-    walking = speed >= threshold
-    along = np.sum(command_xy * velocity_xy, axis=-1) / np.where(walking, speed, 1.0)
-    return np.maximum(along - speed, 0.0) * walking
-
-
 def _walking(command_speed: np.ndarray, threshold: float) -> np.ndarray:
     """True where the commanded speed asks for walking (the gait terms pay only then)."""
     return np.asarray(command_speed) >= threshold
+
+
+def lin_vel_overshoot(
+    command_xy: np.ndarray, velocity_xy: np.ndarray, command_speed: np.ndarray, threshold: float = STILL_COMMAND_SPEED
+) -> np.ndarray:
+    """max(v . c_hat - |c|, 0) (m/s): walking faster than commanded along the command; 0 for a stand command.
+
+    ``command_speed`` is |c| (the tasks' per-env commanded speed, which the stand-still and gait terms read too).
+    Not in the paper. The symmetric kernel ``track_lin_vel`` prices an overshoot like an undershoot; this term
+    prices only the overshoot, linearly, so that its gradient does not vanish near the command.
+    """
+    walking = _walking(command_speed, threshold)
+    along = np.sum(np.asarray(command_xy) * velocity_xy, axis=-1) / np.where(walking, command_speed, 1.0)
+    return np.maximum(along - command_speed, 0.0) * walking
 
 
 def feet_air_time(
